@@ -1,0 +1,432 @@
+"""``vilta/Town-v0``: an ego car on a route through a highway-env town with IDM traffic.
+
+>>> import gymnasium, actors
+>>> env = gymnasium.make("vilta/Town-v0", config={"map": "town-a", "obs": "vector"})
+>>> obs, info = env.reset(seed=0)
+>>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+
+Configuration follows highway-env: :meth:`TownEnv.default_config` lists every key, ``config=``
+overrides some. Episodes can be pinned with ``reset(options={"episode": EpisodeSpec(...)})``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.road.road import LaneIndex
+
+from actors.bev import BEV_CHANNELS, Box, TownRaster, map_picture
+from actors.reward import REWARD_DEFAULTS, total_reward
+from actors.route import Route
+from actors.town.layout import MAPS
+from actors.town.road import TownRoad
+from actors.town.vehicles import EgoVehicle
+from actors.town.world import CLASS_SETS, layout_of, network_of, spawn_traffic
+from proto.episode import EpisodeSpec
+
+OBS_TYPES = ("vector", "bev")
+NEIGHBOUR_FEATURES = 7  # presence, x, y, vx, vy, cos(dh), sin(dh)
+VECTOR_SCALE = {"speed": 10.0, "position": 50.0, "velocity": 10.0}
+"""Normalisers of the vector observation (m/s, m, m/s)."""
+
+
+@lru_cache(maxsize=16)
+def raster_of(map_name: str, scale: float) -> TownRaster:
+    return TownRaster(layout_of(map_name), scale=scale)
+
+
+class TownEnv(AbstractEnv):
+    """The driving world of VILTA. See :meth:`default_config` for every setting and its unit."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    @classmethod
+    def default_config(cls) -> dict[str, Any]:
+        config = super().default_config()
+        config.update(
+            {
+                "map": "town-a",  # town-a (training), town-b, town-c (held out)
+                "vehicles_count": 20,  # background IDM cars
+                "obs": "vector",  # "vector" or "bev" (dict of raster + vector)
+                "simulation_frequency": 15,  # [Hz]
+                "policy_frequency": 5,  # [Hz]
+                "duration": 120.0,  # episode time limit [s] (truncation)
+                "action_smoothing": 0.75,  # applied = s * previous + (1 - s) * action
+                "max_steering_deg": 35.0,  # steer = 1 commands this front-wheel angle
+                "max_acceleration": 3.0,  # throttle_brake = +1 [m/s^2]
+                "max_deceleration": 7.0,  # throttle_brake = -1 [m/s^2]
+                "ego_initial_speed_kmh": 0.0,  # ego speed at the start
+                "min_route_m": 120.0,  # random episodes: shortest route length
+                "max_route_m": 600.0,  # random episodes: longest route length
+                "route_waypoints": 15,  # waypoints in the observation
+                "waypoint_spacing_m": 3.0,  # between observed waypoints
+                "neighbours_count": 6,  # K nearest cars in the vector observation
+                "neighbours_range_m": 50.0,  # cars farther than this are absent
+                "bev_size": [120, 80],  # raster [rows, cols]; the paper's 80x120 transposed:
+                # rows run along the ego's heading (more view ahead than to the sides)
+                "bev_scale_m": 0.5,  # raster resolution [m/px]
+                "bev_ego_row": 90,  # the ego's row: 45 m visible ahead, 15 m behind
+                "implementation": "fast",  # "fast", or "reference" (stock highway-env mechanics)
+                **REWARD_DEFAULTS,
+            }
+        )
+        return config
+
+    def configure(self, config: dict | None) -> None:
+        super().configure(config)
+        self._validate_config()
+
+    def _validate_config(self) -> None:
+        c = self.config
+        unknown = sorted(set(c) - set(self.default_config()))
+        if unknown:
+            raise ValueError(f"unknown config key(s) {unknown}; allowed: {sorted(self.default_config())}")
+        if c["map"] not in MAPS:
+            raise ValueError(f"config 'map'={c['map']!r} is unknown; allowed: {sorted(MAPS)}")
+        if c["obs"] not in OBS_TYPES:
+            raise ValueError(f"config 'obs'={c['obs']!r} is unknown; allowed: {list(OBS_TYPES)}")
+        if c["implementation"] not in CLASS_SETS:
+            raise ValueError(
+                f"config 'implementation'={c['implementation']!r} is unknown; "
+                f"allowed: {sorted(CLASS_SETS)}"
+            )
+        if not isinstance(c["vehicles_count"], int) or c["vehicles_count"] < 0:
+            raise ValueError(
+                f"config 'vehicles_count'={c['vehicles_count']!r} is invalid; allowed: an integer >= 0"
+            )
+        for key in ("simulation_frequency", "policy_frequency"):
+            if not isinstance(c[key], int) or c[key] <= 0:
+                raise ValueError(f"config {key!r}={c[key]!r} is invalid; allowed: an integer > 0")
+        if c["simulation_frequency"] % c["policy_frequency"]:
+            raise ValueError(
+                "config 'simulation_frequency' must be a multiple of 'policy_frequency'; got "
+                f"{c['simulation_frequency']} and {c['policy_frequency']}"
+            )
+        if not 0.0 <= c["action_smoothing"] < 1.0:
+            raise ValueError(
+                f"config 'action_smoothing'={c['action_smoothing']!r} is invalid; allowed: 0 <= x < 1"
+            )
+        if c["duration"] <= 0:
+            raise ValueError(f"config 'duration'={c['duration']!r} is invalid; allowed: > 0 seconds")
+
+    # -- spaces ---------------------------------------------------------------------------------
+    @property
+    def vector_size(self) -> int:
+        c = self.config
+        return 3 + 2 * c["route_waypoints"] + 2 + NEIGHBOUR_FEATURES * c["neighbours_count"]
+
+    def define_spaces(self) -> None:
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        vector = spaces.Box(-10.0, 10.0, shape=(self.vector_size,), dtype=np.float32)
+        if self.config["obs"] == "vector":
+            self.observation_space = vector
+        else:
+            h, w = self.config["bev_size"]
+            self.observation_space = spaces.Dict(
+                {
+                    "bev": spaces.Box(0, 255, shape=(len(BEV_CHANNELS), h, w), dtype=np.uint8),
+                    "vector": vector,
+                }
+            )
+
+    # -- episodes -------------------------------------------------------------------------------
+    def random_episode(self, rng: np.random.Generator, kind: str = "normal") -> EpisodeSpec:
+        """A random (start, destination, traffic seed) with a route length in the configured range."""
+        network = network_of(self.config["map"], self.config["implementation"])
+        roads = network.road_lane_keys
+        lo, hi = self.config["min_route_m"], self.config["max_route_m"]
+        for _ in range(1000):
+            start = roads[int(rng.integers(len(roads)))]
+            destination = roads[int(rng.integers(len(roads)))]
+            start_s = float(rng.uniform(5.0, network.get_lane(start).length * 0.5))
+            if destination[:2] == start[:2]:
+                continue
+            try:
+                length = Route(network, start, start_s, destination).length
+            except ValueError:  # not reachable under the lane discipline
+                continue
+            if lo <= length <= hi:
+                break
+        return EpisodeSpec(
+            episode_id=f"random-{int(rng.integers(1 << 62))}",
+            kind=kind,  # type: ignore[arg-type]
+            map=self.config["map"],
+            start=start,
+            start_s=start_s,
+            destination=destination,
+            traffic_seed=int(rng.integers(1 << 31)),
+        )
+
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        super(AbstractEnv, self).reset(seed=seed)  # gymnasium.Env.reset: seeds self.np_random
+        if options and "config" in options:
+            self.configure(options["config"])
+            self.define_spaces()
+        spec = options.get("episode") if options else None
+        if spec is None:
+            spec = self.random_episode(self.np_random)
+        elif isinstance(spec, dict):
+            spec = EpisodeSpec.model_validate(spec)
+        if spec.map != self.config["map"]:
+            raise ValueError(
+                f"episode {spec.episode_id!r} is for map {spec.map!r} but this env runs "
+                f"{self.config['map']!r}; make the env with config={{'map': {spec.map!r}}}"
+            )
+        self.episode = spec
+        self.time = self.steps = 0
+        self.done = False
+        self._build_scene(spec)
+        obs = self._observe()
+        return obs, self._info(obs, None)
+
+    def _reset(self) -> None:  # AbstractEnv's hook; our reset builds the scene itself
+        self._build_scene(self.random_episode(self.np_random))
+
+    def _build_scene(self, spec: EpisodeSpec) -> None:
+        c = self.config
+        classes = CLASS_SETS[c["implementation"]]
+        network = network_of(c["map"], c["implementation"])
+        for name, lane in (("start", spec.start), ("destination", spec.destination)):
+            if tuple(lane) not in network.road_lane_keys:
+                raise ValueError(
+                    f"episode {name} {tuple(lane)} is not a road lane of {c['map']}; "
+                    f"allowed: any of network.road_lane_keys (e.g. {network.road_lane_keys[0]})"
+                )
+        start: LaneIndex = tuple(spec.start)  # type: ignore[assignment]
+        destination: LaneIndex = tuple(spec.destination)  # type: ignore[assignment]
+        self.route = Route(network, start, spec.start_s, destination)
+        traffic_rng = np.random.default_rng(spec.traffic_seed)
+        self.road: TownRoad = classes.road(network, np_random=traffic_rng)
+        lane = network.get_lane(start)
+        s = min(spec.start_s, lane.length - 1.0)
+        ego = classes.ego(
+            self.road, lane.position(s, 0), lane.heading_at(s), c["ego_initial_speed_kmh"] / 3.6
+        )
+        self.road.vehicles.append(ego)
+        self.vehicle = ego
+        spawn_traffic(self.road, classes.car, c["vehicles_count"], traffic_rng, [ego.position.copy()])
+        self.raster = raster_of(c["map"], c["bev_scale_m"])
+        self._episode_layers = (
+            self.raster.episode_layers(self.route.points) if c["obs"] == "bev" else None
+        )
+        self.applied_action = np.zeros(2)
+        self.recent_lateral: deque[float] = deque(maxlen=int(c["stable_window_steps"]))
+        self.metrics = {
+            "distance_m": 0.0,
+            "speed_sum": 0.0,
+            "steps": 0,
+        }
+        self.risky_vehicle = None  # set by the adversary (challenging episodes)
+        self.end_reason: str | None = None
+        self._update_route_state()
+
+    # -- stepping -------------------------------------------------------------------------------
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        if self.road is None or self.vehicle is None:
+            raise RuntimeError("call reset() before step()")
+        c = self.config
+        action = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        s = c["action_smoothing"]
+        self.applied_action = s * self.applied_action + (1.0 - s) * action
+        steer, throttle = self.applied_action
+        acceleration = throttle * (c["max_acceleration"] if throttle >= 0 else c["max_deceleration"])
+        self.vehicle.act(
+            {"steering": float(steer) * math.radians(c["max_steering_deg"]), "acceleration": float(acceleration)}
+        )
+        self._simulate()
+        self.time += 1 / c["policy_frequency"]
+        self.metrics["steps"] += 1
+        self.metrics["speed_sum"] += self.vehicle.speed
+        self._update_route_state()
+        obs = self._observe()
+        collided = bool(self.vehicle.crashed)
+        offroad = not self.raster.is_drivable(*self.vehicle.position)
+        arrived = self.route.progress >= self.route.length - 2.0
+        reward, terms = total_reward(
+            speed_ms=self.vehicle.speed,
+            lateral_m=self.lateral,
+            heading_error_rad=self.heading_error,
+            recent_lateral_m=list(self.recent_lateral),
+            leader_gap_m=self.leader_gap(),
+            nearest_gap_m=self.nearest_gap(),
+            collided=collided,
+            offroad=offroad and not collided,
+            c=c,
+        )
+        terminated = collided or offroad or arrived
+        truncated = not terminated and self.time >= c["duration"] - 1e-9
+        if terminated or truncated:
+            self.end_reason = (
+                "collision" if collided else "off_road" if offroad else "arrived" if arrived else "time_limit"
+            )
+        info = self._info(obs, action)
+        info["reward_terms"] = terms
+        return obs, float(reward), terminated, truncated, info
+
+    def _simulate(self, action: Any = None) -> None:
+        frames = self.config["simulation_frequency"] // self.config["policy_frequency"]
+        dt = 1 / self.config["simulation_frequency"]
+        ego = self.vehicle
+        for _ in range(frames):
+            before = ego.position.copy()
+            self.before_frame()
+            self.road.act()
+            self.road.step(dt)
+            self.steps += 1
+            self.metrics["distance_m"] += float(np.linalg.norm(ego.position - before))
+
+    def before_frame(self) -> None:
+        """Hook run before every simulation frame (the adversary drives the risky car here)."""
+
+    def _update_route_state(self) -> None:
+        _, lateral, heading = self.route.update(self.vehicle.position)
+        self.lateral = lateral
+        self.heading_error = float(
+            (self.vehicle.heading - heading + math.pi) % (2 * math.pi) - math.pi
+        )
+        self.recent_lateral.append(lateral)
+
+    # -- perception -----------------------------------------------------------------------------
+    def others(self) -> list:
+        return [v for v in self.road.vehicles if v is not self.vehicle]
+
+    def leader_gap(self) -> float | None:
+        """Bumper gap to the nearest car ahead on the route lanes within ``follow_range_m``."""
+        others = self.others()
+        if not others:
+            return None
+        rng = self.config["follow_range_m"]
+        pos = np.array([v.position for v in others])
+        near = np.flatnonzero(np.sum((pos - self.vehicle.position) ** 2, axis=1) < (rng + 5) ** 2)
+        if len(near) == 0:
+            return None
+        arc, dist = self.route.locate(pos[near], rng + 5)
+        best = None
+        for k, a, d in zip(near, arc, dist, strict=True):
+            if d > 2.5:
+                continue
+            gap = a - self.route.progress - (others[k].LENGTH + self.vehicle.LENGTH) / 2
+            if gap < -self.vehicle.LENGTH / 2 or gap > rng:
+                continue
+            if best is None or gap < best:
+                best = max(gap, 0.0)
+        return best
+
+    def nearest_gap(self) -> float | None:
+        """Approximate bumper gap to the nearest car in any direction (centre distance - 5 m)."""
+        others = self.others()
+        if not others:
+            return None
+        pos = np.array([v.position for v in others])
+        d = float(np.sqrt(np.min(np.sum((pos - self.vehicle.position) ** 2, axis=1))))
+        return max(0.0, d - self.vehicle.LENGTH)
+
+    def _vector(self) -> np.ndarray:
+        c = self.config
+        ego = self.vehicle
+        ch, sh = math.cos(ego.heading), math.sin(ego.heading)
+        rot = np.array([[ch, sh], [-sh, ch]])  # world -> ego frame (x forward, y left)
+        wp = (self.route.waypoints_ahead(c["route_waypoints"], c["waypoint_spacing_m"]) - ego.position) @ rot.T
+        head = [
+            self.applied_action[0],
+            self.applied_action[1],
+            ego.speed / VECTOR_SCALE["speed"],
+        ]
+        k = c["neighbours_count"]
+        neighbours = np.zeros((k, NEIGHBOUR_FEATURES))
+        others = self.others()
+        if others and k:
+            pos = np.array([v.position for v in others])
+            d2 = np.sum((pos - ego.position) ** 2, axis=1)
+            order = [i for i in np.argsort(d2, kind="stable")[:k] if d2[i] <= c["neighbours_range_m"] ** 2]
+            for row, i in enumerate(order):
+                v = others[i]
+                rel = rot @ (v.position - ego.position)
+                vel = rot @ (v.velocity - ego.velocity)
+                dh = v.heading - ego.heading
+                neighbours[row] = [
+                    1.0,
+                    rel[0] / VECTOR_SCALE["position"],
+                    rel[1] / VECTOR_SCALE["position"],
+                    vel[0] / VECTOR_SCALE["velocity"],
+                    vel[1] / VECTOR_SCALE["velocity"],
+                    math.cos(dh),
+                    math.sin(dh),
+                ]
+        vector = np.concatenate(
+            [
+                head,
+                (wp / VECTOR_SCALE["position"]).ravel(),
+                [self.lateral / 2.0, self.heading_error / math.pi],
+                neighbours.ravel(),
+            ]
+        )
+        return np.clip(vector, -10.0, 10.0).astype(np.float32)
+
+    def boxes(self) -> tuple[Box, list[Box], Box | None]:
+        """Footprints of the ego, the other cars and the risky car (if any)."""
+        ego = self.vehicle
+        ego_box = Box(ego.position[0], ego.position[1], ego.heading, ego.LENGTH, ego.WIDTH)
+        others, risky = [], None
+        for v in self.others():
+            box = Box(v.position[0], v.position[1], v.heading, v.LENGTH, v.WIDTH)
+            if v is self.risky_vehicle:
+                risky = box
+            else:
+                others.append(box)
+        return ego_box, others, risky
+
+    def bev(self) -> np.ndarray:
+        c = self.config
+        layers = self._episode_layers
+        if layers is None:
+            layers = self._episode_layers = self.raster.episode_layers(self.route.points)
+        ego, others, risky = self.boxes()
+        return self.raster.observation(
+            ego, others, risky, layers, tuple(c["bev_size"]), c["bev_ego_row"], c["bev_scale_m"]
+        )
+
+    def _observe(self) -> Any:
+        vector = self._vector()
+        if self.config["obs"] == "vector":
+            return vector
+        return {"bev": self.bev(), "vector": vector}
+
+    # -- metrics --------------------------------------------------------------------------------
+    def _info(self, obs: Any, action: Any = None) -> dict[str, Any]:
+        m = self.metrics
+        ego: EgoVehicle = self.vehicle
+        steps = m["steps"]
+        return {
+            "episode_id": self.episode.episode_id,
+            "kind": self.episode.kind,
+            "map": self.config["map"],
+            "route_completion": float(self.route.completed),
+            "route_length_m": self.route.length,
+            "distance_m": float(m["distance_m"]),
+            "collided": bool(ego.crashed),
+            "collision_speed_kmh": float(ego.crash_speed * 3.6) if ego.crashed else 0.0,
+            "collided_with": ego.crashed_with if ego.crashed else None,
+            "avg_speed_kmh": float(m["speed_sum"] / steps * 3.6) if steps else 0.0,
+            "speed_kmh": float(ego.speed * 3.6),
+            "steps": int(steps),
+            "end_reason": self.end_reason,
+        }
+
+    # -- pictures -------------------------------------------------------------------------------
+    def render(self) -> np.ndarray:
+        """The whole map with the cars and the route, RGB."""
+        ego, others, risky = self.boxes()
+        image = map_picture(self.raster, ego, others, risky, self.route.points)
+        return image[:, :, ::-1].copy()
+
+    def close(self) -> None:
+        self.road = None

@@ -1,0 +1,195 @@
+"""Vehicles of the town: background IDM cars and the ego, each in a reference and a fast version.
+
+The reference classes add to stock highway-env only what the town needs (ids, who hit whom,
+re-planning to random goals, a continuous ego that never reverses). The ``Fast*`` classes change
+how, never what: they give the same trajectories as the reference ones (see the exactness test).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from highway_env import utils
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import RoadObject
+
+
+class CrashRecordMixin:
+    """Remembers the first object a vehicle collided with, and its own speed at that moment."""
+
+    vehicle_id: int = -1
+    crashed_with: int | None = None
+    crash_speed: float = 0.0
+
+    def handle_collisions(self, other: RoadObject, dt: float = 0) -> None:
+        super().handle_collisions(other, dt)  # type: ignore[misc]
+        # A collision is either an overlap now (crashed) or one within dt (an impact is applied
+        # at the next step, which then sets crashed).
+        if self.crashed_with is None and (self.crashed or self.impact is not None):
+            self.crashed_with = getattr(other, "vehicle_id", -1)
+            self.crash_speed = float(self.speed)
+        if (
+            isinstance(other, CrashRecordMixin)
+            and other.crashed_with is None
+            and (other.crashed or getattr(other, "impact", None) is not None)
+        ):
+            other.crashed_with = self.vehicle_id
+            other.crash_speed = float(other.speed)
+
+
+class TownCar(CrashRecordMixin, IDMVehicle):
+    """A background car: IDM + MOBIL that always has somewhere to go.
+
+    When fewer than ``PLAN_AHEAD`` lanes of its route remain, it draws a new goal (a random road
+    lane, from the road's random generator) and appends the shortest route to it.
+    """
+
+    PLAN_AHEAD = 3
+    waited_s = 0.0
+    """How long the car has been standing still [s] (the right-of-way rule reads it)."""
+    PREDICTION_MIN_SPEED = 4.0
+    """[m/s] Right-of-way predictions assume at least this speed, so that a car waiting at an
+    intersection still claims the space it is about to enter (stock predicts it standing still)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("enable_lane_change", False)  # town traffic keeps its lane, like CARLA's autopilot
+        super().__init__(*args, **kwargs)
+
+    def act(self, action: dict | str | None = None) -> None:
+        if not self.crashed:
+            self.extend_route()
+        super().act(action)
+
+    def step(self, dt: float) -> None:
+        # Stock IDM cars reverse a little when told to stop (target speed 0); town cars stop.
+        self.clip_actions()
+        if self.speed + self.action["acceleration"] * dt < 0:
+            self.action["acceleration"] = -self.speed / dt
+        super().step(dt)
+        self.waited_s = self.waited_s + dt if self.speed < 0.5 else 0.0
+
+    def predict_trajectory_constant_speed(
+        self, times: np.ndarray
+    ) -> tuple[tuple[np.ndarray, ...], tuple[float, ...]]:
+        coordinates = self.lane.local_coordinates(self.position)
+        route = self.route or [self.lane_index]
+        speed = max(self.speed, self.PREDICTION_MIN_SPEED)
+        pos_heads = [
+            self.road.network.position_heading_along_route(
+                route, coordinates[0] + speed * t, 0, self.lane_index
+            )
+            for t in times
+        ]
+        return tuple(zip(*pos_heads, strict=False))  # type: ignore[return-value]
+
+    def extend_route(self) -> None:
+        route = self.route or [self.lane_index]
+        if len(route) >= self.PLAN_AHEAD:
+            return
+        network = self.road.network
+        roads = network.road_lane_keys
+        last = route[-1]
+        for _ in range(100):  # the town is strongly connected: the first draw almost always works
+            if len(route) >= self.PLAN_AHEAD:
+                break
+            goal = roads[int(self.road.np_random.integers(len(roads)))]
+            nodes = network.shortest_route(last[1], goal[0], self.lane_index[2])
+            if goal[:2] == last[:2] or not nodes:
+                continue
+            nodes.append(goal[1])
+            route = route + [(a, b, None) for a, b in zip(nodes[:-1], nodes[1:], strict=True)]
+            last = route[-1]
+        self.route = route
+
+
+class FastTownCar(TownCar):
+    """A :class:`TownCar` with the IDM law in scalar math instead of numpy calls on scalars."""
+
+    def acceleration(
+        self,
+        ego_vehicle: Vehicle | None,
+        front_vehicle: RoadObject | None = None,
+        rear_vehicle: RoadObject | None = None,
+    ) -> float:
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0
+        target = getattr(ego_vehicle, "target_speed", 0)
+        lane = ego_vehicle.lane
+        if lane and lane.speed_limit is not None:
+            target = min(max(target, 0), lane.speed_limit)
+        speed = ego_vehicle.speed
+        acc = self.COMFORT_ACC_MAX * (
+            1 - math.pow(max(speed, 0) / abs(utils.not_zero(target)), self.DELTA)
+        )
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            gap = self.desired_gap(ego_vehicle, front_vehicle)
+            acc -= self.COMFORT_ACC_MAX * (gap / utils.not_zero(d)) ** 2
+        return acc
+
+    def desired_gap(
+        self, ego_vehicle: Vehicle, front_vehicle: RoadObject | None = None, projected: bool = True
+    ) -> float:
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        speed = ego_vehicle.speed
+        if projected:
+            h = ego_vehicle.heading
+            c, s = math.cos(h), math.sin(h)
+            ov = front_vehicle.speed
+            oh = front_vehicle.heading
+            dv = (speed * c - ov * math.cos(oh)) * c + (speed * s - ov * math.sin(oh)) * s
+        else:
+            dv = speed - front_vehicle.speed
+        return self.DISTANCE_WANTED + speed * self.TIME_WANTED + speed * dv / (2 * math.sqrt(ab))
+
+
+class EgoVehicle(CrashRecordMixin, Vehicle):
+    """The learner's car: steering angle and acceleration commands; it never drives backwards."""
+
+    MIN_SPEED = 0.0
+    vehicle_id = 0
+
+    def step(self, dt: float) -> None:
+        self.clip_actions()
+        if self.speed + self.action["acceleration"] * dt < 0:
+            self.action["acceleration"] = -self.speed / dt
+        super().step(dt)
+
+
+class FastEgoVehicle(EgoVehicle):
+    """The ego, predicting its constant-steering future without deep-copying the road."""
+
+    def predict_trajectory_constant_speed(
+        self, times: np.ndarray
+    ) -> tuple[list[np.ndarray], list[float]]:
+        # Same integration as Vehicle.step on a deep copy, minus the copy.
+        steering = 0.0 if self.crashed else float(self.action["steering"])
+        position = self.position.copy()
+        heading, speed = self.heading, self.speed
+        impact = self.impact
+        crashed = self.crashed
+        positions: list[np.ndarray] = []
+        headings: list[float] = []
+        for dt in np.diff(np.concatenate(([0.0], times))):
+            acceleration = -1.0 * speed if crashed else 0.0
+            delta = 0.0 if crashed else steering
+            if speed > self.MAX_SPEED:
+                acceleration = min(acceleration, 1.0 * (self.MAX_SPEED - speed))
+            elif speed < self.MIN_SPEED:
+                acceleration = max(acceleration, 1.0 * (self.MIN_SPEED - speed))
+            if speed + acceleration * dt < 0:
+                acceleration = -speed / dt
+            beta = np.arctan(1 / 2 * np.tan(delta))
+            position = position + speed * np.array([np.cos(heading + beta), np.sin(heading + beta)]) * dt
+            if impact is not None:
+                position = position + impact
+                crashed = True
+                impact = None
+            heading += speed * np.sin(beta) / (self.LENGTH / 2) * dt
+            speed += acceleration * dt
+            positions.append(position.copy())
+            headings.append(heading)
+        return positions, headings
+
