@@ -17,7 +17,6 @@ from highway_env.road.road import LaneIndex, RoadNetwork
 
 from actors.town.layout import TownLayout
 
-
 LANE_MOVES: dict[int, frozenset[str]] = {
     0: frozenset({"straight", "left"}),
     1: frozenset({"straight", "right"}),
@@ -55,6 +54,11 @@ class TownNetwork(RoadNetwork):
                         allowed.add((here, there))
             self._allowed[lane_id] = frozenset(allowed)
         self._route_cache = lru_cache(maxsize=8192)(self._shortest_nodes)
+        self.conflicts = _connector_conflicts(layout)
+
+    def intersection_ahead(self, index: LaneIndex) -> str | None:
+        """The intersection a road lane leads into, or that a connector lies in."""
+        return index[1].split(".", 1)[0] if index[1].endswith(".in") or (index[0], index[1]) in self.connectors else None
 
     def _shortest_nodes(self, start: str, goal: str, lane_id: int | None) -> tuple[str, ...]:
         """Dijkstra over nodes, weighted by lane length; ties broken by node name."""
@@ -93,6 +97,36 @@ class TownNetwork(RoadNetwork):
 
     def route_length(self, route: list[LaneIndex]) -> float:
         return float(sum(self.get_lane(index).length for index in route))
+
+
+CONFLICT_DISTANCE = 3.2
+"""[m] Two connectors conflict where their centre lines come closer than this (cars 2 m wide)."""
+
+
+def _connector_conflicts(layout: TownLayout) -> dict[LaneIndex, frozenset[LaneIndex]]:
+    """For every connector lane, the connector lanes of the same intersection it crosses or merges
+    with. Lanes leaving the same lane of the same approach are not conflicts: their cars follow
+    each other there, which IDM handles."""
+    by_box: dict[str, list[tuple[LaneIndex, np.ndarray]]] = {}
+    for spec in layout.lanes:
+        if spec.kind == "road":
+            continue
+        lane = spec.lane
+        s = np.linspace(0.0, lane.length, max(2, int(lane.length / 0.5) + 1))
+        points = np.array([lane.position(float(x), 0) for x in s])
+        by_box.setdefault(spec.start.split(".", 1)[0], []).append(((spec.start, spec.end, spec.index), points))
+    conflicts: dict[LaneIndex, frozenset[LaneIndex]] = {}
+    for entries in by_box.values():
+        for a, pa in entries:
+            hits = set()
+            for b, pb in entries:
+                if a == b or (a[0] == b[0] and a[2] == b[2]):
+                    continue
+                d = np.min(np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=-1))
+                if d < CONFLICT_DISTANCE:
+                    hits.add(b)
+            conflicts[a] = frozenset(hits)
+    return conflicts
 
 
 def _lane_bbox(lane: AbstractLane) -> tuple[float, float, float, float]:

@@ -1,143 +1,222 @@
-"""Roads of the town: right-of-way rules on stock ``RegulatedRoad``, and a fast, exact version.
+"""Roads of the town: stock ``RegulatedRoad`` with an intersection manager, and a fast version.
 
-:class:`TownRoad` keeps stock ``RegulatedRoad``'s mechanics (every half second, predict each pair
-of vehicles 3 s ahead at constant speed; if their boxes meet, one yields) and replaces only the
-rule that picks who yields, so that a town's intersections flow without crashes:
+:class:`TownRoad` keeps stock ``RegulatedRoad``'s rhythm (right-of-way decided a few times a
+second, yielding cars held) with the rule a town needs. Stock's rule (predict each pair 3 s ahead
+at constant speed; the lower-priority car brakes) crashes and gridlocks in a grid of 4-way
+intersections, so each intersection runs first-come-first-served reservations:
 
-1. stuck: a car whose IDM leader (within 10 m) is the other car yields: it cannot go anyway;
-1. in the way: if one vehicle stands, now, on the path the other is predicted to take, the other
-   yields (a car that has stopped inside a crossing cannot get out of the way);
-2. impatience: a car that has stood still for more than 5 s goes first (this breaks gridlock,
-   where every car in an intersection waits for another);
-3. following: if one vehicle is behind the other (it sees the other ahead, the other sees it
-   behind), the one behind yields;
-4. crossing: a vehicle already inside an intersection goes before one that is not;
-5. then the lane priority (straight and right turns before left turns);
-6. then stock's tie-break: the one farther from the meeting point yields.
+- a car claims an intersection when it comes within :attr:`TownRoad.CLAIM_DISTANCE` of it, naming
+  the connector lane it will take;
+- it is granted the intersection when no car inside or already granted takes a conflicting
+  connector (one whose centre line comes within 3.2 m of its own: crossings and merges; see
+  :func:`actors.town.network._connector_conflicts`), and no conflicting car has claimed it
+  :attr:`TownRoad.PRIORITY_AFTER_S` earlier (first come, first served for those who wait long);
+  until then it stops at the line. A grant is never taken back, so a car never has to brake
+  after it was told to go;
+- a car inside never waits for the manager (it clears the box); the claim ends when it leaves;
+- vehicles that obey no rule (the ego, a risky car driving an edited trajectory) hold the box while
+  they are in it (or about to enter it) and conflict with every connector.
 
-:class:`FastTownRoad` computes exactly the same thing faster: numpy pre-checks before every exact
-pairwise test (neighbours, collisions, conflicts) and each vehicle's prediction computed once per
-pass instead of once per pair.
+:class:`FastTownRoad` computes exactly the same thing faster: numpy pre-checks before the exact
+pairwise tests of stock (neighbours, collisions), with positions computed once per frame.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
-from highway_env import utils
 from highway_env.road.lane import AbstractLane
 from highway_env.road.regulation import RegulatedRoad
-from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
-from highway_env.vehicle.kinematics import Vehicle
+from highway_env.road.road import LaneIndex
 from highway_env.vehicle.objects import Landmark, RoadObject
 
+from actors.town.layout import HALF_BOX
 from actors.town.network import TownNetwork
 
 
+@dataclass
+class Claim:
+    """A vehicle's reservation of an intersection."""
+
+    order: int
+    since: int  # road step of the claim
+    connector: LaneIndex | None  # None: a vehicle that obeys no rule, conflicting with every connector
+    inside: bool = False
+    granted: bool = False
+
+
 class TownRoad(RegulatedRoad):
-    """A town road: stock regulation mechanics with the town's right-of-way rule."""
+    """A town road: stock regulation rhythm, the town's intersection manager."""
 
     network: TownNetwork
     REGULATION_FREQUENCY = 5
     """Right-of-way passes per second [Hz] (stock: 2)."""
-    CONFLICT_WIDTH = 1.1
-    """Conflict boxes are this many car widths wide (stock: 0.9), a margin for tracking errors."""
-
-    def is_conflict_possible(
-        self, v1: Vehicle, v2: Vehicle, horizon: int = 3, step: float = 0.25
-    ) -> bool:
-        """Stock ``is_conflict_possible`` with :attr:`CONFLICT_WIDTH` wide boxes."""
-        times = np.arange(step, horizon, step)
-        return self._conflict(
-            v1,
-            v2,
-            v1.predict_trajectory_constant_speed(times),
-            v2.predict_trajectory_constant_speed(times),
-        )
-
-    @classmethod
-    def _conflict(cls, v1: Vehicle, v2: Vehicle, pred1: tuple, pred2: tuple) -> bool:
-        """Do the two predicted trajectories meet (same time, overlapping boxes)?"""
-        width = cls.CONFLICT_WIDTH
-        for p1, h1, p2, h2 in zip(pred1[0], pred1[1], pred2[0], pred2[1], strict=False):
-            if np.linalg.norm(p2 - p1) > v1.LENGTH:
-                continue
-            if utils.rotated_rectangles_intersect(
-                (p1, 1.5 * v1.LENGTH, width * v1.WIDTH, h1),
-                (p2, 1.5 * v2.LENGTH, width * v2.WIDTH, h2),
-            ):
-                return True
-        return False
+    CLAIM_DISTANCE = 22.0
+    """[m] Cars claim an intersection this far (centre to the stop line) before it."""
+    ENTER_DISTANCE = 3.0
+    """[m] Vehicles that obey no rule hold an intersection from this far before it."""
+    PRIORITY_AFTER_S = 4.0
+    """[s] A claim this much older than a conflicting one goes first (no starvation)."""
 
     def __init__(self, network: TownNetwork, np_random: np.random.Generator) -> None:
         super().__init__(
             network=network, np_random=np_random, neighbour_vehicles_connected_lanes=True
         )
+        self.claims: dict[str, dict[int, Claim]] = {}
+        self._claim_counter = 0
+        self._dt = 1 / 15
+
+    def step(self, dt: float) -> None:
+        self._dt = dt
+        super().step(dt)
+
+    def search_lanes(
+        self, vehicle: RoadObject, lane_index: LaneIndex
+    ) -> list[tuple[AbstractLane, float]]:
+        """The lanes IDM looks for a leader or a follower on, with their offset along the lane.
+
+        Stock (with connected lanes) searches every lane leaving the end of this one; a town car
+        searches only the next lane of its route, so that cars on connectors it will not take (the
+        intersection manager keeps those apart) do not hold it up.
+        """
+        lane = self.network.get_lane(lane_index)
+        lanes_offsets: list[tuple[AbstractLane, float]] = [(lane, 0)]
+        _from, _to, _id = lane_index
+        nexts = self.network.graph.get(_to, {})
+        if getattr(vehicle, "obeys_rules", False) and vehicle.route:
+            chosen = next((r[1] for r in vehicle.route if r[0] == _to), None)
+            if chosen in nexts:
+                nexts = {chosen: nexts[chosen]}
+        for next_lanes in nexts.values():
+            if _id < len(next_lanes):
+                lanes_offsets.append((next_lanes[_id], lane.length))
+            elif next_lanes:
+                lanes_offsets.append((next_lanes[0], lane.length))
+        for prev_lanes in self._previous_lanes(_from):
+            if _id < len(prev_lanes):
+                prev_lane = prev_lanes[_id]
+            elif prev_lanes:
+                prev_lane = prev_lanes[0]
+            else:
+                continue
+            lanes_offsets.append((prev_lane, -prev_lane.length))
+        return lanes_offsets
+
+    def _previous_lanes(self, node: str) -> list[list[AbstractLane]]:
+        return [to_dict[node] for to_dict in self.network.graph.values() if node in to_dict]
+
+    def _candidates(
+        self, lanes_offsets: list[tuple[AbstractLane, float]]
+    ) -> tuple[list[RoadObject], list[list[bool]] | np.ndarray]:
+        """Objects that may be on the search lanes, and per lane whether to test them (all here)."""
+        items = self.vehicles + self.objects
+        return items, [[True] * len(lanes_offsets)] * len(items)
+
+    def neighbour_vehicles(
+        self, vehicle: RoadObject, lane_index: LaneIndex | None = None
+    ) -> tuple[RoadObject | None, RoadObject | None]:
+        """Stock ``Road.neighbour_vehicles`` over :meth:`search_lanes`."""
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = self.network.get_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        s_front = s_rear = None
+        v_front = v_rear = None
+        lanes_offsets = self.search_lanes(vehicle, lane_index)
+        items, tests = self._candidates(lanes_offsets)
+        for v, row in zip(items, tests, strict=True):
+            if v is vehicle or isinstance(v, Landmark):
+                continue
+            for m, (search_lane, offset) in enumerate(lanes_offsets):
+                if not row[m]:
+                    continue
+                s_v, lat_v = search_lane.local_coordinates(v.position)
+                if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
+                    continue
+                s_v += offset
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front = s_v
+                    v_front = v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear = s_v
+                    v_rear = v
+                break
+        return v_front, v_rear
 
     def is_inside_intersection(self, vehicle: RoadObject) -> bool:
         index = vehicle.lane_index
         return index is not None and (index[0], index[1]) in self.network.connectors
 
-    def respect_priorities(self, v1: Vehicle, v2: Vehicle) -> Vehicle:
-        """Return the vehicle that yields (see the module docstring for the rule)."""
-        times = np.arange(0.25, 3, 0.25)
-        return self.who_yields(
-            v1,
-            v2,
-            v1.predict_trajectory_constant_speed(times),
-            v2.predict_trajectory_constant_speed(times),
-        )
+    def _intersection_state(self, v: RoadObject) -> tuple[str, LaneIndex | None, bool] | None:
+        """(intersection, connector or None, inside?) for a vehicle at or near an intersection."""
+        obeys = getattr(v, "obeys_rules", False)
+        if not obeys:  # where it physically is: inside a box, or about to enter one
+            reach = HALF_BOX + self.ENTER_DISTANCE
+            for box, centre in self.network.layout.centres.items():
+                dx, dy = v.position[0] - centre[0], v.position[1] - centre[1]
+                if abs(dx) <= reach and abs(dy) <= reach:
+                    return box, None, abs(dx) <= HALF_BOX and abs(dy) <= HALF_BOX
+            return None
+        index = v.target_lane_index
+        if index is None:
+            return None
+        key = (index[0], index[1])
+        if key in self.network.connectors:
+            return index[0].split(".", 1)[0], (index if obeys else None), True
+        if not index[1].endswith(".in"):
+            return None
+        lane = self.network.get_lane(index)
+        remaining = lane.length - lane.local_coordinates(v.position)[0]
+        if remaining > self.CLAIM_DISTANCE:
+            return None
+        nxt = next((r for r in v.route or [] if r[0] == index[1]), None)
+        if nxt is None:
+            return None
+        return index[1].split(".", 1)[0], (nxt[0], nxt[1], index[2]), False
 
-    def who_yields(self, v1: Vehicle, v2: Vehicle, pred1: tuple, pred2: tuple) -> Vehicle:
-        stuck_1, stuck_2 = self._stuck_behind(v1, v2), self._stuck_behind(v2, v1)
-        if stuck_1 != stuck_2:
-            return v1 if stuck_1 else v2
-        in_way_1 = self._in_the_way(v1, v2, pred2)
-        in_way_2 = self._in_the_way(v2, v1, pred1)
-        if in_way_1 != in_way_2:
-            return v2 if in_way_1 else v1
-        impatient_1, impatient_2 = self._impatient(v1), self._impatient(v2)
-        if impatient_1 != impatient_2:
-            return v2 if impatient_1 else v1
-        d12, d21 = v1.front_distance_to(v2), v2.front_distance_to(v1)
-        if d12 > 0 > d21:
-            return v1
-        if d21 > 0 > d12:
-            return v2
-        in1, in2 = self.is_inside_intersection(v1), self.is_inside_intersection(v2)
-        if in1 != in2:
-            return v2 if in1 else v1
-        if v1.lane.priority != v2.lane.priority:
-            return v2 if v1.lane.priority > v2.lane.priority else v1
-        return v1 if d12 > d21 else v2
-
-    IMPATIENCE_S = 5.0
-    """A car that has stood still this long goes before cars that have not [s] (breaks gridlock)."""
-
-    @classmethod
-    def _impatient(cls, vehicle: Vehicle) -> bool:
-        return getattr(vehicle, "waited_s", 0.0) > cls.IMPATIENCE_S
-
-    STUCK_DISTANCE = 10.0
-    """[m] A car whose IDM leader is the other car, this close, cannot go first."""
-
-    def _stuck_behind(self, mover: Vehicle, blocker: Vehicle) -> bool:
-        """Is ``blocker`` the car ``mover``'s IDM follows, within :attr:`STUCK_DISTANCE`?"""
-        if not isinstance(mover, ControlledVehicle):
-            return False
-        front, _ = self.neighbour_vehicles(mover, mover.lane_index)
-        return front is blocker and mover.lane_distance_to(blocker) < self.STUCK_DISTANCE
-
-    @staticmethod
-    def _in_the_way(blocker: Vehicle, mover: Vehicle, mover_pred: tuple) -> bool:
-        """Does ``blocker``, where it is now, stand on the path ``mover`` is predicted to take?"""
-        box = (blocker.position, blocker.LENGTH, blocker.WIDTH, blocker.heading)
-        reach = blocker.LENGTH + mover.LENGTH
-        for p, h in zip(mover_pred[0], mover_pred[1], strict=False):
-            if np.linalg.norm(p - blocker.position) > reach:
+    def enforce_road_rules(self) -> None:
+        """Update claims in vehicle order, then tell each approaching car whether it must wait."""
+        present: dict[int, tuple[str, LaneIndex | None, bool]] = {}
+        for v in self.vehicles:
+            state = self._intersection_state(v)
+            if state is not None:
+                present[id(v)] = state
+        for box, claims in self.claims.items():
+            for key in [k for k in claims if present.get(k, (None,))[0] != box]:
+                del claims[key]
+        for v in self.vehicles:
+            state = present.get(id(v))
+            if state is None:
+                if getattr(v, "obeys_rules", False):
+                    v.must_wait = False
                 continue
-            if utils.rotated_rectangles_intersect(box, (p, mover.LENGTH, mover.WIDTH, h)):
-                return True
-        return False
+            box, connector, inside = state
+            claims = self.claims.setdefault(box, {})
+            claim = claims.get(id(v))
+            if claim is None:
+                self._claim_counter += 1
+                claim = claims[id(v)] = Claim(self._claim_counter, self.steps, connector)
+            claim.connector, claim.inside = connector, inside
+            if inside or not getattr(v, "obeys_rules", False):
+                claim.granted = True
+        priority_steps = self.PRIORITY_AFTER_S / self._dt
+        for claims in self.claims.values():
+            for key, claim in sorted(claims.items(), key=lambda item: item[1].order):
+                if claim.granted:
+                    continue
+                conflicting = self.network.conflicts.get(claim.connector, frozenset())
+                claim.granted = not any(
+                    (other.granted or other.since + priority_steps < claim.since)
+                    and (other.connector is None or other.connector in conflicting)
+                    for other_key, other in claims.items()
+                    if other_key != key
+                )
+        for v in self.vehicles:
+            if getattr(v, "obeys_rules", False):
+                state = present.get(id(v))
+                v.must_wait = state is not None and not self.claims[state[0]][id(v)].granted
 
 
 def _reach_boxes(lanes: list[AbstractLane], margin: float) -> np.ndarray:
@@ -169,6 +248,9 @@ class FastTownRoad(TownRoad):
         for lane, box in zip(lanes, _reach_boxes(lanes, margin=1.0), strict=True):
             self._lane_reach[id(lane)] = box
 
+    def _previous_lanes(self, node: str) -> list[list[AbstractLane]]:
+        return self._prev_lanes.get(node, [])
+
     # -- positions, computed once per simulation frame --------------------------------------
     def positions(self) -> np.ndarray:
         """Positions of ``vehicles + objects`` (rows in that order), cached until the next step."""
@@ -186,33 +268,10 @@ class FastTownRoad(TownRoad):
         super().act()
 
     # -- neighbours ----------------------------------------------------------------------------
-    def neighbour_vehicles(
-        self, vehicle: RoadObject, lane_index=None
-    ) -> tuple[RoadObject | None, RoadObject | None]:
-        """Stock ``Road.neighbour_vehicles``, testing only objects that can be on the lanes."""
-        lane_index = lane_index or vehicle.lane_index
-        if not lane_index:
-            return None, None
-        lane = self.network.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
-        s_front = s_rear = None
-        v_front = v_rear = None
-        lanes_offsets: list[tuple[AbstractLane, float]] = [(lane, 0)]
-        _from, _to, _id = lane_index
-        for next_lanes in self.network.graph.get(_to, {}).values():
-            if _id < len(next_lanes):
-                lanes_offsets.append((next_lanes[_id], lane.length))
-            elif next_lanes:
-                lanes_offsets.append((next_lanes[0], lane.length))
-        for prev_lanes in self._prev_lanes.get(_from, []):
-            if _id < len(prev_lanes):
-                prev_lane = prev_lanes[_id]
-            elif prev_lanes:
-                prev_lane = prev_lanes[0]
-            else:
-                continue
-            lanes_offsets.append((prev_lane, -prev_lane.length))
-
+    def _candidates(
+        self, lanes_offsets: list[tuple[AbstractLane, float]]
+    ) -> tuple[list[RoadObject], list[list[bool]] | np.ndarray]:
+        """Only the objects inside some search lane's reach box, with the box test per lane."""
         items = self.vehicles + self.objects
         pos = self.positions()
         boxes = np.array([self._lane_reach[id(lane_)] for lane_, _ in lanes_offsets])
@@ -222,29 +281,12 @@ class FastTownRoad(TownRoad):
             & (pos[:, None, 1] >= boxes[None, :, 1])
             & (pos[:, None, 1] <= boxes[None, :, 3])
         )
-        for k in np.flatnonzero(inside.any(axis=1)):
-            v = items[k]
-            if v is vehicle or isinstance(v, Landmark):
-                continue
-            row = inside[k]
-            for m, (search_lane, offset) in enumerate(lanes_offsets):
-                if not row[m]:
-                    continue
-                s_v, lat_v = search_lane.local_coordinates(v.position)
-                if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
-                    continue
-                s_v += offset
-                if s <= s_v and (s_front is None or s_v <= s_front):
-                    s_front = s_v
-                    v_front = v
-                if s_v < s and (s_rear is None or s_v > s_rear):
-                    s_rear = s_v
-                    v_rear = v
-                break
-        return v_front, v_rear
+        keep = np.flatnonzero(inside.any(axis=1))
+        return [items[k] for k in keep], inside[keep]
 
     # -- dynamics and collisions --------------------------------------------------------------
     def step(self, dt: float) -> None:
+        self._dt = dt
         self.steps += 1
         if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
             self.enforce_road_rules()
@@ -267,40 +309,3 @@ class FastTownRoad(TownRoad):
             for vehicle in vehicles:
                 for other in self.objects:
                     vehicle.handle_collisions(other, dt)
-
-    # -- right of way -------------------------------------------------------------------------
-    HORIZON_TIMES = np.arange(0.25, 3, 0.25)
-    """Stock ``is_conflict_possible`` sample times [s]."""
-
-    def enforce_road_rules(self) -> None:
-        for v in self.vehicles:
-            if getattr(v, "is_yielding", False):
-                if v.yield_timer >= self.YIELD_DURATION * self.REGULATION_FREQUENCY:
-                    v.target_speed = v.lane.speed_limit
-                    delattr(v, "color")
-                    v.is_yielding = False
-                else:
-                    v.yield_timer += 1
-        vehicles = self.vehicles
-        n = len(vehicles)
-        if n < 2:
-            return
-        predictions = [v.predict_trajectory_constant_speed(self.HORIZON_TIMES) for v in vehicles]
-        points = np.array([np.array(p[0]) for p in predictions])  # (n, T, 2)
-        dist = np.linalg.norm(points[:, None] - points[None, :], axis=-1)  # (n, n, T)
-        lengths = np.array([v.LENGTH for v in vehicles])
-        close = (dist <= lengths[:, None, None] + 1e-6).any(axis=-1)
-        for i, j in np.argwhere(np.triu(close, k=1)):
-            v1, v2 = vehicles[i], vehicles[j]
-            if not self._conflict(v1, v2, predictions[i], predictions[j]):
-                continue
-            yielding = self.who_yields(v1, v2, predictions[i], predictions[j])
-            if (
-                yielding is not None
-                and isinstance(yielding, ControlledVehicle)
-                and not isinstance(yielding, MDPVehicle)
-            ):
-                yielding.color = self.YIELDING_COLOR
-                yielding.target_speed = 0
-                yielding.is_yielding = True
-                yielding.yield_timer = 0

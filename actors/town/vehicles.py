@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -49,18 +48,36 @@ class TownCar(CrashRecordMixin, IDMVehicle):
     PLAN_AHEAD = 3
     waited_s = 0.0
     """How long the car has been standing still [s] (the right-of-way rule reads it)."""
-    PREDICTION_MIN_SPEED = 4.0
-    """[m/s] Right-of-way predictions assume at least this speed, so that a car waiting at an
-    intersection still claims the space it is about to enter (stock predicts it standing still)."""
+    obeys_rules = True
+    """The intersection manager may hold this car at a stop line (see :mod:`actors.town.road`)."""
+    must_wait = False
+    """Set by the intersection manager: stop at the end of the current lane."""
+    STOP_OFFSET = 7.0
+    """[m] A waiting car brakes for a virtual stopped car this far past the stop line (IDM keeps
+    DISTANCE_WANTED = 10 m centre to centre, so its front stops about half a metre before the line)."""
 
     def __init__(self, *args, **kwargs) -> None:
         kwargs.setdefault("enable_lane_change", False)  # town traffic keeps its lane, like CARLA's autopilot
         super().__init__(*args, **kwargs)
 
     def act(self, action: dict | str | None = None) -> None:
-        if not self.crashed:
-            self.extend_route()
+        if self.crashed:
+            return
+        self.extend_route()
         super().act(action)
+        if self.must_wait:
+            self.action["acceleration"] = max(
+                -self.ACC_MAX, min(self.action["acceleration"], self.stop_line_acceleration())
+            )
+
+    def stop_line_acceleration(self) -> float:
+        """IDM's braking for a stopped car :attr:`STOP_OFFSET` beyond the end of the lane."""
+        lane = self.road.network.get_lane(self.target_lane_index)
+        distance = lane.length - lane.local_coordinates(self.position)[0] + self.STOP_OFFSET
+        speed = max(self.speed, 0.0)
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        gap = self.DISTANCE_WANTED + speed * self.TIME_WANTED + speed * speed / (2 * math.sqrt(ab))
+        return -self.COMFORT_ACC_MAX * (gap / max(distance, 0.01)) ** 2
 
     def step(self, dt: float) -> None:
         # Stock IDM cars reverse a little when told to stop (target speed 0); town cars stop.
@@ -69,20 +86,6 @@ class TownCar(CrashRecordMixin, IDMVehicle):
             self.action["acceleration"] = -self.speed / dt
         super().step(dt)
         self.waited_s = self.waited_s + dt if self.speed < 0.5 else 0.0
-
-    def predict_trajectory_constant_speed(
-        self, times: np.ndarray
-    ) -> tuple[tuple[np.ndarray, ...], tuple[float, ...]]:
-        coordinates = self.lane.local_coordinates(self.position)
-        route = self.route or [self.lane_index]
-        speed = max(self.speed, self.PREDICTION_MIN_SPEED)
-        pos_heads = [
-            self.road.network.position_heading_along_route(
-                route, coordinates[0] + speed * t, 0, self.lane_index
-            )
-            for t in times
-        ]
-        return tuple(zip(*pos_heads, strict=False))  # type: ignore[return-value]
 
     def extend_route(self) -> None:
         route = self.route or [self.lane_index]
@@ -156,40 +159,3 @@ class EgoVehicle(CrashRecordMixin, Vehicle):
         if self.speed + self.action["acceleration"] * dt < 0:
             self.action["acceleration"] = -self.speed / dt
         super().step(dt)
-
-
-class FastEgoVehicle(EgoVehicle):
-    """The ego, predicting its constant-steering future without deep-copying the road."""
-
-    def predict_trajectory_constant_speed(
-        self, times: np.ndarray
-    ) -> tuple[list[np.ndarray], list[float]]:
-        # Same integration as Vehicle.step on a deep copy, minus the copy.
-        steering = 0.0 if self.crashed else float(self.action["steering"])
-        position = self.position.copy()
-        heading, speed = self.heading, self.speed
-        impact = self.impact
-        crashed = self.crashed
-        positions: list[np.ndarray] = []
-        headings: list[float] = []
-        for dt in np.diff(np.concatenate(([0.0], times))):
-            acceleration = -1.0 * speed if crashed else 0.0
-            delta = 0.0 if crashed else steering
-            if speed > self.MAX_SPEED:
-                acceleration = min(acceleration, 1.0 * (self.MAX_SPEED - speed))
-            elif speed < self.MIN_SPEED:
-                acceleration = max(acceleration, 1.0 * (self.MIN_SPEED - speed))
-            if speed + acceleration * dt < 0:
-                acceleration = -speed / dt
-            beta = np.arctan(1 / 2 * np.tan(delta))
-            position = position + speed * np.array([np.cos(heading + beta), np.sin(heading + beta)]) * dt
-            if impact is not None:
-                position = position + impact
-                crashed = True
-                impact = None
-            heading += speed * np.sin(beta) / (self.LENGTH / 2) * dt
-            speed += acceleration * dt
-            positions.append(position.copy())
-            headings.append(heading)
-        return positions, headings
-

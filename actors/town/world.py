@@ -11,7 +11,7 @@ from highway_env.road.road import LaneIndex
 from actors.town.layout import ROAD_SPEED_LIMIT, TownLayout, make_layout
 from actors.town.network import FastTownNetwork, TownNetwork
 from actors.town.road import FastTownRoad, TownRoad
-from actors.town.vehicles import EgoVehicle, FastEgoVehicle, FastTownCar, TownCar
+from actors.town.vehicles import EgoVehicle, FastTownCar, TownCar
 
 
 @dataclass(frozen=True)
@@ -25,7 +25,7 @@ class ClassSet:
 
 
 CLASS_SETS = {
-    "fast": ClassSet(FastTownNetwork, FastTownRoad, FastTownCar, FastEgoVehicle),
+    "fast": ClassSet(FastTownNetwork, FastTownRoad, FastTownCar, EgoVehicle),
     "reference": ClassSet(TownNetwork, TownRoad, TownCar, EgoVehicle),
 }
 
@@ -69,7 +69,8 @@ def spawn_traffic(
             )
         index: LaneIndex = roads[int(rng.integers(len(roads)))]
         lane = network.get_lane(index)
-        s = float(rng.uniform(5.0, lane.length - 5.0))
+        # Outside the intersection manager's claim zone, so that nobody starts inside a decision.
+        s = float(rng.uniform(5.0, max(6.0, lane.length - TownRoad.CLAIM_DISTANCE - 5.0)))
         position = lane.position(s, 0)
         if any(np.linalg.norm(position - p) < SPAWN_CLEARANCE for p in clear):
             continue
