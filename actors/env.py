@@ -26,7 +26,7 @@ from actors.reward import REWARD_DEFAULTS, total_reward
 from actors.route import Route
 from actors.town.layout import MAPS
 from actors.town.road import TownRoad
-from actors.town.vehicles import EgoVehicle
+from actors.town.vehicles import EgoVehicle, ParkedCar
 from actors.town.world import CLASS_SETS, layout_of, network_of, spawn_traffic
 from proto.episode import EpisodeSpec
 
@@ -293,6 +293,14 @@ class TownEnv(AbstractEnv):
             (self.vehicle.heading - heading + math.pi) % (2 * math.pi) - math.pi
         )
         self.recent_lateral.append(lateral)
+
+    def add_parked_car(self, lane_index: LaneIndex, longitudinal: float) -> int:
+        """Park a car on a lane (centred, along it) and return its vehicle id."""
+        lane = self.road.network.get_lane(lane_index)
+        car = ParkedCar(self.road, lane.position(longitudinal, 0), lane.heading_at(longitudinal), 0.0)
+        car.vehicle_id = 1 + max((getattr(v, "vehicle_id", 0) for v in self.road.vehicles), default=0)
+        self.road.vehicles.append(car)
+        return car.vehicle_id
 
     # -- perception -----------------------------------------------------------------------------
     def others(self) -> list:

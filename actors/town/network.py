@@ -149,10 +149,11 @@ class FastTownNetwork(TownNetwork):
 
     Stock ``get_closest_lane_index`` scores every lane with ``distance_with_heading``. That score is
     never below the Euclidean distance from the point to the lane's centre line, so a lane whose
-    bounding box is farther than the best score found cannot win. Each cell of the grid lists, in
-    the network's order, every lane whose box lies within ``MARGIN`` of the cell; when the best score
-    among them is at most ``MARGIN`` the answer is provably the stock one (ties resolve to the first
-    lane in network order, as ``argmin`` does), and otherwise we fall back to the full scan.
+    bounding box is farther than the best score found cannot win. Each cell of the grid lists every
+    lane whose box lies within ``MARGIN`` of the cell; lanes are scored in order of their box
+    distance until that exceeds the best score. When the best score is at most ``MARGIN`` the answer
+    is provably the stock one (ties resolve to the first lane in network order, as ``argmin``
+    does); otherwise we fall back to the full scan.
     """
 
     CELL = 10.0
@@ -175,7 +176,10 @@ class FastTownNetwork(TownNetwork):
         nx = int(math.ceil((boxes[:, 2].max() + self.MARGIN - x0) / self.CELL)) + 1
         ny = int(math.ceil((boxes[:, 3].max() + self.MARGIN - y0) / self.CELL)) + 1
         self._shape = (nx, ny)
-        self._cells: list[list[tuple[int, ...]]] = [[() for _ in range(ny)] for _ in range(nx)]
+        # Per cell: (lane number, box) for each lane near the cell, in network order.
+        self._cells: list[list[tuple[tuple[int, float, float, float, float], ...]]] = [
+            [() for _ in range(ny)] for _ in range(nx)
+        ]
         for cx in range(nx):
             for cy in range(ny):
                 lo_x, lo_y = x0 + cx * self.CELL, y0 + cy * self.CELL
@@ -184,7 +188,9 @@ class FastTownNetwork(TownNetwork):
                 dx = np.maximum(0.0, np.maximum(boxes[:, 0] - hi_x, lo_x - boxes[:, 2]))
                 dy = np.maximum(0.0, np.maximum(boxes[:, 1] - hi_y, lo_y - boxes[:, 3]))
                 near = np.flatnonzero(np.hypot(dx, dy) <= self.MARGIN)
-                self._cells[cx][cy] = tuple(int(k) for k in near)
+                self._cells[cx][cy] = tuple(
+                    (int(k), *(float(v) for v in boxes[k])) for k in near
+                )
 
     def get_closest_lane_index(
         self, position: np.ndarray, heading: float | None = None
@@ -194,11 +200,19 @@ class FastTownNetwork(TownNetwork):
         if 0 <= cx < self._shape[0] and 0 <= cy < self._shape[1]:
             candidates = self._cells[cx][cy]
             if candidates:
+                px, py = float(position[0]), float(position[1])
+                # A lower bound of each lane's score: the Chebyshev distance to its box.
+                bounds = sorted(
+                    (max(x0 - px, px - x1, y0 - py, py - y1, 0.0), k)
+                    for k, x0, y0, x1, y1 in candidates
+                )
                 lanes = self._lanes
                 best_k, best_d = -1, math.inf
-                for k in candidates:
+                for bound, k in bounds:
+                    if bound > best_d:
+                        break
                     d = lanes[k].distance_with_heading(position, heading)
-                    if d < best_d:
+                    if d < best_d or (d == best_d and k < best_k):
                         best_k, best_d = k, d
                 if best_d <= self.MARGIN:
                     return self._indexes[best_k]

@@ -80,14 +80,24 @@ class TownRoad(RegulatedRoad):
         searches only the next lane of its route, so that cars on connectors it will not take (the
         intersection manager keeps those apart) do not hold it up.
         """
+        return self._search_lanes(lane_index, self._route_next(vehicle, lane_index))
+
+    @staticmethod
+    def _route_next(vehicle: RoadObject, lane_index: LaneIndex) -> str | None:
+        """The node a town car's route takes after ``lane_index`` (None: search every next lane)."""
+        if getattr(vehicle, "obeys_rules", False) and vehicle.route:
+            return next((r[1] for r in vehicle.route if r[0] == lane_index[1]), None)
+        return None
+
+    def _search_lanes(
+        self, lane_index: LaneIndex, chosen: str | None
+    ) -> list[tuple[AbstractLane, float]]:
         lane = self.network.get_lane(lane_index)
         lanes_offsets: list[tuple[AbstractLane, float]] = [(lane, 0)]
         _from, _to, _id = lane_index
         nexts = self.network.graph.get(_to, {})
-        if getattr(vehicle, "obeys_rules", False) and vehicle.route:
-            chosen = next((r[1] for r in vehicle.route if r[0] == _to), None)
-            if chosen in nexts:
-                nexts = {chosen: nexts[chosen]}
+        if chosen in nexts:
+            nexts = {chosen: nexts[chosen]}
         for next_lanes in nexts.values():
             if _id < len(next_lanes):
                 lanes_offsets.append((next_lanes[_id], lane.length))
@@ -239,6 +249,8 @@ class FastTownRoad(TownRoad):
     def __init__(self, network: TownNetwork, np_random: np.random.Generator) -> None:
         super().__init__(network, np_random)
         self._positions: np.ndarray | None = None
+        self._search_cache: dict[tuple, tuple[list, np.ndarray]] = {}
+        self._boxes_of: dict[int, np.ndarray] = {}
         self._lane_reach: dict[int, np.ndarray] = {}
         self._prev_lanes: dict[str, list[list[AbstractLane]]] = {}
         for to_dict in network.graph.values():
@@ -268,13 +280,25 @@ class FastTownRoad(TownRoad):
         super().act()
 
     # -- neighbours ----------------------------------------------------------------------------
+    def search_lanes(
+        self, vehicle: RoadObject, lane_index: LaneIndex
+    ) -> list[tuple[AbstractLane, float]]:
+        key = (lane_index, self._route_next(vehicle, lane_index))
+        cached = self._search_cache.get(key)
+        if cached is None:
+            lanes_offsets = self._search_lanes(*key)
+            boxes = np.array([self._lane_reach[id(lane_)] for lane_, _ in lanes_offsets])
+            cached = self._search_cache[key] = (lanes_offsets, boxes)
+            self._boxes_of[id(lanes_offsets)] = boxes
+        return cached[0]
+
     def _candidates(
         self, lanes_offsets: list[tuple[AbstractLane, float]]
     ) -> tuple[list[RoadObject], list[list[bool]] | np.ndarray]:
         """Only the objects inside some search lane's reach box, with the box test per lane."""
         items = self.vehicles + self.objects
         pos = self.positions()
-        boxes = np.array([self._lane_reach[id(lane_)] for lane_, _ in lanes_offsets])
+        boxes = self._boxes_of[id(lanes_offsets)]
         inside = (
             (pos[:, None, 0] >= boxes[None, :, 0])
             & (pos[:, None, 0] <= boxes[None, :, 2])

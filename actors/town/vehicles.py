@@ -108,7 +108,46 @@ class TownCar(CrashRecordMixin, IDMVehicle):
 
 
 class FastTownCar(TownCar):
-    """A :class:`TownCar` with the IDM law in scalar math instead of numpy calls on scalars."""
+    """A :class:`TownCar` with IDM and the lane-keeping controller in scalar math instead of numpy
+    calls on scalars (the same formulas as stock ``IDMVehicle.act`` and ``steering_control``)."""
+
+    def act(self, action: dict | str | None = None) -> None:
+        if self.crashed:
+            return
+        if self.enable_lane_change:  # MOBIL: stock path
+            super().act(action)
+            return
+        self.extend_route()
+        self.follow_road()
+        steering = self.steering_control(self.target_lane_index)
+        front, rear = self.road.neighbour_vehicles(self, self.lane_index)
+        acceleration = self.acceleration(ego_vehicle=self, front_vehicle=front, rear_vehicle=rear)
+        if self.lane_index != self.target_lane_index:
+            front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
+            acceleration = min(
+                acceleration,
+                self.acceleration(ego_vehicle=self, front_vehicle=front, rear_vehicle=rear),
+            )
+        acceleration = max(-self.ACC_MAX, min(self.ACC_MAX, acceleration))
+        if self.must_wait:
+            acceleration = max(-self.ACC_MAX, min(acceleration, self.stop_line_acceleration()))
+        self.action = {"steering": steering, "acceleration": acceleration}
+
+    def steering_control(self, target_lane_index) -> float:
+        lane = self.road.network.get_lane(target_lane_index)
+        longitudinal, lateral = lane.local_coordinates(self.position)
+        future_heading = lane.heading_at(longitudinal + self.speed * self.TAU_PURSUIT)
+        speed = utils.not_zero(self.speed)
+        lateral_speed = -self.KP_LATERAL * lateral
+        heading_command = math.asin(max(-1.0, min(1.0, lateral_speed / speed)))
+        quarter = math.pi / 4
+        heading_ref = future_heading + max(-quarter, min(quarter, heading_command))
+        error = ((heading_ref - self.heading + math.pi) % (2 * math.pi)) - math.pi
+        heading_rate = self.KP_HEADING * error
+        slip = math.asin(max(-1.0, min(1.0, self.LENGTH / 2 / speed * heading_rate)))
+        steering = math.atan(2 * math.tan(slip))
+        limit = self.MAX_STEERING_ANGLE
+        return float(max(-limit, min(limit, steering)))
 
     def acceleration(
         self,
@@ -159,3 +198,10 @@ class EgoVehicle(CrashRecordMixin, Vehicle):
         if self.speed + self.action["acceleration"] * dt < 0:
             self.action["acceleration"] = -self.speed / dt
         super().step(dt)
+
+
+class ParkedCar(CrashRecordMixin, Vehicle):
+    """A car standing still (it never acts): an obstacle with an id, for scenarios and tests."""
+
+    def act(self, action: dict | str | None = None) -> None:
+        self.action = {"steering": 0.0, "acceleration": 0.0}
