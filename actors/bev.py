@@ -80,7 +80,7 @@ class TownRaster:
 
     def _poly(self, image: np.ndarray, points: np.ndarray, thickness_m: float, value=255) -> None:
         px = np.round(self.to_px(points) * 4).astype(np.int32)  # 2 fractional bits
-        thickness = max(1, int(round(thickness_m / self.scale)))
+        thickness = max(1, round(thickness_m / self.scale))
         cv2.polylines(image, [px], False, value, thickness, cv2.LINE_8, shift=2)
 
     def _draw_static(self) -> None:
@@ -150,9 +150,7 @@ class TownRaster:
         """
         h, w = size
         world_to_obs = self.ego_transform(ego.x, ego.y, ego.heading, size, ego_row, scale)
-        px_to_world = np.array(
-            [[self.scale, 0.0, self.x0], [0.0, -self.scale, self.y1], [0.0, 0.0, 1.0]]
-        )
+        px_to_world = np.array([[self.scale, 0.0, self.x0], [0.0, -self.scale, self.y1], [0.0, 0.0, 1.0]])
         m = world_to_obs @ px_to_world
         crop = cv2.warpAffine(route_static, m, (w, h), flags=cv2.INTER_NEAREST)
         out = np.zeros((len(BEV_CHANNELS), h, w), np.uint8)
@@ -231,7 +229,7 @@ def vlm_view(
     u, v = raster.to_px(np.array([ego.x, ego.y]))
     r = half_extent_m / raster.scale
     m = np.array([[1.0, 0.0, r - u], [0.0, 1.0, r - v]])
-    side = int(round(2 * r))
+    side = round(2 * r)
     return cv2.warpAffine(image, m, (side, side), flags=cv2.INTER_NEAREST)
 
 

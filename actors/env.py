@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from functools import lru_cache
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -44,7 +44,7 @@ def raster_of(map_name: str, scale: float) -> TownRaster:
 class TownEnv(AbstractEnv):
     """The driving world of VILTA. See :meth:`default_config` for every setting and its unit."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 5}
 
     @classmethod
     def default_config(cls) -> dict[str, Any]:
@@ -93,8 +93,7 @@ class TownEnv(AbstractEnv):
             raise ValueError(f"config 'obs'={c['obs']!r} is unknown; allowed: {list(OBS_TYPES)}")
         if c["implementation"] not in CLASS_SETS:
             raise ValueError(
-                f"config 'implementation'={c['implementation']!r} is unknown; "
-                f"allowed: {sorted(CLASS_SETS)}"
+                f"config 'implementation'={c['implementation']!r} is unknown; allowed: {sorted(CLASS_SETS)}"
             )
         if not isinstance(c["vehicles_count"], int) or c["vehicles_count"] < 0:
             raise ValueError(
@@ -163,9 +162,7 @@ class TownEnv(AbstractEnv):
             traffic_seed=int(rng.integers(1 << 31)),
         )
 
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[Any, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict[str, Any]]:
         super(AbstractEnv, self).reset(seed=seed)  # gymnasium.Env.reset: seeds self.np_random
         if options and "config" in options:
             self.configure(options["config"])
@@ -214,9 +211,7 @@ class TownEnv(AbstractEnv):
         self.vehicle = ego
         spawn_traffic(self.road, classes.car, c["vehicles_count"], traffic_rng, [ego.position.copy()])
         self.raster = raster_of(c["map"], c["bev_scale_m"])
-        self._episode_layers = (
-            self.raster.episode_layers(self.route.points) if c["obs"] == "bev" else None
-        )
+        self._episode_layers = self.raster.episode_layers(self.route.points) if c["obs"] == "bev" else None
         self.applied_action = np.zeros(2)
         self.recent_lateral: deque[float] = deque(maxlen=int(c["stable_window_steps"]))
         self.metrics = {
@@ -239,7 +234,10 @@ class TownEnv(AbstractEnv):
         steer, throttle = self.applied_action
         acceleration = throttle * (c["max_acceleration"] if throttle >= 0 else c["max_deceleration"])
         self.vehicle.act(
-            {"steering": float(steer) * math.radians(c["max_steering_deg"]), "acceleration": float(acceleration)}
+            {
+                "steering": float(steer) * math.radians(c["max_steering_deg"]),
+                "acceleration": float(acceleration),
+            }
         )
         self._simulate()
         self.time += 1 / c["policy_frequency"]
@@ -289,9 +287,7 @@ class TownEnv(AbstractEnv):
     def _update_route_state(self) -> None:
         _, lateral, heading = self.route.update(self.vehicle.position)
         self.lateral = lateral
-        self.heading_error = float(
-            (self.vehicle.heading - heading + math.pi) % (2 * math.pi) - math.pi
-        )
+        self.heading_error = float((self.vehicle.heading - heading + math.pi) % (2 * math.pi) - math.pi)
         self.recent_lateral.append(lateral)
 
     def add_parked_car(self, lane_index: LaneIndex, longitudinal: float) -> int:
@@ -342,7 +338,9 @@ class TownEnv(AbstractEnv):
         ego = self.vehicle
         ch, sh = math.cos(ego.heading), math.sin(ego.heading)
         rot = np.array([[ch, sh], [-sh, ch]])  # world -> ego frame (x forward, y left)
-        wp = (self.route.waypoints_ahead(c["route_waypoints"], c["waypoint_spacing_m"]) - ego.position) @ rot.T
+        wp = (
+            self.route.waypoints_ahead(c["route_waypoints"], c["waypoint_spacing_m"]) - ego.position
+        ) @ rot.T
         head = [
             self.applied_action[0],
             self.applied_action[1],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -18,8 +19,9 @@ class Route:
 
     The ego keeps the lane number of its start lane throughout (every edge of a town has lanes 0
     and 1) and the lane discipline of :data:`~actors.town.network.LANE_MOVES` (centre lane: straight
-    or left; kerb lane: straight or right), as the background cars do. Progress is the arc length of the closest centre-line sample, searched in a window
-    around the last progress so that the route may cross itself.
+    or left; kerb lane: straight or right), as the background cars do. Progress is the arc length
+    of the closest centre-line sample, searched in a window around the last progress so that the
+    route may cross itself.
     """
 
     SEARCH_BACK = 5.0
@@ -36,9 +38,7 @@ class Route:
             if not between:
                 raise ValueError(f"no route from {start} to {destination}")
             nodes = [start[0], *between, destination[1]]
-        self.lanes: list[LaneIndex] = [
-            (a, b, lane_id) for a, b in zip(nodes[:-1], nodes[1:], strict=True)
-        ]
+        self.lanes: list[LaneIndex] = [(a, b, lane_id) for a, b in itertools.pairwise(nodes)]
         points, headings, lane_of = [], [], []
         offset = start_s
         for k, index in enumerate(self.lanes):
@@ -84,7 +84,7 @@ class Route:
         return float(lateral), heading
 
     def waypoints_ahead(self, count: int, spacing: float) -> np.ndarray:
-        """``count`` centre-line points every ``spacing`` metres ahead of the progress (clamped at the end)."""
+        """``count`` centre-line points every ``spacing`` m ahead of the progress (clamped at the end)."""
         targets = self.progress + spacing * np.arange(1, count + 1)
         idx = np.minimum(np.searchsorted(self.arc, targets), len(self.arc) - 1)
         return self.points[idx]

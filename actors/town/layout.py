@@ -105,9 +105,7 @@ def _rotation(angle: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def _connector(
-    centre: np.ndarray, approach_arm: int, move: str, k: int, priority: int
-) -> AbstractLane:
+def _connector(centre: np.ndarray, approach_arm: int, move: str, k: int, priority: int) -> AbstractLane:
     """Lane k of a move through an intersection, built for the approach from the west and rotated.
 
     Canonical frame: traffic arrives from the west heading east, centred on the origin. Lane k of
@@ -202,9 +200,7 @@ def make_layout(name: str) -> TownLayout:
                     start = a + direction * h + right * offset
                     end = b - direction * h + right * offset
                     lines = (c, s) if k == 0 else (n, c)
-                    lane = StraightLane(
-                        start, end, width=w, line_types=lines, speed_limit=ROAD_SPEED_LIMIT
-                    )
+                    lane = StraightLane(start, end, width=w, line_types=lines, speed_limit=ROAD_SPEED_LIMIT)
                     layout.lanes.append(
                         LaneSpec(
                             node(i, j, ARMS[arm], "out"),

@@ -58,7 +58,11 @@ class TownNetwork(RoadNetwork):
 
     def intersection_ahead(self, index: LaneIndex) -> str | None:
         """The intersection a road lane leads into, or that a connector lies in."""
-        return index[1].split(".", 1)[0] if index[1].endswith(".in") or (index[0], index[1]) in self.connectors else None
+        return (
+            index[1].split(".", 1)[0]
+            if index[1].endswith(".in") or (index[0], index[1]) in self.connectors
+            else None
+        )
 
     def _shortest_nodes(self, start: str, goal: str, lane_id: int | None) -> tuple[str, ...]:
         """Dijkstra over nodes, weighted by lane length; ties broken by node name."""
@@ -114,7 +118,9 @@ def _connector_conflicts(layout: TownLayout) -> dict[LaneIndex, frozenset[LaneIn
         lane = spec.lane
         s = np.linspace(0.0, lane.length, max(2, int(lane.length / 0.5) + 1))
         points = np.array([lane.position(float(x), 0) for x in s])
-        by_box.setdefault(spec.start.split(".", 1)[0], []).append(((spec.start, spec.end, spec.index), points))
+        by_box.setdefault(spec.start.split(".", 1)[0], []).append(
+            ((spec.start, spec.end, spec.index), points)
+        )
     conflicts: dict[LaneIndex, frozenset[LaneIndex]] = {}
     for entries in by_box.values():
         for a, pa in entries:
@@ -173,8 +179,8 @@ class FastTownNetwork(TownNetwork):
         boxes = np.array([_lane_bbox(lane) for lane in self._lanes])
         x0, y0 = boxes[:, 0].min() - self.MARGIN, boxes[:, 1].min() - self.MARGIN
         self._origin = (float(x0), float(y0))
-        nx = int(math.ceil((boxes[:, 2].max() + self.MARGIN - x0) / self.CELL)) + 1
-        ny = int(math.ceil((boxes[:, 3].max() + self.MARGIN - y0) / self.CELL)) + 1
+        nx = math.ceil((boxes[:, 2].max() + self.MARGIN - x0) / self.CELL) + 1
+        ny = math.ceil((boxes[:, 3].max() + self.MARGIN - y0) / self.CELL) + 1
         self._shape = (nx, ny)
         # Per cell: (lane number, box) for each lane near the cell, in network order.
         self._cells: list[list[tuple[tuple[int, float, float, float, float], ...]]] = [
@@ -188,13 +194,9 @@ class FastTownNetwork(TownNetwork):
                 dx = np.maximum(0.0, np.maximum(boxes[:, 0] - hi_x, lo_x - boxes[:, 2]))
                 dy = np.maximum(0.0, np.maximum(boxes[:, 1] - hi_y, lo_y - boxes[:, 3]))
                 near = np.flatnonzero(np.hypot(dx, dy) <= self.MARGIN)
-                self._cells[cx][cy] = tuple(
-                    (int(k), *(float(v) for v in boxes[k])) for k in near
-                )
+                self._cells[cx][cy] = tuple((int(k), *(float(v) for v in boxes[k])) for k in near)
 
-    def get_closest_lane_index(
-        self, position: np.ndarray, heading: float | None = None
-    ) -> LaneIndex:
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
         cx = int((position[0] - self._origin[0]) // self.CELL)
         cy = int((position[1] - self._origin[1]) // self.CELL)
         if 0 <= cx < self._shape[0] and 0 <= cy < self._shape[1]:
@@ -203,8 +205,7 @@ class FastTownNetwork(TownNetwork):
                 px, py = float(position[0]), float(position[1])
                 # A lower bound of each lane's score: the Chebyshev distance to its box.
                 bounds = sorted(
-                    (max(x0 - px, px - x1, y0 - py, py - y1, 0.0), k)
-                    for k, x0, y0, x1, y1 in candidates
+                    (max(x0 - px, px - x1, y0 - py, py - y1, 0.0), k) for k, x0, y0, x1, y1 in candidates
                 )
                 lanes = self._lanes
                 best_k, best_d = -1, math.inf

@@ -60,9 +60,7 @@ class TownRoad(RegulatedRoad):
     """[s] A claim this much older than a conflicting one goes first (no starvation)."""
 
     def __init__(self, network: TownNetwork, np_random: np.random.Generator) -> None:
-        super().__init__(
-            network=network, np_random=np_random, neighbour_vehicles_connected_lanes=True
-        )
+        super().__init__(network=network, np_random=np_random, neighbour_vehicles_connected_lanes=True)
         self.claims: dict[str, dict[int, Claim]] = {}
         self._claim_counter = 0
         self._dt = 1 / 15
@@ -71,9 +69,7 @@ class TownRoad(RegulatedRoad):
         self._dt = dt
         super().step(dt)
 
-    def search_lanes(
-        self, vehicle: RoadObject, lane_index: LaneIndex
-    ) -> list[tuple[AbstractLane, float]]:
+    def search_lanes(self, vehicle: RoadObject, lane_index: LaneIndex) -> list[tuple[AbstractLane, float]]:
         """The lanes IDM looks for a leader or a follower on, with their offset along the lane.
 
         Stock (with connected lanes) searches every lane leaving the end of this one; a town car
@@ -89,9 +85,7 @@ class TownRoad(RegulatedRoad):
             return next((r[1] for r in vehicle.route if r[0] == lane_index[1]), None)
         return None
 
-    def _search_lanes(
-        self, lane_index: LaneIndex, chosen: str | None
-    ) -> list[tuple[AbstractLane, float]]:
+    def _search_lanes(self, lane_index: LaneIndex, chosen: str | None) -> list[tuple[AbstractLane, float]]:
         lane = self.network.get_lane(lane_index)
         lanes_offsets: list[tuple[AbstractLane, float]] = [(lane, 0)]
         _from, _to, _id = lane_index
@@ -266,13 +260,9 @@ class FastTownRoad(TownRoad):
     # -- positions, computed once per simulation frame --------------------------------------
     def positions(self) -> np.ndarray:
         """Positions of ``vehicles + objects`` (rows in that order), cached until the next step."""
-        if self._positions is None or len(self._positions) != len(self.vehicles) + len(
-            self.objects
-        ):
+        if self._positions is None or len(self._positions) != len(self.vehicles) + len(self.objects):
             items = self.vehicles + self.objects
-            self._positions = (
-                np.array([o.position for o in items]) if items else np.zeros((0, 2))
-            )
+            self._positions = np.array([o.position for o in items]) if items else np.zeros((0, 2))
         return self._positions
 
     def act(self) -> None:
@@ -280,9 +270,7 @@ class FastTownRoad(TownRoad):
         super().act()
 
     # -- neighbours ----------------------------------------------------------------------------
-    def search_lanes(
-        self, vehicle: RoadObject, lane_index: LaneIndex
-    ) -> list[tuple[AbstractLane, float]]:
+    def search_lanes(self, vehicle: RoadObject, lane_index: LaneIndex) -> list[tuple[AbstractLane, float]]:
         key = (lane_index, self._route_next(vehicle, lane_index))
         cached = self._search_cache.get(key)
         if cached is None:

@@ -7,6 +7,7 @@ how, never what: they give the same trajectories as the reference ones (see the 
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from highway_env import utils
@@ -102,7 +103,7 @@ class TownCar(CrashRecordMixin, IDMVehicle):
             if goal[:2] == last[:2] or not nodes:
                 continue
             nodes.append(goal[1])
-            route = route + [(a, b, None) for a, b in zip(nodes[:-1], nodes[1:], strict=True)]
+            route = route + [(a, b, None) for a, b in itertools.pairwise(nodes)]
             last = route[-1]
         self.route = route
 
@@ -162,9 +163,7 @@ class FastTownCar(TownCar):
         if lane and lane.speed_limit is not None:
             target = min(max(target, 0), lane.speed_limit)
         speed = ego_vehicle.speed
-        acc = self.COMFORT_ACC_MAX * (
-            1 - math.pow(max(speed, 0) / abs(utils.not_zero(target)), self.DELTA)
-        )
+        acc = self.COMFORT_ACC_MAX * (1 - math.pow(max(speed, 0) / abs(utils.not_zero(target)), self.DELTA))
         if front_vehicle:
             d = ego_vehicle.lane_distance_to(front_vehicle)
             gap = self.desired_gap(ego_vehicle, front_vehicle)

@@ -60,7 +60,7 @@ def test_bad_config_names_key_and_allowed_values(key, value, allowed):
 def test_pinned_episode_starts_where_it_says():
     spec = straight_episode()
     env = make_env(map="town-a")
-    obs, info = env.reset(seed=0, options={"episode": spec})
+    _obs, info = env.reset(seed=0, options={"episode": spec})
     world = env.unwrapped
     lane = world.road.network.get_lane(tuple(spec.start))
     assert np.allclose(world.vehicle.position, lane.position(spec.start_s, 0))

@@ -21,8 +21,7 @@ def test_fast_classes_match_the_reference_for_500_steps():
         assert np.array_equal(actions[0], actions[1])
         results = [env.step(a) for env, a in zip(envs, actions, strict=True)]
         states = [
-            np.array([[*v.position, v.heading, v.speed] for v in world.road.vehicles])
-            for world in worlds
+            np.array([[*v.position, v.heading, v.speed] for v in world.road.vehicles]) for world in worlds
         ]
         assert states[0].shape == states[1].shape
         worst = max(worst, float(np.max(np.abs(states[0] - states[1]))))

@@ -1,5 +1,6 @@
 """The fast closest-lane query gives exactly the stock answer."""
 
+import itertools
 import math
 
 import numpy as np
@@ -50,7 +51,7 @@ def test_routes_keep_the_lane_discipline():
 
 
 def _check_moves(nodes, kinds):
-    for here, there in zip(nodes[:-1], nodes[1:], strict=True):
+    for here, there in itertools.pairwise(nodes):
         if kinds[(here, there)] == "right":  # only where the centre lane has no left turn
             options = {kinds[(here, other)] for other in FAST.graph[here]}
             assert "left" not in options

@@ -54,7 +54,14 @@ def test_total_reward_combines_terms():
     assert terms["r_style"] == pytest.approx(0.75)
     assert reward == pytest.approx(1.0 * 0.75 + 0.5 * 0.5 - 0.5 * 1.0)
     crash, _ = total_reward(
-        speed_ms=0, lateral_m=0, heading_error_rad=0, recent_lateral_m=[], leader_gap_m=None,
-        nearest_gap_m=None, collided=True, offroad=False, c=C,
+        speed_ms=0,
+        lateral_m=0,
+        heading_error_rad=0,
+        recent_lateral_m=[],
+        leader_gap_m=None,
+        nearest_gap_m=None,
+        collided=True,
+        offroad=False,
+        c=C,
     )
     assert crash == pytest.approx(0.5 * 1.0 - C["collision_penalty"])

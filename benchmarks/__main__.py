@@ -1,0 +1,57 @@
+"""``python -m benchmarks [--quick]``: run every suite, write bench/results.json, print a table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+
+import torch
+
+from benchmarks import world
+
+SUITES = {"world": world}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
+    parser.add_argument("--out", default="bench/results.json")
+    parser.add_argument("--only", choices=sorted(SUITES), action="append")
+    args = parser.parse_args(argv)
+    results: dict[str, float | int | str] = {
+        "machine.cores": os.cpu_count() or 0,
+        "machine.torch_threads": torch.get_num_threads(),
+        "machine.python": platform.python_version(),
+        "machine.torch": torch.__version__,
+    }
+    targets: dict[str, tuple[str, float]] = {}
+    for name in args.only or SUITES:
+        print(f"running {name} ...", file=sys.stderr, flush=True)
+        results.update(SUITES[name].run(quick=args.quick))
+        targets.update(SUITES[name].TARGETS)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    width = max(len(k) for k in results)
+    print(f"{'figure':<{width}}  {'value':>12}  target")
+    failed = 0
+    for key in sorted(results):
+        value = results[key]
+        shown = f"{value:12.3f}" if isinstance(value, float) else f"{value!s:>12}"
+        target = ""
+        if key in targets:
+            op, bound = targets[key]
+            ok = value >= bound if op == ">=" else value <= bound
+            failed += not ok
+            target = f"{op} {bound:g}  {'ok' if ok else 'MISSED'}"
+        print(f"{key:<{width}}  {shown}  {target}")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
