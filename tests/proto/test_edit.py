@@ -1,0 +1,51 @@
+import pydantic
+import pytest
+
+from proto import edit
+from proto.edit import EditRequest, EditResponse, check_schema_version
+
+MODELS = [
+    edit.VehicleState,
+    edit.VehicleSpec,
+    edit.Trajectory,
+    edit.PostprocessStages,
+    edit.BevImage,
+    edit.EditRequest,
+    edit.TokenUsage,
+    edit.EditResponse,
+]
+
+
+@pytest.mark.parametrize("model", MODELS, ids=lambda m: m.__name__)
+def test_every_schema_example_is_a_valid_instance(model):
+    examples = model.model_json_schema()["examples"]
+    assert examples
+    for example in examples:
+        instance = model.model_validate(example)
+        assert model.model_validate_json(instance.model_dump_json()) == instance
+
+
+def test_mismatched_major_version_is_a_clear_error():
+    data = EditRequest.model_json_schema()["examples"][0] | {"schema_version": "2.0"}
+    with pytest.raises(pydantic.ValidationError, match=r"'2.0'.*'1.0'"):
+        EditRequest.model_validate(data)
+    check_schema_version("1.7")  # a newer minor version is compatible
+
+
+def test_horizon_must_match_t_base():
+    data = EditRequest.model_json_schema()["examples"][0] | {"horizon": 40}
+    with pytest.raises(pydantic.ValidationError, match="horizon"):
+        EditRequest.model_validate(data)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_trajectories_are_rejected(bad):
+    data = EditResponse.model_json_schema()["examples"][0]
+    data = data | {"t_final": data["t_final"] | {"x": [bad, 0.0, 0.0, 0.0]}}
+    with pytest.raises(pydantic.ValidationError):
+        EditResponse.model_validate(data)
+
+
+def test_trajectory_fields_must_have_equal_lengths():
+    with pytest.raises(pydantic.ValidationError, match="'y' has 1 frames"):
+        edit.Trajectory(fps=15, x=[0.0, 1.0], y=[0.0])
