@@ -69,6 +69,7 @@ class TownRaster:
         self.height = int(np.ceil((y1 - y0 + 2 * margin) / scale))
         self.drivable = np.zeros((self.height, self.width), np.uint8)
         self.markings = np.zeros((self.height, self.width), np.uint8)
+        self._colour: np.ndarray | None = None
         self._draw_static()
 
     # world <-> raster pixel
@@ -175,23 +176,43 @@ class TownRaster:
 
     # pictures for people and for the VLM --------------------------------------------------------
     def colour_base(self) -> np.ndarray:
-        image = np.zeros((self.height, self.width, 3), np.uint8)
-        image[self.drivable > 0] = COLOR_DRIVABLE
-        image[self.markings > 0] = COLOR_MARKING
-        return image
+        """The static map in the paper's colours (cached; copy before drawing on it)."""
+        if self._colour is None:
+            image = np.zeros((self.height, self.width, 3), np.uint8)
+            image[self.drivable > 0] = COLOR_DRIVABLE
+            image[self.markings > 0] = COLOR_MARKING
+            image.flags.writeable = False
+            self._colour = image
+        return self._colour
 
 
-def _draw_boxes(image: np.ndarray, raster: TownRaster, boxes: Iterable[Box], colour) -> None:
+def _draw_boxes(
+    image: np.ndarray, raster: TownRaster, boxes: Iterable[Box], colour, offset=(0.0, 0.0)
+) -> None:
     for box in boxes:
-        px = np.round(raster.to_px(box.corners()) * 4).astype(np.int32)
+        px = np.round((raster.to_px(box.corners()) - offset) * 4).astype(np.int32)
         cv2.fillConvexPoly(image, px, colour, cv2.LINE_AA, 2)
 
 
-def _draw_path(image, raster: TownRaster, points: np.ndarray | None, colour, thickness=2) -> None:
+def _draw_path(image, raster: TownRaster, points, colour, thickness=2, offset=(0.0, 0.0)) -> None:
     if points is None or len(points) < 2:
         return
-    px = np.round(raster.to_px(points) * 4).astype(np.int32)
+    px = np.round((raster.to_px(points) - offset) * 4).astype(np.int32)
     cv2.polylines(image, [px], False, colour, thickness, cv2.LINE_AA, shift=2)
+
+
+def _draw_scene(image, raster, ego, others, risky, route, paths, offset=(0.0, 0.0)) -> None:
+    _draw_path(image, raster, route, COLOR_ROUTE, max(2, round(2.0 / raster.scale)), offset)
+    for points, colour in paths:
+        _draw_path(image, raster, points, colour, 2, offset)
+    _draw_boxes(image, raster, others, COLOR_OTHER, offset)
+    if risky is not None:
+        _draw_boxes(image, raster, [risky], COLOR_RISKY, offset)
+    if ego is not None:
+        _draw_boxes(image, raster, [ego], COLOR_EGO, offset)
+
+
+Paths = Sequence[tuple[np.ndarray, tuple[int, int, int]]]
 
 
 def map_picture(
@@ -200,18 +221,11 @@ def map_picture(
     others: Sequence[Box],
     risky: Box | None = None,
     route: np.ndarray | None = None,
-    paths: Sequence[tuple[np.ndarray, tuple[int, int, int]]] = (),
+    paths: Paths = (),
 ) -> np.ndarray:
     """The whole map, north up, as a BGR image."""
-    image = raster.colour_base()
-    _draw_path(image, raster, route, COLOR_ROUTE, thickness=max(2, int(2.0 / raster.scale)))
-    for points, colour in paths:
-        _draw_path(image, raster, points, colour)
-    _draw_boxes(image, raster, others, COLOR_OTHER)
-    if risky is not None:
-        _draw_boxes(image, raster, [risky], COLOR_RISKY)
-    if ego is not None:
-        _draw_boxes(image, raster, [ego], COLOR_EGO)
+    image = raster.colour_base().copy()
+    _draw_scene(image, raster, ego, others, risky, route, paths)
     return image
 
 
@@ -221,29 +235,30 @@ def vlm_view(
     others: Sequence[Box],
     risky: Box | None = None,
     route: np.ndarray | None = None,
-    paths: Sequence[tuple[np.ndarray, tuple[int, int, int]]] = (),
+    paths: Paths = (),
     half_extent_m: float = 40.0,
 ) -> np.ndarray:
-    """A north-up square crop centred on the ego (x right, y up), ``2 * half_extent_m`` across."""
-    image = map_picture(raster, ego, others, risky, route, paths)
-    u, v = raster.to_px(np.array([ego.x, ego.y]))
+    """A north-up square crop centred on the ego (x right, y up), ``2 * half_extent_m`` across.
+
+    Only the crop is drawn (the static map is cropped, then the scene drawn on it).
+    """
     r = half_extent_m / raster.scale
-    m = np.array([[1.0, 0.0, r - u], [0.0, 1.0, r - v]])
     side = round(2 * r)
-    return cv2.warpAffine(image, m, (side, side), flags=cv2.INTER_NEAREST)
+    u, v = raster.to_px(np.array([ego.x, ego.y]))
+    u0, v0 = round(u - r), round(v - r)
+    base = raster.colour_base()
+    image = np.zeros((side, side, 3), np.uint8)
+    src_u0, src_v0 = max(0, u0), max(0, v0)
+    src_u1, src_v1 = min(base.shape[1], u0 + side), min(base.shape[0], v0 + side)
+    if src_u1 > src_u0 and src_v1 > src_v0:
+        image[src_v0 - v0 : src_v1 - v0, src_u0 - u0 : src_u1 - u0] = base[src_v0:src_v1, src_u0:src_u1]
+    _draw_scene(image, raster, ego, others, risky, route, paths, offset=np.array([u0, v0], float))
+    return image
 
 
-def vlm_view_png(
-    raster: TownRaster,
-    ego: Box,
-    others: Sequence[Box],
-    risky: Box | None = None,
-    route: np.ndarray | None = None,
-    paths: Sequence[tuple[np.ndarray, tuple[int, int, int]]] = (),
-    half_extent_m: float = 40.0,
-) -> bytes:
-    """:func:`vlm_view` encoded as PNG bytes (scale: ``raster.scale`` m/px)."""
-    ok, data = cv2.imencode(".png", vlm_view(raster, ego, others, risky, route, paths, half_extent_m))
+def vlm_view_png(raster: TownRaster, ego: Box, *args, **kwargs) -> bytes:
+    """:func:`vlm_view` encoded as PNG bytes (scale: ``raster.scale`` m/px); same arguments."""
+    ok, data = cv2.imencode(".png", vlm_view(raster, ego, *args, **kwargs))
     if not ok:  # pragma: no cover - opencv encodes any uint8 image
         raise RuntimeError("PNG encoding failed")
     return data.tobytes()

@@ -21,6 +21,7 @@ from gymnasium import spaces
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.road import LaneIndex
 
+from actors.adversary.encounter import ADVERSARY_DEFAULTS, Adversary
 from actors.bev import BEV_CHANNELS, Box, TownRaster, map_picture
 from actors.reward import REWARD_DEFAULTS, total_reward
 from actors.route import Route
@@ -28,6 +29,7 @@ from actors.town.layout import MAPS
 from actors.town.road import TownRoad
 from actors.town.vehicles import EgoVehicle, ParkedCar
 from actors.town.world import CLASS_SETS, layout_of, network_of, spawn_traffic
+from proto.edit import EditSource
 from proto.episode import EpisodeSpec
 
 OBS_TYPES = ("vector", "bev")
@@ -43,6 +45,11 @@ def raster_of(map_name: str, scale: float) -> TownRaster:
 
 class TownEnv(AbstractEnv):
     """The driving world of VILTA. See :meth:`default_config` for every setting and its unit."""
+
+    edit_source: EditSource | None = None
+    """Where challenging episodes get their edits (set it before reset; see ``actors.adversary``)."""
+    actor_id: str = "local"
+    """Names this env's actor in edit request ids."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 5}
 
@@ -74,6 +81,7 @@ class TownEnv(AbstractEnv):
                 "bev_ego_row": 90,  # the ego's row: 45 m visible ahead, 15 m behind
                 "implementation": "fast",  # "fast", or "reference" (stock highway-env mechanics)
                 **REWARD_DEFAULTS,
+                **ADVERSARY_DEFAULTS,
             }
         )
         return config
@@ -110,6 +118,10 @@ class TownEnv(AbstractEnv):
         if not 0.0 <= c["action_smoothing"] < 1.0:
             raise ValueError(
                 f"config 'action_smoothing'={c['action_smoothing']!r} is invalid; allowed: 0 <= x < 1"
+            )
+        if c["edit_mode"] not in ("edit", "generate"):
+            raise ValueError(
+                f"config 'edit_mode'={c['edit_mode']!r} is unknown; allowed: ['edit', 'generate']"
             )
         if c["duration"] <= 0:
             raise ValueError(f"config 'duration'={c['duration']!r} is invalid; allowed: > 0 seconds")
@@ -221,6 +233,9 @@ class TownEnv(AbstractEnv):
         }
         self.risky_vehicle = None  # set by the adversary (challenging episodes)
         self.end_reason: str | None = None
+        self.history: dict[int, deque[tuple[float, float, float, float]]] = {}
+        self._record_history()
+        self.adversary = Adversary(self, self.edit_source, self.actor_id)
         self._update_route_state()
 
     # -- stepping -------------------------------------------------------------------------------
@@ -233,6 +248,7 @@ class TownEnv(AbstractEnv):
         self.applied_action = s * self.applied_action + (1.0 - s) * action
         steer, throttle = self.applied_action
         acceleration = throttle * (c["max_acceleration"] if throttle >= 0 else c["max_deceleration"])
+        self.adversary.before_step()  # may pause here, the frame frozen, for an edit
         self.vehicle.act(
             {
                 "steering": float(steer) * math.radians(c["max_steering_deg"]),
@@ -280,6 +296,23 @@ class TownEnv(AbstractEnv):
             self.road.step(dt)
             self.steps += 1
             self.metrics["distance_m"] += float(np.linalg.norm(ego.position - before))
+            self._record_history()
+            self.adversary.after_frame()
+
+    HISTORY_S = 1.0
+    """Seconds of past states kept per vehicle (the scene's past trajectories, T_base's yaw rate)."""
+
+    def _record_history(self) -> None:
+        keep = int(self.HISTORY_S * self.config["simulation_frequency"]) + 1
+        for v in self.road.vehicles:
+            past = self.history.get(v.vehicle_id)
+            if past is None:
+                past = self.history[v.vehicle_id] = deque(maxlen=keep)
+            past.append((float(v.position[0]), float(v.position[1]), float(v.heading), float(v.speed)))
+
+    def past(self, vehicle) -> np.ndarray:
+        """(T, 4) recent (x, y, heading, speed) of a vehicle, oldest first, the last row now."""
+        return np.array(self.history.get(vehicle.vehicle_id, ()), dtype=float).reshape(-1, 4)
 
     def before_frame(self) -> None:
         """Hook run before every simulation frame (the adversary drives the risky car here)."""
@@ -390,6 +423,10 @@ class TownEnv(AbstractEnv):
                 others.append(box)
         return ego_box, others, risky
 
+    def vlm_raster(self, scale: float = 0.25) -> TownRaster:
+        """The map drawn at the VLM picture's resolution (cached per map and scale)."""
+        return raster_of(self.config["map"], scale)
+
     def bev(self) -> np.ndarray:
         c = self.config
         layers = self._episode_layers
@@ -425,6 +462,7 @@ class TownEnv(AbstractEnv):
             "speed_kmh": float(ego.speed * 3.6),
             "steps": int(steps),
             "end_reason": self.end_reason,
+            "adversary_events": self.adversary.report(),
         }
 
     # -- pictures -------------------------------------------------------------------------------

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections import deque
+
+import numpy as np
 
 from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
@@ -49,8 +52,21 @@ class TownCar(CrashRecordMixin, IDMVehicle):
     PLAN_AHEAD = 3
     waited_s = 0.0
     """How long the car has been standing still [s] (the right-of-way rule reads it)."""
-    obeys_rules = True
-    """The intersection manager may hold this car at a stop line (see :mod:`actors.town.road`)."""
+    scripted: deque | None = None
+    """Future states (x, y, heading, speed) the car replays, one per frame, instead of driving
+    itself (the risky agent driving ``T_final``); None when it drives itself."""
+
+    @property
+    def obeys_rules(self) -> bool:
+        """The intersection manager may hold this car at a stop line (see :mod:`actors.town.road`);
+        a car replaying a script obeys nothing."""
+        return self.scripted is None
+
+    def drive_script(self, states: list[tuple[float, float, float, float]]) -> None:
+        """Replay ``states`` (one per frame from the next frame on), then drive itself again."""
+        self.scripted = deque(states)
+        self.must_wait = False
+
     must_wait = False
     """Set by the intersection manager: stop at the end of the current lane."""
     STOP_OFFSET = 7.0
@@ -62,7 +78,7 @@ class TownCar(CrashRecordMixin, IDMVehicle):
         super().__init__(*args, **kwargs)
 
     def act(self, action: dict | str | None = None) -> None:
-        if self.crashed:
+        if self.crashed or self.scripted is not None:
             return
         self.extend_route()
         super().act(action)
@@ -81,12 +97,32 @@ class TownCar(CrashRecordMixin, IDMVehicle):
         return -self.COMFORT_ACC_MAX * (gap / max(distance, 0.01)) ** 2
 
     def step(self, dt: float) -> None:
+        if self.scripted is not None and not self.crashed:
+            self._replay_frame(dt)
+            return
         # Stock IDM cars reverse a little when told to stop (target speed 0); town cars stop.
         self.clip_actions()
         if self.speed + self.action["acceleration"] * dt < 0:
             self.action["acceleration"] = -self.speed / dt
         super().step(dt)
         self.waited_s = self.waited_s + dt if self.speed < 0.5 else 0.0
+
+    def _replay_frame(self, dt: float) -> None:
+        x, y, heading, speed = self.scripted.popleft()
+        self.timer += dt
+        self.position = np.array([x, y], dtype=np.float64)
+        self.heading, self.speed = heading, max(0.0, speed)
+        if self.impact is not None:  # a collision predicted last frame still applies
+            self.position = self.position + self.impact
+            self.crashed = True
+            self.impact = None
+        self.on_state_update()
+        if not self.scripted:  # back to IDM from where the script left it
+            self.scripted = None
+            self.target_lane_index = self.lane_index
+            self.route = [self.lane_index]
+            self.target_speed = self.lane.speed_limit
+            self.extend_route()
 
     def extend_route(self) -> None:
         route = self.route or [self.lane_index]
@@ -113,7 +149,7 @@ class FastTownCar(TownCar):
     calls on scalars (the same formulas as stock ``IDMVehicle.act`` and ``steering_control``)."""
 
     def act(self, action: dict | str | None = None) -> None:
-        if self.crashed:
+        if self.crashed or self.scripted is not None:
             return
         if self.enable_lane_change:  # MOBIL: stock path
             super().act(action)

@@ -1,0 +1,99 @@
+"""Choosing the risky agent and its maneuver (paper Tab. hm).
+
+| relative mode (agent vs ego)            | maneuver                              |
+|-----------------------------------------|---------------------------------------|
+| same direction, same lane, ahead        | ``sudden_brake``                      |
+| same direction, same lane, behind       | ``aggressive_overtake``               |
+| same direction, lane on the ego's left  | ``cut_in_left`` (it cuts in rightward) |
+| same direction, lane on the ego's right | ``cut_in_right``                      |
+| opposite direction                      | ``lane_encroachment`` or ``u_turn``   |
+| crossing, at an intersection            | ``crossing_conflict`` (our addition)  |
+
+The paper's table has no row for crossing traffic; at a 4-way intersection that is the most common
+conflict, so we add ``crossing_conflict``: the agent times its arrival at the point where its path
+meets the ego's route to the ego's arrival.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from actors.town.layout import HALF_BOX, LANE_WIDTH, TownLayout
+from proto.edit import Maneuver, RelativeMode
+
+SAME_LANE_HALF_WIDTH = LANE_WIDTH / 2
+"""[m] Lateral offset under which a same-direction car counts as in the ego's lane."""
+INTERSECTION_MARGIN = 12.0
+"""[m] The ego counts as at an intersection this far outside its box."""
+
+MANEUVERS: dict[RelativeMode, tuple[Maneuver, ...]] = {
+    "same_ahead": ("sudden_brake",),
+    "same_behind": ("aggressive_overtake",),
+    "adjacent_left": ("cut_in_left",),
+    "adjacent_right": ("cut_in_right",),
+    "opposite": ("lane_encroachment", "u_turn"),
+    "crossing": ("crossing_conflict",),
+}
+
+
+@dataclass(frozen=True)
+class RiskyChoice:
+    """The risky agent of an encounter and what it is to do."""
+
+    vehicle_index: int
+    relative_mode: RelativeMode
+    maneuver: Maneuver
+    is_intersection: bool
+    distance: float
+
+
+def wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def is_at_intersection(layout: TownLayout, x: float, y: float, margin: float = INTERSECTION_MARGIN) -> bool:
+    reach = HALF_BOX + margin
+    return any(abs(x - c[0]) <= reach and abs(y - c[1]) <= reach for c in layout.centres.values())
+
+
+def relative_mode(
+    ego_xy: np.ndarray, ego_heading: float, agent_xy: np.ndarray, agent_heading: float, at_intersection: bool
+) -> RelativeMode:
+    """Where the agent is relative to the ego, from their poses."""
+    c, s = math.cos(ego_heading), math.sin(ego_heading)
+    dx, dy = agent_xy[0] - ego_xy[0], agent_xy[1] - ego_xy[1]
+    ahead, left = c * dx + s * dy, -s * dx + c * dy
+    dh = abs(wrap(agent_heading - ego_heading))
+    if dh > 3 * math.pi / 4:
+        return "opposite"
+    if dh > math.pi / 4:
+        return "crossing" if at_intersection else ("adjacent_left" if left > 0 else "adjacent_right")
+    if abs(left) < SAME_LANE_HALF_WIDTH:
+        return "same_ahead" if ahead >= 0 else "same_behind"
+    return "adjacent_left" if left > 0 else "adjacent_right"
+
+
+def choose_risky(
+    layout: TownLayout,
+    ego_xy: np.ndarray,
+    ego_heading: float,
+    others_xy: np.ndarray,
+    others_heading: np.ndarray,
+    radius: float,
+    rng: np.random.Generator,
+) -> RiskyChoice | None:
+    """The closest car inside the hazard circle, with its relative mode and maneuver (or None)."""
+    if len(others_xy) == 0:
+        return None
+    d = np.linalg.norm(others_xy - ego_xy, axis=1)
+    k = int(np.argmin(d))
+    if d[k] > radius:
+        return None
+    at_intersection = is_at_intersection(layout, float(ego_xy[0]), float(ego_xy[1]))
+    mode = relative_mode(ego_xy, ego_heading, others_xy[k], float(others_heading[k]), at_intersection)
+    options = MANEUVERS[mode]
+    maneuver = options[int(rng.integers(len(options)))] if len(options) > 1 else options[0]
+    return RiskyChoice(k, mode, maneuver, at_intersection, float(d[k]))

@@ -1,0 +1,160 @@
+"""From the world to an ``EditRequest``: states, past trajectories, ``T_base``, lanes and the picture.
+
+The picture is the VLM's view (:func:`actors.bev.vlm_view_png`, paper colours) with the ego's
+future route (green), the risky agent's past trajectory (orange) and ``T_base`` (cyan) drawn in.
+"""
+
+from __future__ import annotations
+
+import base64
+
+import numpy as np
+
+from actors.adversary.risky import RiskyChoice
+from actors.adversary.tbase import candidate_paths, lane_path, route_lanes, t_base
+from actors.bev import vlm_view_png
+from proto.edit import (
+    BevImage,
+    EditMode,
+    EditRequest,
+    PostprocessStages,
+    Trajectory,
+    VehicleSpec,
+    VehicleState,
+)
+
+VLM_SCALE = 0.25
+"""[m/px] Resolution of the VLM's picture."""
+VLM_HALF_EXTENT = 40.0
+"""[m] The picture shows this far from the ego in each direction (an 80 m square)."""
+COLOR_PAST = (0, 140, 255)  # orange (BGR)
+COLOR_T_BASE = (255, 255, 0)  # cyan (BGR)
+NEARBY_RADIUS = 40.0
+"""[m] Cars this close to the ego are listed in the request."""
+
+
+def _state(v) -> VehicleState:
+    lane = tuple(v.lane_index) if v.lane_index is not None else None
+    return VehicleState(
+        x=float(v.position[0]),
+        y=float(v.position[1]),
+        heading=float(v.heading),
+        speed=max(0.0, float(v.speed)),
+        length=float(v.LENGTH),
+        width=float(v.WIDTH),
+        lane=lane,
+    )
+
+
+def _past(rows: np.ndarray, fps: float) -> Trajectory:
+    return Trajectory(
+        fps=fps,
+        x=rows[:, 0].tolist(),
+        y=rows[:, 1].tolist(),
+        heading=rows[:, 2].tolist(),
+        speed=np.maximum(rows[:, 3], 0.0).tolist(),
+    )
+
+
+def agent_spec(vehicle) -> VehicleSpec:
+    """The risky car's limits: highway-env's vehicle model (steering, IDM's acceleration)."""
+    return VehicleSpec(
+        max_steering_rad=float(getattr(vehicle, "MAX_STEERING_ANGLE", np.pi / 3)),
+        max_acceleration=float(getattr(vehicle, "ACC_MAX", 6.0)),
+        max_deceleration=8.0,
+        max_speed=15.0,
+        wheelbase=float(vehicle.LENGTH),
+    )
+
+
+def build_request(
+    env,
+    choice: RiskyChoice,
+    *,
+    request_id: str,
+    actor_id: str = "local",
+    horizon: int = 40,
+    mode: EditMode = "edit",
+    postprocess: PostprocessStages | None = None,
+    seed: int = 0,
+) -> tuple[EditRequest, np.ndarray]:
+    """The request for an encounter, and ``T_base`` as an (N, 2) array."""
+    fps = float(env.config["simulation_frequency"])
+    network = env.road.network
+    ego = env.vehicle
+    agent = env.others()[choice.vehicle_index]
+    agent_past = env.past(agent)
+    reach = max(agent.speed, 3.0) * horizon / fps + 20.0
+    lanes = route_lanes(network, agent.lane_index, getattr(agent, "route", None))
+    map_path = lane_path(network, lanes, agent.position, reach)
+    base = t_base(
+        float(agent.position[0]),
+        float(agent.position[1]),
+        float(agent.heading),
+        float(agent.speed),
+        agent_past[:, 2],
+        map_path,
+        horizon,
+        fps,
+    )
+    route_ahead = env.route.points[env.route._cursor : env.route._cursor + 80]
+    ego_box, others, risky_box = env.boxes()
+    risky_box = next(
+        (
+            b
+            for b in others + ([risky_box] if risky_box else [])
+            if abs(b.x - agent.position[0]) < 1e-9 and abs(b.y - agent.position[1]) < 1e-9
+        ),
+        None,
+    )
+    others = [b for b in others if b is not risky_box]
+    raster = env.vlm_raster()
+    png = vlm_view_png(
+        raster,
+        ego_box,
+        others,
+        risky_box,
+        route_ahead,
+        paths=[(agent_past[:, :2], COLOR_PAST), (base, COLOR_T_BASE)],
+        half_extent_m=VLM_HALF_EXTENT,
+    )
+    side = round(2 * VLM_HALF_EXTENT / raster.scale)
+    nearby = [
+        _state(v)
+        for v in env.others()
+        if v is not agent and np.linalg.norm(v.position - ego.position) < NEARBY_RADIUS
+    ]
+    request = EditRequest(
+        request_id=request_id,
+        actor_id=actor_id,
+        episode_id=env.episode.episode_id,
+        time_s=float(env.steps / fps),
+        fps=fps,
+        horizon=horizon,
+        mode=mode,
+        maneuver=choice.maneuver,
+        relative_mode=choice.relative_mode,
+        is_intersection=choice.is_intersection,
+        seed=seed,
+        bev=BevImage(
+            png_base64=base64.b64encode(png).decode("ascii"),
+            scale_m_per_px=raster.scale,
+            width_px=side,
+            height_px=side,
+            centre_x=float(ego.position[0]),
+            centre_y=float(ego.position[1]),
+        ),
+        ego=_state(ego),
+        ego_past=_past(env.past(ego), fps),
+        ego_route=route_ahead.round(3).tolist(),
+        risky=_state(agent),
+        risky_past=_past(agent_past, fps),
+        risky_spec=agent_spec(agent),
+        candidate_lanes=[
+            p.round(3).tolist() for p in candidate_paths(network, agent.lane_index, agent.position, reach)
+        ],
+        nearby=nearby,
+        t_base=Trajectory(fps=fps, x=base[:, 0].tolist(), y=base[:, 1].tolist()),
+        postprocess=postprocess or PostprocessStages(),
+    )
+    return request, base

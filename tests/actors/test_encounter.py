@@ -1,0 +1,80 @@
+"""Challenging episodes with edit sources that are absent, slow, or answering."""
+
+from concurrent.futures import Future
+
+import numpy as np
+
+from actors.driver import RouteFollower
+from proto.edit import EditRequest, EditResponse
+from tests.conftest import make_env
+
+
+class NeverAnswers:
+    """An edit source whose answer never comes (a hung editor)."""
+
+    def __init__(self) -> None:
+        self.requests: list[EditRequest] = []
+
+    def submit(self, request: EditRequest) -> Future[EditResponse]:
+        self.requests.append(request)
+        return Future()
+
+
+def _challenging_env(source, **config):
+    env = make_env(map="town-a", edit_deadline_s=0.05, **config)
+    world = env.unwrapped
+    world.edit_source = source
+    spec = world.random_episode(np.random.default_rng(11), kind="challenging")
+    env.reset(seed=0, options={"episode": spec})
+    return env, world
+
+
+def _drive(env, world, steps=400):
+    driver = RouteFollower(world)
+    info = {}
+    for _ in range(steps):
+        _, _, terminated, truncated, info = env.step(driver.action())
+        if info["adversary_events"] or terminated or truncated:
+            break
+    return info
+
+
+def test_slow_editor_falls_back_to_t_base_as_late():
+    source = NeverAnswers()
+    env, world = _challenging_env(source)
+    info = _drive(env, world)
+    assert info["adversary_events"], "no risky agent came inside the hazard circle"
+    event = info["adversary_events"][0]
+    assert event["status"] == "fallback" and event["reason"] == "late"
+    request = source.requests[0]
+    risky = next(v for v in world.road.vehicles if v.vehicle_id == event["risky_id"])
+    assert world.risky_vehicle is risky and risky.scripted is not None
+    # It drives T_base, frame by frame: frame 1 of T_base is where it is after the first frame.
+    assert len(risky.scripted) < request.horizon - 1
+    k = request.horizon - 1 - len(risky.scripted)
+    assert np.allclose(risky.position, [request.t_base.x[k], request.t_base.y[k]], atol=1e-6)
+    assert not risky.obeys_rules
+
+
+def test_no_editor_is_counted_and_normal_episodes_have_no_encounters():
+    env, world = _challenging_env(None)
+    info = _drive(env, world)
+    assert info["adversary_events"][0]["reason"] == "no_editor"
+    normal = make_env(map="town-a")
+    normal.unwrapped.edit_source = NeverAnswers()
+    spec = normal.unwrapped.random_episode(np.random.default_rng(11), kind="normal")
+    normal.reset(seed=0, options={"episode": spec})
+    driver = RouteFollower(normal.unwrapped)
+    for _ in range(100):
+        _, _, _, _, info = normal.step(driver.action())
+    assert info["adversary_events"] == [] and normal.unwrapped.edit_source.requests == []
+
+
+def test_risky_car_returns_to_traffic_after_its_script():
+    env, world = _challenging_env(None, encounter_cooldown_s=1000.0)
+    info = _drive(env, world)
+    risky = next(v for v in world.road.vehicles if v.vehicle_id == info["adversary_events"][0]["risky_id"])
+    for _ in range(20):  # 40 frames at 15 Hz last under 3 s = 15 policy steps
+        env.step(np.array([0.0, 0.0], dtype=np.float32))
+    assert risky.scripted is None and risky.obeys_rules and world.risky_vehicle is None
+    assert risky.route and len(risky.route) >= 2
