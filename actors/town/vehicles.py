@@ -12,7 +12,6 @@ import math
 from collections import deque
 
 import numpy as np
-
 from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
