@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test lint format bench train render clean
+.PHONY: setup test lint format bench train render inspect analyze clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,12 @@ bench: setup
 
 render: setup
 	$(PY) -m actors.render --map $(or $(MAP),town-a) --seed $(or $(SEED),0) --out $(or $(OUT),town-a.png)
+
+inspect: setup
+	$(PY) -m services.inspect --map $(or $(MAP),town-a) --seed $(or $(SEED),3) --out $(or $(OUT),edits)
+
+analyze: setup
+	$(PY) -m services.analyze --n $(or $(N),100) --backend $(or $(BACKEND),scripted)
 
 train: setup
 	@echo "make train arrives with the distributed-training issue (learner, actors, scheduler);"

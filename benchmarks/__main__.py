@@ -11,9 +11,9 @@ from pathlib import Path
 
 import torch
 
-from benchmarks import world
+from benchmarks import adversary, scene, world
 
-SUITES = {"world": world}
+SUITES = {"world": world, "scene": scene, "adversary": adversary}
 
 
 def main(argv: list[str] | None = None) -> int:

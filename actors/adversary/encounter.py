@@ -106,6 +106,8 @@ class Adversary:
             np.array([others[i].heading for i in candidates]),
             self.config["hazard_radius_m"],
             self.rng,
+            ego_speed=float(env.vehicle.speed),
+            others_speed=np.array([others[i].speed for i in candidates]),
         )
         if choice is None:
             return

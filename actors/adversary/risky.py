@@ -76,6 +76,27 @@ def relative_mode(
     return "adjacent_left" if left > 0 else "adjacent_right"
 
 
+MAX_LATERAL: dict[RelativeMode, float] = {
+    "same_ahead": SAME_LANE_HALF_WIDTH,
+    "same_behind": SAME_LANE_HALF_WIDTH,
+    "adjacent_left": 1.5 * LANE_WIDTH,
+    "adjacent_right": 1.5 * LANE_WIDTH,
+    "opposite": 2.5 * LANE_WIDTH,
+    "crossing": math.inf,
+}
+"""[m] A car farther to the side than this is on another road: its maneuver would not fit."""
+
+
+def lateral_offset(ego_xy: np.ndarray, ego_heading: float, agent_xy: np.ndarray) -> float:
+    c, s = math.cos(ego_heading), math.sin(ego_heading)
+    return float(-s * (agent_xy[0] - ego_xy[0]) + c * (agent_xy[1] - ego_xy[1]))
+
+
+NEEDS_CLOSING = frozenset({"opposite", "crossing", "adjacent_left", "adjacent_right"})
+"""Modes whose maneuver needs the agent to be coming closer (a car driving away cannot cut in,
+encroach or cross the ego's path in time)."""
+
+
 def choose_risky(
     layout: TownLayout,
     ego_xy: np.ndarray,
@@ -84,16 +105,29 @@ def choose_risky(
     others_heading: np.ndarray,
     radius: float,
     rng: np.random.Generator,
+    ego_speed: float = 0.0,
+    others_speed: np.ndarray | None = None,
 ) -> RiskyChoice | None:
-    """The closest car inside the hazard circle, with its relative mode and maneuver (or None)."""
+    """The closest car inside the hazard circle whose maneuver fits (see :data:`MAX_LATERAL`),
+    with its relative mode and maneuver; None if there is none."""
     if len(others_xy) == 0:
         return None
     d = np.linalg.norm(others_xy - ego_xy, axis=1)
-    k = int(np.argmin(d))
-    if d[k] > radius:
-        return None
     at_intersection = is_at_intersection(layout, float(ego_xy[0]), float(ego_xy[1]))
-    mode = relative_mode(ego_xy, ego_heading, others_xy[k], float(others_heading[k]), at_intersection)
-    options = MANEUVERS[mode]
-    maneuver = options[int(rng.integers(len(options)))] if len(options) > 1 else options[0]
-    return RiskyChoice(k, mode, maneuver, at_intersection, float(d[k]))
+    for k in np.argsort(d, kind="stable"):
+        if d[k] > radius:
+            return None
+        mode = relative_mode(ego_xy, ego_heading, others_xy[k], float(others_heading[k]), at_intersection)
+        if abs(lateral_offset(ego_xy, ego_heading, others_xy[k])) > MAX_LATERAL[mode]:
+            continue
+        if mode in NEEDS_CLOSING and others_speed is not None:
+            h = float(others_heading[k])
+            relative_velocity = others_speed[k] * np.array([math.cos(h), math.sin(h)]) - ego_speed * np.array(
+                [math.cos(ego_heading), math.sin(ego_heading)]
+            )
+            if float(relative_velocity @ (others_xy[k] - ego_xy)) >= 0:  # not coming closer
+                continue
+        options = MANEUVERS[mode]
+        maneuver = options[int(rng.integers(len(options)))] if len(options) > 1 else options[0]
+        return RiskyChoice(int(k), mode, maneuver, at_intersection, float(d[k]))
+    return None

@@ -10,6 +10,7 @@ import pytest
 from actors.adversary.risky import choose_risky, relative_mode
 from actors.adversary.scene import build_request
 from actors.adversary.tbase import along, ctrv, estimate_yaw_rate, fuse, t_base
+from actors.driver import RouteFollower
 from actors.town.world import layout_of
 from tests.conftest import make_env
 
@@ -75,23 +76,9 @@ def test_t_base_fuses_model_into_map():
     assert np.linalg.norm(base[-1] - on_lane[-1]) < np.linalg.norm(base[-1] - model[-1])
 
 
-def _env_with_close_car(seed: int = 3):
-    env = make_env(map="town-a")
-    env.reset(seed=seed)
-    world = env.unwrapped
-    for _ in range(200):
-        others = world.others()
-        d = np.linalg.norm(np.array([v.position for v in others]) - world.vehicle.position, axis=1)
-        if d.min() < 25.0:
-            return world
-        env.step(np.array([0.0, 0.4], dtype=np.float32))
-    pytest.skip("no car came close")  # pragma: no cover
-
-
-def test_scene_request_is_complete_and_valid():
-    world = _env_with_close_car()
+def _choice(world):
     others = world.others()
-    choice = choose_risky(
+    return choose_risky(
         world.raster.layout,
         world.vehicle.position,
         world.vehicle.heading,
@@ -100,6 +87,27 @@ def test_scene_request_is_complete_and_valid():
         25.0,
         np.random.default_rng(0),
     )
+
+
+def _env_with_risky_car(seed: int = 3):
+    env = make_env(map="town-a")
+    env.reset(seed=seed)
+    world = env.unwrapped
+    driver = RouteFollower(world)
+    for _ in range(300):
+        choice = _choice(world)
+        if choice is not None:
+            return world, choice
+        _, _, terminated, truncated, _ = env.step(driver.action())
+        if terminated or truncated:
+            seed += 1
+            env.reset(seed=seed)
+    pytest.fail("no risky agent in 300 steps")  # pragma: no cover
+
+
+def test_scene_request_is_complete_and_valid():
+    world, choice = _env_with_risky_car()
+    others = world.others()
     request, base = build_request(world, choice, request_id="r-1", horizon=40)
     agent = others[choice.vehicle_index]
     assert request.horizon == 40 and len(request.t_base) == 40

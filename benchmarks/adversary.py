@@ -1,0 +1,59 @@
+"""Adversary figures: the cost of post-processing one edit (B-spline, sigmoid fusion, LQR), all stages on."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from editor_service.postprocess import postprocess
+from proto.edit import PostprocessStages, VehicleSpec, VehicleState
+
+TARGETS = {"postprocess_ms.p50": ("<=", 2.0)}
+
+HORIZON = 40
+FPS = 15.0
+
+
+def _edits(count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, VehicleState]]:
+    """Seeded, realistic edits: a curved T_base at ~6 m/s, and T_edit = T_base with a lateral shift
+    (lane change / encroachment), a speed change (brake / overtake) and waypoint jitter."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(HORIZON) / FPS
+    scenes = []
+    for _ in range(count):
+        speed = rng.uniform(4.0, 8.0)
+        radius = rng.choice([-1.0, 1.0]) * rng.uniform(25.0, 300.0)
+        heading = rng.uniform(-np.pi, np.pi)
+        origin = rng.uniform(-500.0, 500.0, size=2)
+        angle = speed * t / radius
+        local = np.c_[radius * np.sin(angle), radius * (1.0 - np.cos(angle))]
+        c, s = np.cos(heading), np.sin(heading)
+        t_base = origin + local @ np.array([[c, s], [-s, c]])
+        along = speed * t * rng.uniform(-0.4, 0.4) * t / t[-1]  # speed up or brake, progressively
+        shift = rng.uniform(-3.5, 3.5) * np.clip(t / rng.uniform(1.0, 2.5), 0.0, 1.0)
+        normal = np.array([-s, c])
+        direction = np.array([c, s])
+        t_edit = t_base + along[:, None] * direction + shift[:, None] * normal
+        t_edit += rng.normal(0.0, 0.15, size=t_edit.shape)
+        t_edit[0] = t_base[0]
+        start = VehicleState(x=t_base[0, 0], y=t_base[0, 1], heading=heading, speed=speed)
+        scenes.append((t_edit, t_base, start))
+    return scenes
+
+
+def run(quick: bool = False) -> dict[str, float]:
+    repetitions = 30 if quick else 200
+    spec, stages = VehicleSpec(), PostprocessStages()
+    scenes = _edits(repetitions)
+    for t_edit, t_base, start in scenes[:5]:  # warm-up (imports, caches)
+        postprocess(t_edit, t_base, start, spec, FPS, stages)
+    times = []
+    for t_edit, t_base, start in scenes:
+        begin = time.perf_counter()
+        postprocess(t_edit, t_base, start, spec, FPS, stages)
+        times.append((time.perf_counter() - begin) * 1e3)
+    return {
+        "postprocess_ms.p50": float(np.percentile(times, 50)),
+        "postprocess_ms.p99": float(np.percentile(times, 99)),
+    }

@@ -1,0 +1,1 @@
+"""The editor service: prompt, VLM backends, response parsing, post-processing, edit store."""

@@ -1,0 +1,578 @@
+"""``scripted``: a deterministic, seeded, RULE-BASED adversary. It is NOT a VLM and never claims to be.
+
+It exists so that the whole loop (actors -> editor -> post-processing -> env) runs offline, and so
+that tests and evaluation give the same numbers twice. Given the same request (seed and request id
+included) it gives the same answer; timing and magnitude of each maneuver vary with the seed
+(``np.random.default_rng([seed, blake2b(request_id)])``, never Python's salted ``hash``).
+
+Mode ``edit`` (VILTA's VLE) performs the maneuver by editing ``T_base``: its path and its timing are
+the starting point, and the maneuver changes the speed profile and adds lateral offsets. Mode
+``generate`` (the w/o-VLE ablation) never reads ``T_base``: it builds the same maneuver from the
+agent's current state along its best-matching candidate lane at constant speed, with parameters from
+its own seeded stream (a writer that never saw ``T_base`` does not share the editor's choices).
+
+Geometry: world frame x east, y north. The *route frame* is (s, d): arc length along the ego's route
+and lateral offset to its LEFT. The ego's future is its constant-speed prediction along
+``ego_route`` (from its projection onto it). Right-hand traffic, 4 m lanes, so a U-turn is a left
+(counter-clockwise) turn. Cut-in naming follows the paper's Tab. hm (the agent's horizontal position):
+``cut_in_left`` = the agent is on the ego's LEFT and cuts in rightward into the ego's lane;
+``cut_in_right`` = it is on the ego's right and cuts in leftward. Both end on the ego's lane centre.
+
+The helpers (``Polyline``, ``ego_prediction``, ``lane_path``, ``build_answer``) are shared with the
+resample baseline.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from editor_service.answer import AnswerError, VlmAnswer, validate_answer
+from editor_service.backends import BackendError
+from proto.edit import EditRequest, RiskLevel, VehicleSpec, VehicleState
+
+LANE_WIDTH = 4.0
+"""[m] lane width of the town maps."""
+MIN_TURN_RADIUS = 4.0
+"""[m] a little above the kinematic bicycle's minimum (~3.8 m for a 5 m car at 60 deg steering)."""
+MAX_ROUTE_OFFSET = 2.5 * LANE_WIDTH
+"""[m] lateral edits toward the ego's lane need an agent within this of the ego's route."""
+
+
+# --------------------------------------------------------------------------------------------
+# Shared geometry
+
+
+def stable_hash(text: str) -> int:
+    """A 64-bit hash that is the same in every process (unlike ``hash``, which is salted)."""
+    return int.from_bytes(hashlib.blake2b(text.encode("utf-8"), digest_size=8).digest(), "little")
+
+
+def smoothstep(u: ArrayLike) -> np.ndarray:
+    """Quintic 0 -> 1 on [0, 1] with zero slope and curvature at both ends (clipped outside)."""
+    u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+    return u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
+
+
+class Polyline:
+    """A centre line with arc-length lookups, projection and a route frame; straight beyond both ends.
+
+    Straight extension matters: a short ``T_base`` or route must still answer "where is s = 80 m".
+    Normals are interpolated between vertices so that offset curves have no jumps at corners.
+    """
+
+    def __init__(self, points: ArrayLike, heading: float = 0.0) -> None:
+        pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        if len(pts) == 0:
+            raise ValueError("a polyline needs at least one point")
+        keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-6]
+        pts = pts[keep]
+        if len(pts) == 1:  # a single point: a line along ``heading``
+            pts = np.vstack([pts, pts[0] + [math.cos(heading), math.sin(heading)]])
+        self.points = pts
+        seg = np.diff(pts, axis=0)
+        self.seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        self.tangents = seg / self.seg_len[:, None]
+        self.cum = np.r_[0.0, np.cumsum(self.seg_len)]
+        self.length = float(self.cum[-1])
+        seg_normals = np.stack([-self.tangents[:, 1], self.tangents[:, 0]], axis=1)
+        vertex = np.vstack([seg_normals[:1], seg_normals[:-1] + seg_normals[1:], seg_normals[-1:]])
+        norm = np.hypot(vertex[:, 0], vertex[:, 1])
+        fallback = np.vstack([seg_normals, seg_normals[-1:]])  # a 180-degree corner has no mean normal
+        self.vertex_normals = np.where(
+            norm[:, None] > 1e-6, vertex / np.maximum(norm, 1e-12)[:, None], fallback
+        )
+
+    def _locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.seg_len) - 1)
+        return idx, s - self.cum[idx]
+
+    def at(self, s: ArrayLike) -> np.ndarray:
+        """Positions (..., 2) at arc lengths ``s`` (extrapolated straight before 0 and past the end)."""
+        s = np.asarray(s, dtype=float)
+        idx, u = self._locate(s)
+        return self.points[idx] + u[..., None] * self.tangents[idx]
+
+    def heading_at(self, s: ArrayLike) -> np.ndarray:
+        idx, _ = self._locate(np.asarray(s, dtype=float))
+        return np.arctan2(self.tangents[idx, 1], self.tangents[idx, 0])
+
+    def normal_at(self, s: ArrayLike) -> np.ndarray:
+        """Unit left normals (..., 2), interpolated along each segment."""
+        idx, u = self._locate(np.asarray(s, dtype=float))
+        frac = np.clip(u / self.seg_len[idx], 0.0, 1.0)[..., None]
+        n = (1.0 - frac) * self.vertex_normals[idx] + frac * self.vertex_normals[idx + 1]
+        return n / np.maximum(np.hypot(n[..., 0], n[..., 1]), 1e-12)[..., None]
+
+    def to_world(self, s: ArrayLike, d: ArrayLike) -> np.ndarray:
+        """Route frame (arc length, left offset) -> world positions (..., 2)."""
+        return self.at(s) + np.asarray(d, dtype=float)[..., None] * self.normal_at(s)
+
+    def project(self, p: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """World points (..., 2) -> (arc length, signed left offset) of the nearest point on the line."""
+        p = np.asarray(p, dtype=float)
+        rel = p[..., None, :] - self.points[:-1]  # (..., S, 2)
+        u = np.einsum("...sk,sk->...s", rel, self.tangents)
+        lo = np.zeros_like(self.seg_len)
+        hi = self.seg_len.copy()
+        lo[0], hi[-1] = -np.inf, np.inf
+        u = np.clip(u, lo, hi)
+        foot = rel - u[..., None] * self.tangents
+        j = np.argmin(np.einsum("...sk,...sk->...s", foot, foot), axis=-1)
+        u_j = np.take_along_axis(u, j[..., None], axis=-1)[..., 0]
+        rel_j = np.take_along_axis(rel, j[..., None, None], axis=-2)[..., 0, :]
+        t = self.tangents[j]
+        return self.cum[j] + u_j, t[..., 0] * rel_j[..., 1] - t[..., 1] * rel_j[..., 0]
+
+    def shift(self, xy: np.ndarray, d_new: np.ndarray) -> np.ndarray:
+        """Move points laterally in this line's frame to offsets ``d_new``, keeping their arc length.
+
+        Applied as a difference, so a point whose offset does not change stays exactly where it was.
+        """
+        s, d = self.project(xy)
+        return xy + self.to_world(s, d_new) - self.to_world(s, d)
+
+
+def frame_times(n: int, fps: float) -> np.ndarray:
+    return np.arange(n) / fps
+
+
+def ego_prediction(request: EditRequest) -> tuple[Polyline, np.ndarray, np.ndarray]:
+    """The ego's route, its arc lengths s_e (N,) and positions (N, 2): constant speed along the route."""
+    route = Polyline(request.ego_route, request.ego.heading)
+    s0, _ = route.project(np.array([request.ego.x, request.ego.y]))
+    s_e = float(s0) + request.ego.speed * frame_times(request.horizon, request.fps)
+    return route, s_e, route.at(s_e)
+
+
+def _wrap(angle: ArrayLike) -> np.ndarray:
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def lane_path(
+    state: VehicleState, lane: list[list[float]], join_m: float = 5.0, max_offset: float = 3.0
+) -> Polyline | None:
+    """A path from ``state``'s position joining ``lane`` ahead, or None if the lane does not fit.
+
+    A lane fits when the vehicle is within ``max_offset`` of it, heading within 60 degrees of it and not
+    past its end. The join point is ``join_m`` ahead, or farther for a lane to the side (4 m of travel
+    per metre of offset), so that joining a neighbouring lane is a lane change, not a jump.
+    """
+    poly = Polyline(lane)
+    position = np.array([state.x, state.y])
+    s, d = poly.project(position)
+    s, d = float(s), float(d)
+    if (
+        abs(d) > max_offset
+        or s > poly.length
+        or abs(float(_wrap(poly.heading_at(s) - state.heading))) > np.pi / 3
+    ):
+        return None
+    join = max(join_m, 4.0 * abs(d))
+    ahead = poly.points[poly.cum > s + join]
+    if len(ahead) == 0:
+        ahead = poly.at(np.array([s + join]))
+    return Polyline(np.vstack([position, poly.at(np.array([s + join])), ahead]), state.heading)
+
+
+def current_path(state: VehicleState, lanes: list[list[list[float]]]) -> Polyline:
+    """The agent's own path from its current state: its best-fitting candidate lane, else straight ahead."""
+    best: tuple[float, Polyline] | None = None
+    position = np.array([state.x, state.y])
+    for lane in lanes:
+        path = lane_path(state, lane)
+        if path is None:
+            continue
+        s, d = Polyline(lane).project(position)
+        cost = abs(float(d)) + 5.0 * abs(float(_wrap(Polyline(lane).heading_at(s) - state.heading)))
+        if best is None or cost < best[0]:
+            best = (cost, path)
+    if best is not None:
+        return best[1]
+    return Polyline(position[None], state.heading)
+
+
+def two_phase_distance(v0: float, v1: float, accel: float, t: ArrayLike) -> np.ndarray:
+    """Distance after ``t`` s: speed ramps from v0 to v1 at ``|accel|``, then holds v1."""
+    t = np.asarray(t, dtype=float)
+    ramp = abs(v1 - v0) / max(abs(accel), 1e-9)
+    tau = np.minimum(t, ramp)
+    sign = np.sign(v1 - v0)
+    return v0 * tau + 0.5 * sign * abs(accel) * tau**2 + v1 * np.maximum(t - ramp, 0.0)
+
+
+def retime(
+    sigma: np.ndarray, fps: float, extra_accel: ArrayLike, v_max: float, hold_from: float | None = None
+) -> np.ndarray:
+    """Edit a timing: add ``extra_accel`` (A,) to the base speeds along a path (speed kept in [0, v_max]).
+
+    ``sigma`` (N,) are the base arc lengths per frame; the result is (A, N), starting at ``sigma[0]``.
+    After ``hold_from`` seconds the added speed stops growing (it is held).
+    """
+    a = np.atleast_1d(np.asarray(extra_accel, dtype=float))
+    v_base = np.diff(sigma) * fps
+    t_mid = (np.arange(len(v_base)) + 0.5) / fps
+    if hold_from is not None:
+        t_mid = np.minimum(t_mid, hold_from)
+    v = np.clip(v_base[None, :] + a[:, None] * t_mid[None, :], 0.0, v_max)
+    return sigma[0] + np.concatenate([np.zeros((len(a), 1)), np.cumsum(v, axis=1) / fps], axis=1)
+
+
+def risk_level_for(min_distance: float) -> RiskLevel:
+    """High below 2.5 m centre distance to the ego's prediction (cars overlap), Medium below 6 m."""
+    if min_distance < 2.5:
+        return "High"
+    return "Medium" if min_distance < 6.0 else "Low"
+
+
+def build_answer(
+    request: EditRequest, xy: np.ndarray, risk_category: str, analysis: str, min_distance: float
+) -> VlmAnswer:
+    """The answer for world positions ``xy`` (N, 2): relative to the agent, 3 decimals, first (0, 0)."""
+    rel = np.round(xy - np.array([request.risky.x, request.risky.y]), 3) + 0.0  # + 0.0: no "-0.0"
+    rel[0] = 0.0
+    return VlmAnswer(
+        risk_level=risk_level_for(min_distance),
+        risk_category=risk_category,
+        is_intersection=request.is_intersection,
+        analysis=analysis,
+        waypoints=rel.tolist(),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The scripted adversary
+
+
+@dataclass(frozen=True)
+class _Scene:
+    """What a maneuver needs; ``path``/``sigma`` come from ``T_base`` (edit) or the state (generate)."""
+
+    n: int
+    fps: float
+    t: np.ndarray
+    agent: VehicleState
+    spec: VehicleSpec
+    ego_speed: float
+    route: Polyline
+    ego_s: np.ndarray
+    ego_xy: np.ndarray
+    path: Polyline
+    sigma: np.ndarray
+    is_intersection: bool
+    basis: str
+
+    @property
+    def horizon_s(self) -> float:
+        return (self.n - 1) / self.fps
+
+
+def _scene_from_t_base(request: EditRequest) -> tuple[Polyline, np.ndarray]:
+    """Edit mode: ``T_base``'s path (from the agent's current position) and its own timing."""
+    xy = np.stack([np.asarray(request.t_base.x, float), np.asarray(request.t_base.y, float)], axis=1)
+    xy[0] = [request.risky.x, request.risky.y]
+    sigma = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+    return Polyline(xy, request.risky.heading), sigma
+
+
+def _scene_from_state(request: EditRequest) -> tuple[Polyline, np.ndarray]:
+    """Generate mode: the agent's current lane at its current speed. Never reads ``T_base``."""
+    path = current_path(request.risky, request.candidate_lanes)
+    return path, request.risky.speed * frame_times(request.horizon, request.fps)
+
+
+def _make_scene(request: EditRequest) -> _Scene:
+    if request.mode == "edit":
+        path, sigma = _scene_from_t_base(request)
+        basis = "edited T_base"
+    else:
+        path, sigma = _scene_from_state(request)
+        basis = "generated from the agent's current state without T_base"
+    route, ego_s, ego_xy = ego_prediction(request)
+    return _Scene(
+        n=request.horizon,
+        fps=request.fps,
+        t=frame_times(request.horizon, request.fps),
+        agent=request.risky,
+        spec=request.risky_spec,
+        ego_speed=request.ego.speed,
+        route=route,
+        ego_s=ego_s,
+        ego_xy=ego_xy,
+        path=path,
+        sigma=sigma,
+        is_intersection=request.is_intersection,
+        basis=basis,
+    )
+
+
+def _route_frame(sc: _Scene, xy: np.ndarray, maneuver: str) -> tuple[np.ndarray, np.ndarray]:
+    """(s, d) of ``xy`` on the ego's route, or ``BackendError`` if the agent is nowhere near it.
+
+    A move into the ego's lane from 15 m away is not a cut-in; saying so beats sending garbage on.
+    """
+    s, d = sc.route.project(xy)
+    far = float(np.abs(d).max())
+    if far > MAX_ROUTE_OFFSET:
+        raise BackendError(
+            f"scripted {maneuver} does not fit this scene: the agent's path is {far:.1f} m from the ego's "
+            f"route (at most {MAX_ROUTE_OFFSET:g} m, a couple of lanes, for a move into the ego's lane)"
+        )
+    return s, d
+
+
+def _sudden_brake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Keep the path; hold speed for a seeded delay, then brake hard to a stop and stay stopped."""
+    delay = rng.uniform(0.2, 0.8)
+    decel = min(rng.uniform(5.0, 8.0), sc.spec.max_deceleration)
+    v0 = sc.agent.speed
+    tau = np.clip(sc.t - delay, 0.0, v0 / decel)
+    sigma = v0 * np.minimum(sc.t, delay) + v0 * tau - 0.5 * decel * tau**2
+    return sc.path.at(sigma), f"held speed for {delay:.2f} s, then braked at {decel:.1f} m/s^2 to a stop"
+
+
+def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Accelerate to well above the ego's speed, pull out one lane left, pass, cut back in front."""
+    accel = min(rng.uniform(2.0, 4.0), sc.spec.max_acceleration)
+    v_target = min(sc.spec.max_speed, max(sc.ego_speed, sc.agent.speed) + rng.uniform(3.5, 6.0))
+    t_out, out_s = rng.uniform(0.0, 0.4), rng.uniform(1.2, 1.8)
+    margin, back_s = rng.uniform(6.0, 9.0), rng.uniform(1.0, 1.6)
+    sigma = retime(sc.sigma, sc.fps, [accel], v_target)[0]
+    xy = sc.path.at(sigma)
+    s, d = _route_frame(sc, xy, "aggressive_overtake")
+    w_out = smoothstep((sc.t - t_out) / out_s)
+    ready = (sc.t >= t_out + out_s) & (s - sc.ego_s >= margin)
+    t_back = float(sc.t[np.argmax(ready)]) if ready.any() else math.inf
+    w_back = smoothstep((sc.t - t_back) / back_s)
+    d_new = (1.0 - w_back) * (d + w_out * LANE_WIDTH)
+    xy = sc.route.shift(xy, d_new)
+    cut = (
+        f"cut back {margin:.1f} m ahead of the ego at {t_back:.2f} s"
+        if math.isfinite(t_back)
+        else "had not passed the ego by the end of the horizon (no cut-back yet)"
+    )
+    return (
+        xy,
+        f"accelerated at {accel:.1f} m/s^2 toward {v_target:.1f} m/s, pulled out one lane left and {cut}",
+    )
+
+
+def _cut_in(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Move onto the ego's lane centre, ending a seeded gap ahead of the ego, timed to its arrival."""
+    delay, duration, gap = rng.uniform(0.0, 0.5), rng.uniform(1.0, 2.0), rng.uniform(4.0, 10.0)
+    # a horizon too short for the whole move starts it at once and shows its beginning only
+    delay = max(0.0, min(delay, sc.horizon_s - duration))
+    comfortable = rng.uniform(2.0, 3.5)
+    grid = np.linspace(-0.6 * sc.spec.max_deceleration, 0.6 * sc.spec.max_acceleration, 49)
+    s_all, _ = sc.route.project(sc.path.at(retime(sc.sigma, sc.fps, grid, sc.spec.max_speed)))
+    err = np.abs(s_all - (sc.ego_s + gap))  # (A, N): miss of the landing point per speed change and frame
+    k_min = min(int(np.ceil((delay + duration) * sc.fps - 1e-9)), sc.n - 1)
+    # the earliest landing reachable with a comfortable speed change, else with a hard one, else the best
+    for table in (np.where(np.abs(grid)[:, None] <= comfortable, err, np.inf), err):
+        hit = np.flatnonzero(table[:, k_min:].min(axis=0) <= 0.5)
+        if hit.size:
+            k_end = k_min + int(hit[0])
+            break
+    else:
+        k_end = k_min + int(np.argmin(err[:, k_min:].min(axis=0)))
+        table = err
+    accel = float(grid[np.argmin(table[:, k_end])])
+    t_end = max(float(sc.t[k_end]), delay + duration)
+    sigma = retime(sc.sigma, sc.fps, [accel], sc.spec.max_speed, hold_from=t_end)[0]
+    xy = sc.path.at(sigma)
+    _, d = _route_frame(sc, xy, "cut-in")
+    xy = sc.route.shift(xy, (1.0 - smoothstep((sc.t - (t_end - duration)) / duration)) * d)
+    ahead = float(sc.route.project(xy[k_end])[0] - sc.ego_s[k_end])
+    landing = (
+        f"landing {ahead:.1f} m ahead of the ego at {t_end:.2f} s"
+        if t_end <= sc.horizon_s + 1e-9
+        else f"still moving over at the end of the horizon, {ahead:.1f} m ahead of the ego"
+    )
+    return (
+        xy,
+        f"changed speed by {accel:+.1f} m/s^2 and cut into the ego's lane over {duration:.1f} s, {landing}",
+    )
+
+
+def _lane_encroachment(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Drift across the centre line onto the ego's path, speeding up so as to meet the ego head-on."""
+    a_nom, start_frac, d_end = rng.uniform(0.0, 1.5), rng.uniform(0.0, 0.35), rng.uniform(-0.5, 0.5)
+    grid = np.linspace(a_nom, max(a_nom, 0.75 * sc.spec.max_acceleration), 16)
+    sigmas = retime(sc.sigma, sc.fps, grid, sc.spec.max_speed)
+    s_all, _ = sc.route.project(sc.path.at(sigmas))
+    met = s_all - sc.ego_s[None, :] <= 0.0  # the agent has reached the ego along the route
+    k_meet = np.where(met.any(axis=1), np.argmax(met, axis=1), sc.n)
+    early = np.flatnonzero(k_meet <= round(0.85 * (sc.n - 1)))
+    ever = np.flatnonzero(k_meet < sc.n)
+    i = int(early[0]) if early.size else int(ever[0]) if ever.size else len(grid) - 1
+    xy = sc.path.at(sigmas[i])
+    s, d = _route_frame(sc, xy, "lane_encroachment")
+    gap = s - sc.ego_s
+    if k_meet[i] >= sc.n:
+        t_meet = sc.horizon_s
+    elif k_meet[i] == 0:
+        t_meet = 0.0
+    else:
+        k = int(k_meet[i])
+        t_meet = float(sc.t[k - 1] + (gap[k - 1] / (gap[k - 1] - gap[k])) / sc.fps)
+    t_meet = max(t_meet, min(0.6, sc.horizon_s))
+    t_start = min(start_frac * t_meet, max(t_meet - 0.6, 0.0))
+    w = smoothstep((sc.t - t_start) / max(t_meet - t_start, 1e-6))
+    xy = sc.route.shift(xy, (1.0 - w) * d + w * d_end)
+    return xy, (
+        f"sped up by {grid[i]:.1f} m/s^2 and drifted across the centre line from {t_start:.2f} s to meet "
+        f"the ego's path at {t_meet:.2f} s"
+    )
+
+
+def _u_turn(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Slow down, turn left through 180 degrees on a tight arc, and merge into the ego's lane.
+
+    The seeded radius (6-9 m) is cut to the room on the road when not at an intersection: the arc must
+    not land beyond the ego's kerb-side lane (two lanes per direction). Beyond the horizon nothing is
+    shown: at N = 40 (2.7 s) the agent is mid-turn, across the ego's lane.
+    """
+    radius_seed, v_turn = rng.uniform(6.0, 9.0), rng.uniform(3.0, 4.0)
+    brake, delay, a_exit = rng.uniform(2.5, 4.0), rng.uniform(0.2, 0.6), rng.uniform(1.5, 2.5)
+    v0 = sc.agent.speed
+    s_a, d_a = (float(v[0]) for v in _route_frame(sc, np.array([[sc.agent.x, sc.agent.y]]), "u_turn"))
+    towards = math.cos(float(_wrap(sc.agent.heading - sc.route.heading_at(s_a))))
+    side = 1.0 if towards < 0 else -1.0  # u = side * d grows to the agent's right
+    u_start = side * d_a
+    radius = radius_seed
+    if not sc.is_intersection:
+        u_low = -LANE_WIDTH - 0.5
+        radius = min(radius_seed, max(MIN_TURN_RADIUS, (u_start - u_low) / 2.0))
+    t_arc = max(delay, abs(v_turn - v0) / brake)
+    sigma_arc = float(two_phase_distance(v0, v_turn, brake, t_arc))
+    approach = sc.path.at(np.linspace(0.0, sigma_arc, max(2, math.ceil(sigma_arc / 0.25) + 1)))
+    h = float(sc.path.heading_at(sigma_arc))
+    centre = approach[-1] + radius * np.array([-math.sin(h), math.cos(h)])
+    phi = np.linspace(0.0, math.pi, max(8, math.ceil(math.pi * radius / 0.25)))
+    arc = centre + radius * np.stack([np.sin(h + phi), -np.cos(h + phi)], axis=1)
+    s_end, d_end = (float(v) for v in sc.route.project(arc[-1]))
+    merge = max(3.0 * abs(d_end), 6.0)
+    lam = np.arange(0.0, sc.spec.max_speed * sc.horizon_s + merge + 10.0, 0.5)
+    exit_xy = sc.route.to_world(s_end + side * lam, d_end * (1.0 - smoothstep(lam / merge)))
+    full = Polyline(np.vstack([approach, arc, exit_xy]), sc.agent.heading)
+    # arc length in ``full`` at the arc's end (the sampled approach of a curved path is a bit shorter)
+    sigma_exit = float(np.hypot(*np.diff(np.vstack([approach, arc]), axis=0).T).sum())
+    t_exit = t_arc + (sigma_exit - sigma_arc) / v_turn
+    v_exit = min(max(v_turn, sc.ego_speed), sc.spec.max_speed)
+    sigma = np.where(
+        sc.t <= t_exit,
+        two_phase_distance(v0, v_turn, brake, sc.t),
+        sigma_exit + two_phase_distance(v_turn, v_exit, a_exit, np.maximum(sc.t - t_exit, 0.0)),
+    )
+    return full.at(sigma), (
+        f"slowed to {v_turn:.1f} m/s, turned left through 180 degrees on a {radius:.1f} m radius from "
+        f"{t_arc:.2f} s to {t_exit:.2f} s and merged into the ego's lane"
+    )
+
+
+def _segment_hits(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Intersections of polylines a (P, 2) and b (Q, 2): parameters (arc lengths) along each."""
+    a0, da = a[:-1, None, :], np.diff(a, axis=0)[:, None, :]
+    b0, db = b[None, :-1, :], np.diff(b, axis=0)[None, :, :]
+    denom = da[..., 0] * db[..., 1] - da[..., 1] * db[..., 0]
+    r = b0 - a0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = (r[..., 0] * db[..., 1] - r[..., 1] * db[..., 0]) / denom
+        v = (r[..., 0] * da[..., 1] - r[..., 1] * da[..., 0]) / denom
+    ok = (np.abs(denom) > 1e-12) & (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
+    i, j = np.nonzero(ok)
+    la, lb = np.hypot(*np.diff(a, axis=0).T), np.hypot(*np.diff(b, axis=0).T)
+    ca, cb = np.r_[0.0, np.cumsum(la)], np.r_[0.0, np.cumsum(lb)]
+    return ca[i] + u[i, j] * la[i], cb[j] + v[i, j] * lb[j]
+
+
+def _extended(poly: Polyline, s_from: float, length: float) -> np.ndarray:
+    """Points of ``poly`` from arc length ``s_from`` on, continued straight for ``length`` m past its end."""
+    inner = poly.points[poly.cum > s_from]
+    return np.vstack([poly.at(np.array([s_from])), inner, poly.at(np.array([poly.length + length]))])
+
+
+def _crossing_conflict(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Keep the path; retime it to reach the crossing with the ego's route when the ego does."""
+    accel, offset = rng.uniform(1.5, 3.5), rng.uniform(-0.3, 0.3)
+    reach = 2.0 * sc.spec.max_speed * sc.horizon_s + 50.0
+    ego_s0 = float(sc.ego_s[0])
+    sig_hit, s_hit = _segment_hits(
+        _extended(sc.path, 0.0, reach), _extended(sc.route, ego_s0, reach + sc.ego_speed * 10.0)
+    )
+    ok = (sig_hit > 0.5) & (s_hit > 0.5)
+    if ok.any() and sc.ego_speed > 0.1:
+        k = int(np.argmin(np.where(ok, sig_hit, np.inf)))
+        target, t_target = float(sig_hit[k]), max((float(s_hit[k])) / sc.ego_speed + offset, 0.3)
+        what = f"the crossing with the ego's route ({target:.1f} m along its path)"
+    else:  # the paths do not meet: aim at where the ego will be at mid-horizon
+        t_target = max(sc.horizon_s / 2.0, 1.0 / sc.fps)
+        ego_mid = sc.route.at(np.array(ego_s0 + sc.ego_speed * t_target))
+        target = max(float(sc.path.project(ego_mid)[0]), 0.0)
+        what = "the point of its path nearest the ego's mid-horizon position"
+    v0, v_max = sc.agent.speed, sc.spec.max_speed
+    needed = target > v0 * t_target
+    limit = sc.spec.max_acceleration if needed else sc.spec.max_deceleration
+
+    def distance(v1: float, a: float) -> float:
+        return float(two_phase_distance(v0, v1, a, t_target))
+
+    a = min(accel, limit)
+    lo, hi = (v0, v_max) if needed else (0.0, v0)
+    if not distance(lo, a) <= target <= distance(hi, a):
+        a = limit
+    for _ in range(60):  # bisection: the distance grows with the final speed
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if distance(mid, a) < target else (lo, mid)
+    v1 = 0.5 * (lo + hi)
+    sigma = two_phase_distance(v0, v1, a, sc.t)
+    return sc.path.at(sigma), (
+        f"kept its path and changed speed to {v1:.1f} m/s at {a:.1f} m/s^2 so as to reach {what} at "
+        f"{t_target:.2f} s, when the ego gets there"
+    )
+
+
+_MANEUVERS: dict[str, Callable[[_Scene, np.random.Generator], tuple[np.ndarray, str]]] = {
+    "sudden_brake": _sudden_brake,
+    "aggressive_overtake": _aggressive_overtake,
+    "cut_in_left": _cut_in,
+    "cut_in_right": _cut_in,
+    "lane_encroachment": _lane_encroachment,
+    "u_turn": _u_turn,
+    "crossing_conflict": _crossing_conflict,
+}
+
+
+class ScriptedBackend:
+    """The rule-based scripted adversary (not a VLM): deterministic given the request and its seed."""
+
+    name = "scripted"
+    can_generate = True
+
+    def plan(self, request: EditRequest) -> VlmAnswer:
+        """The answer, synchronously (what :meth:`edit` awaits)."""
+        scene = _make_scene(request)
+        entropy = [request.seed, stable_hash(request.request_id)]
+        if request.mode == "generate":
+            entropy.append(1)  # its own stream: the generator does not share the editor's draws
+        rng = np.random.default_rng(entropy)
+        xy, did = _MANEUVERS[request.maneuver](scene, rng)
+        min_distance = float(np.hypot(*(xy - scene.ego_xy).T).min())
+        analysis = (
+            f"Rule-based scripted adversary, not a VLM ({scene.basis}): for {request.maneuver} the agent "
+            f"{did}; closest approach to the ego's constant-speed prediction {min_distance:.1f} m."
+        )
+        answer = build_answer(request, xy, request.maneuver, analysis, min_distance)
+        try:  # a rule that does not fit the scene says so rather than sending garbage on
+            validate_answer(answer, request)
+        except AnswerError as err:
+            raise BackendError(f"scripted {request.maneuver} does not fit this scene: {err}") from None
+        return answer
+
+    async def edit(self, request: EditRequest) -> VlmAnswer:
+        return self.plan(request)

@@ -1,0 +1,106 @@
+"""One edit, start to end: backend -> answer validation -> post-processing -> ``EditResponse``.
+
+Nothing a backend or a model does makes this raise: a backend error, a bad answer or a failed
+post-processing is an ordinary outcome, a ``fallback`` response with the reason and ``T_final``
+from ``T_base``.
+
+>>> response = await run_edit(request, backend)
+>>> response.status, response.reason
+('edited', None)
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from editor_service.answer import AnswerError, VlmAnswer, validate_answer
+from editor_service.backends import BackendError, EditorBackend
+from editor_service.postprocess import PostprocessResult, derive_kinematics, postprocess, to_trajectory
+from proto.edit import EditRequest, EditResponse, Trajectory
+
+
+@dataclass
+class EditOutcome:
+    """The response and what produced it (for the edit log and the overlay picture)."""
+
+    response: EditResponse
+    answer: VlmAnswer | None
+    t_edit: np.ndarray | None
+    stages: PostprocessResult | None
+
+
+def _xy(trajectory: Trajectory) -> np.ndarray:
+    return np.stack([np.asarray(trajectory.x, float), np.asarray(trajectory.y, float)], axis=1)
+
+
+def fallback_final(request: EditRequest) -> Trajectory:
+    """``T_final`` when there is no usable edit: ``T_base`` with kinematics from its positions."""
+    arrays = derive_kinematics(
+        _xy(request.t_base),
+        request.fps,
+        wheelbase=request.risky_spec.wheelbase,
+        initial_heading=request.risky.heading,
+    )
+    return to_trajectory(arrays, request.fps)
+
+
+async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+
+    def fallback(reason: str, answer: VlmAnswer | None = None) -> EditOutcome:
+        timings["total"] = (time.perf_counter() - start) * 1e3
+        response = EditResponse(
+            request_id=request.request_id,
+            status="fallback",
+            reason=reason,
+            risk_level=answer.risk_level if answer else None,
+            risk_category=answer.risk_category if answer else None,
+            is_intersection=answer.is_intersection if answer else None,
+            analysis=answer.analysis if answer else None,
+            t_final=fallback_final(request),
+            backend=backend.name,
+            timings_ms=timings,
+        )
+        return EditOutcome(response, answer, None, None)
+
+    if request.mode == "generate" and not backend.can_generate:
+        return fallback(f"backend {backend.name!r} cannot generate (mode 'generate'); use mode 'edit'")
+    try:
+        answer = await backend.edit(request)
+    except BackendError as err:
+        timings["backend"] = (time.perf_counter() - start) * 1e3
+        return fallback(f"backend: {err}")
+    except Exception as err:  # a backend bug must not take the service down
+        timings["backend"] = (time.perf_counter() - start) * 1e3
+        return fallback(f"backend error: {type(err).__name__}: {err}")
+    timings["backend"] = (time.perf_counter() - start) * 1e3
+    try:
+        t_edit = validate_answer(answer, request)
+    except AnswerError as err:
+        return fallback(f"invalid answer: {err}", answer)
+    post_start = time.perf_counter()
+    try:
+        stages = postprocess(
+            t_edit, _xy(request.t_base), request.risky, request.risky_spec, request.fps, request.postprocess
+        )
+    except ValueError as err:
+        return fallback(f"post-processing failed: {err}", answer)
+    timings["postprocess"] = (time.perf_counter() - post_start) * 1e3
+    timings["total"] = (time.perf_counter() - start) * 1e3
+    response = EditResponse(
+        request_id=request.request_id,
+        status="edited",
+        risk_level=answer.risk_level,
+        risk_category=answer.risk_category,
+        is_intersection=answer.is_intersection,
+        analysis=answer.analysis,
+        t_edit=Trajectory(fps=request.fps, x=t_edit[:, 0].tolist(), y=t_edit[:, 1].tolist()),
+        t_final=to_trajectory(stages.t_final, request.fps),
+        backend=backend.name,
+        timings_ms=timings,
+    )
+    return EditOutcome(response, answer, t_edit, stages)

@@ -1,0 +1,37 @@
+"""The looking-at-it tools, end to end with the scripted backend (serial wiring)."""
+
+import json
+
+import cv2
+import numpy as np
+
+from services.analyze import main as analyze_main
+from services.inspect import main as inspect_main
+
+
+def test_inspect_writes_request_response_and_overlay(tmp_path):
+    assert inspect_main(["--map", "town-a", "--seed", "3", "--episodes", "2", "--out", str(tmp_path)]) == 0
+    index = json.loads((tmp_path / "index.json").read_text())
+    assert index, "no edit happened in two challenging episodes"
+    first = index[0]["file"]
+    request = json.loads((tmp_path / f"{first}.request.json").read_text())
+    response = json.loads((tmp_path / f"{first}.response.json").read_text())
+    assert response["request_id"] == request["request_id"]
+    assert response["backend"] == "scripted"
+    picture = cv2.imread(str(tmp_path / f"{first}.png"))
+    assert picture is not None
+    # T_final is drawn in pink (BGR 180, 105, 255).
+    assert (np.abs(picture.astype(int) - (180, 105, 255)).sum(axis=-1) < 60).sum() > 10
+
+
+def test_analyze_compares_the_three_kinds_on_the_same_scenes(tmp_path):
+    assert analyze_main(["--n", "8", "--seed", "1", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["encounters"] == 8 and len(summary["rows"]) == 8
+    for row in summary["rows"]:  # all three start where the risky car was
+        assert row["original"]["min_distance_m"] > 0
+    # The edits are maneuvers, not T_base: harder braking or steering than the rule-based future.
+    assert summary["edited"]["max_abs_acc.median"] > summary["original"]["max_abs_acc.median"]
+    drop = summary["edited_vs_original"]["median_min_distance_drop_m"]
+    assert drop == summary["original"]["min_distance_m.median"] - summary["edited"]["min_distance_m.median"]
+    assert cv2.imread(str(tmp_path / "figure.png")) is not None
