@@ -510,6 +510,8 @@ def _crossing_conflict(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray
         k = int(np.argmin(np.where(ok, sig_hit, np.inf)))
         target, t_target = float(sig_hit[k]), max((float(s_hit[k])) / sc.ego_speed + offset, 0.3)
         what = f"the crossing with the ego's route ({target:.1f} m along its path)"
+        # The ego gets there after the horizon: be on the crossing when the script ends, in its way.
+        t_target = min(t_target, max(sc.horizon_s - 0.2, 1.0 / sc.fps))
     else:  # the paths do not meet: aim at where the ego will be at mid-horizon
         t_target = max(sc.horizon_s / 2.0, 1.0 / sc.fps)
         ego_mid = sc.route.at(np.array(ego_s0 + sc.ego_speed * t_target))
