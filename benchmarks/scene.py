@@ -8,7 +8,6 @@ import gymnasium
 import numpy as np
 
 import actors  # noqa: F401  (registers vilta/Town-v0)
-from actors.adversary.risky import choose_risky
 from actors.adversary.scene import build_request
 from actors.driver import RouteFollower
 
@@ -28,16 +27,7 @@ def run(quick: bool = False) -> dict[str, float]:
             _, _, terminated, truncated, _ = env.step(driver.action())
             if terminated or truncated:
                 break
-            others = world.others()
-            choice = choose_risky(
-                world.raster.layout,
-                world.vehicle.position,
-                world.vehicle.heading,
-                np.array([v.position for v in others]),
-                np.array([v.heading for v in others]),
-                25.0,
-                np.random.default_rng(0),
-            )
+            choice = world.adversary.choose()
             if choice is None:
                 continue
             start = time.perf_counter()

@@ -53,6 +53,11 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+def _config(*examples: dict) -> ConfigDict:
+    """Strict models (no unknown fields, no NaN/inf) with schema examples that are valid instances."""
+    return ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": list(examples)})
+
+
 # A 1x1 black PNG: enough for the schema examples to be valid instances.
 _PNG_1PX = "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAAAAAA6fptVAAAACklEQVR4nGNgAAAAAgABSK+kcQAAAABJRU5ErkJggg=="
 _EXAMPLE_BEV = {
@@ -127,22 +132,16 @@ def check_schema_version(version: str) -> None:
 class VehicleState(_Model):
     """One vehicle now."""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {
-                    "x": 12.0,
-                    "y": -2.0,
-                    "heading": 0.0,
-                    "speed": 6.5,
-                    "length": 5.0,
-                    "width": 2.0,
-                    "lane": ["x0y0.E.out", "x1y0.W.in", 0],
-                }
-            ]
-        },
+    model_config = _config(
+        {
+            "x": 12.0,
+            "y": -2.0,
+            "heading": 0.0,
+            "speed": 6.5,
+            "length": 5.0,
+            "width": 2.0,
+            "lane": ["x0y0.E.out", "x1y0.W.in", 0],
+        }
     )
 
     x: float = Field(description="[m]")
@@ -157,20 +156,14 @@ class VehicleState(_Model):
 class VehicleSpec(_Model):
     """Kinematic limits of a vehicle (highway-env's kinematic bicycle)."""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {
-                    "max_steering_rad": 1.0472,
-                    "max_acceleration": 6.0,
-                    "max_deceleration": 8.0,
-                    "max_speed": 15.0,
-                    "wheelbase": 5.0,
-                }
-            ]
-        },
+    model_config = _config(
+        {
+            "max_steering_rad": 1.0472,
+            "max_acceleration": 6.0,
+            "max_deceleration": 8.0,
+            "max_speed": 15.0,
+            "wheelbase": 5.0,
+        }
     )
 
     max_steering_rad: float = Field(math.pi / 3, gt=0.0, le=math.pi / 2, description="[rad]")
@@ -183,20 +176,14 @@ class VehicleSpec(_Model):
 class Trajectory(_Model):
     """Frames at ``fps``: positions and, when known, heading, speed, steering and acceleration."""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {
-                    "fps": 15.0,
-                    "x": [0.0, 0.4, 0.8],
-                    "y": [0.0, 0.0, 0.0],
-                    "heading": [0.0, 0.0, 0.0],
-                    "speed": [6.0, 6.0, 6.0],
-                }
-            ]
-        },
+    model_config = _config(
+        {
+            "fps": 15.0,
+            "x": [0.0, 0.4, 0.8],
+            "y": [0.0, 0.0, 0.0],
+            "heading": [0.0, 0.0, 0.0],
+            "speed": [6.0, 6.0, 6.0],
+        }
     )
 
     fps: float = Field(gt=0.0, description="Frames per second")
@@ -223,11 +210,7 @@ class Trajectory(_Model):
 class PostprocessStages(_Model):
     """Which post-processing stages the editor runs (all off = the w/o-PP ablation)."""
 
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={"examples": [{"bspline": True, "fusion": True, "lqr": True, "fusion_m": 6.0}]},
-    )
+    model_config = _config({"bspline": True, "fusion": True, "lqr": True, "fusion_m": 6.0})
 
     bspline: bool = Field(True, description="B-spline smoothing of T_edit -> T_B")
     fusion: bool = Field(True, description="Sigmoid fusion of T_B with T_base -> T_curve")
@@ -238,9 +221,7 @@ class PostprocessStages(_Model):
 class BevImage(_Model):
     """The picture the VLM sees."""
 
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [_EXAMPLE_BEV]}
-    )
+    model_config = _config(_EXAMPLE_BEV)
 
     png_base64: str = Field(description="PNG, base64 (standard alphabet, padded)")
     scale_m_per_px: float = Field(gt=0.0)
@@ -257,9 +238,7 @@ class BevImage(_Model):
 class EditRequest(_Model):
     """A scene for the editor: edit (or generate) the risky agent's next ``horizon`` frames."""
 
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [_EXAMPLE_REQUEST]}
-    )
+    model_config = _config(_EXAMPLE_REQUEST)
 
     schema_version: str = SCHEMA_VERSION
     request_id: str = Field(min_length=1, max_length=128)
@@ -301,14 +280,8 @@ class EditRequest(_Model):
 
 
 class TokenUsage(_Model):
-    model_config = ConfigDict(
-        extra="forbid",
-        allow_inf_nan=False,
-        json_schema_extra={
-            "examples": [
-                {"prompt_tokens": 1800, "completion_tokens": 420, "total_tokens": 2220, "cost_usd": 0.0016}
-            ]
-        },
+    model_config = _config(
+        {"prompt_tokens": 1800, "completion_tokens": 420, "total_tokens": 2220, "cost_usd": 0.0016}
     )
 
     prompt_tokens: int = Field(0, ge=0)
@@ -320,9 +293,7 @@ class TokenUsage(_Model):
 class EditResponse(_Model):
     """The editor's answer. ``T_final`` is always there (from ``T_base`` on a fallback)."""
 
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [_EXAMPLE_RESPONSE]}
-    )
+    model_config = _config(_EXAMPLE_RESPONSE)
 
     schema_version: str = SCHEMA_VERSION
     request_id: str

@@ -73,9 +73,24 @@ def features(xy: np.ndarray, fps: float, heading: float) -> dict[str, float]:
     }
 
 
-def collect(n: int, map_name: str, seed: int, backend_name: str, horizon: int = 40) -> list[dict]:
+def collect(
+    n: int,
+    map_name: str,
+    seed: int,
+    backend_name: str,
+    horizon: int = 40,
+    radius: float = 25.0,
+    fusion: bool = True,
+) -> list[dict]:
     env = gymnasium.make(
-        "vilta/Town-v0", config={"map": map_name, "max_encounters": 1, "edit_horizon": horizon}
+        "vilta/Town-v0",
+        config={
+            "map": map_name,
+            "max_encounters": 1,
+            "edit_horizon": horizon,
+            "hazard_radius_m": radius,
+            "postprocess_fusion": fusion,
+        },
     )
     world = env.unwrapped
     fps = world.config["simulation_frequency"]
@@ -200,11 +215,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backend", default="scripted")
     parser.add_argument("--horizon", type=int, default=40, help="edit horizon N [frames]")
+    parser.add_argument("--radius", type=float, default=25.0, help="hazard circle radius [m]")
+    parser.add_argument("--no-fusion", action="store_true", help="switch the sigmoid fusion stage off")
     parser.add_argument("--out", default="reports/trajectory_analysis")
     args = parser.parse_args(argv)
     if args.n < 2:
         parser.error("--n must be at least 2")
-    rows = collect(args.n, args.map, args.seed, args.backend, args.horizon)
+    rows = collect(
+        args.n, args.map, args.seed, args.backend, args.horizon, args.radius, fusion=not args.no_fusion
+    )
     if len(rows) < 2:
         print("too few encounters happened; try another --seed", file=sys.stderr)
         return 1

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from actors.adversary.risky import choose_risky
+from actors.adversary.risky import RiskyChoice, choose_risky
 from actors.adversary.scene import build_request
 from proto.edit import EditResponse, EditSource, PostprocessStages, Trajectory
 
@@ -92,26 +92,10 @@ class Adversary:
         now = env.steps / env.config["simulation_frequency"]
         if now < self.cooldown_until or len(self.events) >= self.config["max_encounters"]:
             return
-        others = env.others()
-        if not others:
-            return
-        candidates = [i for i, v in enumerate(others) if hasattr(v, "drive_script") and not v.crashed]
-        if not candidates:
-            return
-        choice = choose_risky(
-            env.raster.layout,
-            env.vehicle.position,
-            env.vehicle.heading,
-            np.array([others[i].position for i in candidates]),
-            np.array([others[i].heading for i in candidates]),
-            self.config["hazard_radius_m"],
-            self.rng,
-            ego_speed=float(env.vehicle.speed),
-            others_speed=np.array([others[i].speed for i in candidates]),
-        )
+        choice = self.choose()
         if choice is None:
             return
-        choice = replace(choice, vehicle_index=candidates[choice.vehicle_index])
+        others = env.others()
         agent = others[choice.vehicle_index]
         request_id = f"{self.actor_id}/{env.episode.episode_id}/enc-{len(self.events)}"
         request, _ = build_request(
@@ -149,6 +133,29 @@ class Adversary:
         self.events.append(self.active)
 
     _no_answer_reason: str | None = None
+
+    def choose(self) -> RiskyChoice | None:
+        """The risky agent now (an index into ``env.others()``), or None: the closest car inside the
+        hazard circle whose maneuver fits, among the cars that can drive a script."""
+        env = self.env
+        others = env.others()
+        candidates = [i for i, v in enumerate(others) if hasattr(v, "drive_script") and not v.crashed]
+        if not candidates:
+            return None
+        choice = choose_risky(
+            env.raster.layout,
+            env.vehicle.position,
+            env.vehicle.heading,
+            np.array([others[i].position for i in candidates]),
+            np.array([others[i].heading for i in candidates]),
+            self.config["hazard_radius_m"],
+            self.rng,
+            ego_speed=float(env.vehicle.speed),
+            others_speed=np.array([others[i].speed for i in candidates]),
+        )
+        if choice is None:
+            return None
+        return replace(choice, vehicle_index=candidates[choice.vehicle_index])
 
     def _ask(self, request) -> tuple[EditResponse | None, float]:
         """Submit and wait (the frame is frozen meanwhile) until the answer or the deadline."""

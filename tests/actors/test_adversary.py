@@ -76,26 +76,13 @@ def test_t_base_fuses_model_into_map():
     assert np.linalg.norm(base[-1] - on_lane[-1]) < np.linalg.norm(base[-1] - model[-1])
 
 
-def _choice(world):
-    others = world.others()
-    return choose_risky(
-        world.raster.layout,
-        world.vehicle.position,
-        world.vehicle.heading,
-        np.array([v.position for v in others]),
-        np.array([v.heading for v in others]),
-        25.0,
-        np.random.default_rng(0),
-    )
-
-
 def _env_with_risky_car(seed: int = 3):
     env = make_env(map="town-a")
     env.reset(seed=seed)
     world = env.unwrapped
     driver = RouteFollower(world)
     for _ in range(300):
-        choice = _choice(world)
+        choice = world.adversary.choose()
         if choice is not None:
             return world, choice
         _, _, terminated, truncated, _ = env.step(driver.action())
