@@ -78,7 +78,7 @@ def collect(
     map_name: str,
     seed: int,
     backend_name: str,
-    horizon: int = 40,
+    horizon: int = 60,
     radius: float = 25.0,
     fusion: bool = True,
 ) -> list[dict]:
@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--map", default="town-a", choices=sorted(MAPS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backend", default="scripted")
-    parser.add_argument("--horizon", type=int, default=40, help="edit horizon N [frames]")
+    parser.add_argument("--horizon", type=int, default=60, help="edit horizon N [frames] (the env's default)")
     parser.add_argument("--radius", type=float, default=25.0, help="hazard circle radius [m]")
     parser.add_argument("--no-fusion", action="store_true", help="switch the sigmoid fusion stage off")
     parser.add_argument("--out", default="reports/trajectory_analysis")

@@ -23,11 +23,13 @@ import numpy as np
 
 from actors.adversary.risky import RiskyChoice, choose_risky
 from actors.adversary.scene import build_request
+from actors.adversary.tbase import lane_path, route_lanes
 from proto.edit import EditResponse, EditSource, PostprocessStages, Trajectory
 
 ADVERSARY_DEFAULTS = {
     "hazard_radius_m": 25.0,  # a car inside this circle around the ego can become the risky agent
-    "edit_horizon": 40,  # N frames of the edited future (at the simulation rate)
+    "edit_horizon": 60,  # N frames of the edited future at the simulation rate: 4 s at 15 Hz (the
+    # paper's sample has 40; at town speeds a crossing or a cut-in triggered 25 m away needs ~4 s)
     "edit_mode": "edit",  # "edit" (VILTA) or "generate" (the w/o-VLE ablation)
     "edit_deadline_s": 30.0,  # wall-clock wait for an answer before falling back (reason "late")
     "encounter_cooldown_s": 6.0,  # simulated time between the end of one encounter and the next
@@ -152,10 +154,31 @@ class Adversary:
             self.rng,
             ego_speed=float(env.vehicle.speed),
             others_speed=np.array([others[i].speed for i in candidates]),
+            fits=lambda k, mode: self._path_fits(others[candidates[k]], mode),
         )
         if choice is None:
             return None
         return replace(choice, vehicle_index=candidates[choice.vehicle_index])
+
+    CROSSING_DISTANCE = 3.0
+    """[m] A crossing agent's lane path must come this close to the ego's route ahead."""
+    ROUTE_OFFSET = 10.0
+    """[m] An oncoming or adjacent agent's lane path must stay this close to the ego's route."""
+
+    def _path_fits(self, agent, mode: str) -> bool:
+        """Does the agent's lane path ahead meet (crossing) or run along (others) the ego's route?"""
+        if mode in ("same_ahead", "same_behind"):
+            return True
+        env = self.env
+        horizon_s = self.config["edit_horizon"] / env.config["simulation_frequency"]
+        length = max(agent.speed, 3.0) * horizon_s + 10.0
+        lanes = route_lanes(env.road.network, agent.lane_index, getattr(agent, "route", None))
+        path = lane_path(env.road.network, lanes, agent.position, length)
+        route = env.route.points[env.route._cursor : env.route._cursor + 60]
+        d = np.sqrt(np.min(np.sum((path[:, None, :] - route[None, :, :]) ** 2, axis=-1), axis=1))
+        if mode == "crossing":
+            return bool(d.min() <= self.CROSSING_DISTANCE)
+        return bool(d.max() <= self.ROUTE_OFFSET)
 
     def _ask(self, request) -> tuple[EditResponse | None, float]:
         """Submit and wait (the frame is frozen meanwhile) until the answer or the deadline."""

@@ -17,6 +17,7 @@ meets the ego's route to the ego's arrival.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,9 +108,10 @@ def choose_risky(
     rng: np.random.Generator,
     ego_speed: float = 0.0,
     others_speed: np.ndarray | None = None,
+    fits: Callable[[int, RelativeMode], bool] | None = None,
 ) -> RiskyChoice | None:
-    """The closest car inside the hazard circle whose maneuver fits (see :data:`MAX_LATERAL`),
-    with its relative mode and maneuver; None if there is none."""
+    """The closest car inside the hazard circle whose maneuver fits (see :data:`MAX_LATERAL`, and
+    ``fits(k, mode)``, a check of the scene), with its relative mode and maneuver; None if none."""
     if len(others_xy) == 0:
         return None
     d = np.linalg.norm(others_xy - ego_xy, axis=1)
@@ -127,6 +129,8 @@ def choose_risky(
             )
             if float(relative_velocity @ (others_xy[k] - ego_xy)) >= 0:  # not coming closer
                 continue
+        if fits is not None and not fits(int(k), mode):
+            continue
         options = MANEUVERS[mode]
         maneuver = options[int(rng.integers(len(options)))] if len(options) > 1 else options[0]
         return RiskyChoice(int(k), mode, maneuver, at_intersection, float(d[k]))

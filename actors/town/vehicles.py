@@ -96,9 +96,11 @@ class TownCar(CrashRecordMixin, IDMVehicle):
         return -self.COMFORT_ACC_MAX * (gap / max(distance, 0.01)) ** 2
 
     def step(self, dt: float) -> None:
-        if self.scripted is not None and not self.crashed:
-            self._replay_frame(dt)
-            return
+        if self.scripted is not None:
+            if not self.crashed:
+                self._replay_frame(dt)
+                return
+            self.scripted = None  # a crashed car's script is over; it stops as crashed cars do
         # Stock IDM cars reverse a little when told to stop (target speed 0); town cars stop.
         self.clip_actions()
         if self.speed + self.action["acceleration"] * dt < 0:

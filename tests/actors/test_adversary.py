@@ -81,7 +81,7 @@ def _env_with_risky_car(seed: int = 3):
     env.reset(seed=seed)
     world = env.unwrapped
     driver = RouteFollower(world)
-    for _ in range(300):
+    for _ in range(1500):
         choice = world.adversary.choose()
         if choice is not None:
             return world, choice
@@ -89,7 +89,7 @@ def _env_with_risky_car(seed: int = 3):
         if terminated or truncated:
             seed += 1
             env.reset(seed=seed)
-    pytest.fail("no risky agent in 300 steps")  # pragma: no cover
+    pytest.fail("no risky agent in 1500 steps")  # pragma: no cover
 
 
 def test_scene_request_is_complete_and_valid():

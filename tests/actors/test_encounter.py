@@ -74,7 +74,8 @@ def test_risky_car_returns_to_traffic_after_its_script():
     env, world = _challenging_env(None, encounter_cooldown_s=1000.0)
     info = _drive(env, world)
     risky = next(v for v in world.road.vehicles if v.vehicle_id == info["adversary_events"][0]["risky_id"])
-    for _ in range(20):  # 40 frames at 15 Hz last under 3 s = 15 policy steps
+    world.vehicle.collidable = False  # this test is about the script's end, not a crash
+    for _ in range(25):  # 60 frames at 15 Hz last 4 s = 20 policy steps
         env.step(np.array([0.0, 0.0], dtype=np.float32))
     assert risky.scripted is None and risky.obeys_rules and world.risky_vehicle is None
     assert risky.route and len(risky.route) >= 2
