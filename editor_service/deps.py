@@ -1,0 +1,49 @@
+"""Typed dependencies of the routes."""
+
+from __future__ import annotations
+
+import hmac
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Header, HTTPException, Request, status
+
+from editor_service.backends import EditorBackend
+from editor_service.metrics import EditorMetrics
+from editor_service.settings import EditorSettings
+from editor_service.store import EditStore
+
+
+@dataclass
+class EditorState:
+    """Everything the routes share, built by the app's lifespan."""
+
+    settings: EditorSettings
+    backend: EditorBackend
+    store: EditStore
+    metrics: EditorMetrics
+
+
+def get_state(request: Request) -> EditorState:
+    return request.app.state.editor
+
+
+State = Annotated[EditorState, Depends(get_state)]
+
+
+def require_token(state: State, authorization: Annotated[str | None, Header()] = None) -> None:
+    """With ``VILTA_API_TOKEN`` set: ``Authorization: Bearer <token>``, compared in constant time."""
+    token = state.settings.api_token
+    if token is None:
+        return
+    expected = f"Bearer {token.get_secret_value()}".encode()
+    if authorization is None or not hmac.compare_digest(authorization.encode(), expected):
+        state.metrics.rejected.labels("unauthorized").inc()
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail="missing or wrong token: send 'Authorization: Bearer <VILTA_API_TOKEN>'",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+
+
+Authorized = Annotated[None, Depends(require_token)]

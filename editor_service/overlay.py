@@ -1,0 +1,68 @@
+"""The overlay picture of an edit (paper Fig. 4 style), drawn on the request's own BEV image.
+
+``T_base`` cyan, ``T_edit`` red, ``T_B`` green, ``T_curve`` yellow, ``T_final`` pink.
+"""
+
+from __future__ import annotations
+
+import base64
+
+import cv2
+import numpy as np
+
+from editor_service.pipeline import EditOutcome
+from proto.edit import BevImage, EditRequest
+
+COLOURS = {  # BGR
+    "t_base": (255, 255, 0),
+    "t_edit": (0, 0, 255),
+    "t_b": (0, 255, 0),
+    "t_curve": (0, 255, 255),
+    "t_final": (180, 105, 255),
+}
+
+
+def decode_png(bev: BevImage) -> np.ndarray:
+    """The BEV as a BGR image; ``ValueError`` naming the problem if it is not base64 PNG."""
+    try:
+        data = base64.b64decode(bev.png_base64, validate=True)
+    except ValueError as err:
+        raise ValueError(f"bev.png_base64 is not valid base64: {err}") from None
+    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+        raise ValueError("bev.png_base64 does not hold a PNG image (wrong signature)")
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError("bev.png_base64 holds a PNG that cannot be decoded")
+    return image
+
+
+def _to_px(bev: BevImage, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    col = (xy[:, 0] - bev.centre_x) / bev.scale_m_per_px + w / 2
+    row = h / 2 - (xy[:, 1] - bev.centre_y) / bev.scale_m_per_px
+    return np.round(np.stack([col, row], axis=1) * 4).astype(np.int32)
+
+
+def overlay_png(request: EditRequest, outcome: EditOutcome) -> bytes:
+    image = decode_png(request.bev).copy()
+    paths = [("t_base", np.stack([request.t_base.x, request.t_base.y], axis=1))]
+    if outcome.t_edit is not None:
+        paths.append(("t_edit", outcome.t_edit))
+    if outcome.stages is not None:
+        paths += [("t_b", outcome.stages.t_b), ("t_curve", outcome.stages.t_curve)]
+    final = outcome.response.t_final
+    paths.append(("t_final", np.stack([final.x, final.y], axis=1)))
+    for name, xy in paths:
+        cv2.polylines(
+            image,
+            [_to_px(request.bev, image, np.asarray(xy, float))],
+            False,
+            COLOURS[name],
+            2,
+            cv2.LINE_AA,
+            shift=2,
+        )
+    ok, data = cv2.imencode(".png", image)
+    if not ok:  # pragma: no cover
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()

@@ -1,0 +1,1 @@
+"""Routes by resource: ``edits`` (POST /edit, GET /edits/...) and ``health`` (probes, metrics)."""

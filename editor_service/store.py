@@ -1,0 +1,49 @@
+"""Recent edits in memory (for ``GET /edits/{id}``) and the JSONL edit log."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+from editor_service.pipeline import EditOutcome
+from proto.edit import EditRequest
+
+
+@dataclass
+class StoredEdit:
+    request: EditRequest
+    outcome: EditOutcome
+
+
+class EditStore:
+    """The last ``keep`` edits by request id, and an append-only JSONL log when a path is given."""
+
+    def __init__(self, keep: int = 1000, log_path: Path | None = None) -> None:
+        self.keep = keep
+        self.log_path = log_path
+        self._edits: OrderedDict[str, StoredEdit] = OrderedDict()
+        self._lock = threading.Lock()
+        if log_path is not None:
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+
+    def add(self, request: EditRequest, outcome: EditOutcome) -> None:
+        with self._lock:
+            self._edits[request.request_id] = StoredEdit(request, outcome)
+            self._edits.move_to_end(request.request_id)
+            while len(self._edits) > self.keep:
+                self._edits.popitem(last=False)
+            if self.log_path is not None:
+                record = {
+                    "request": request.model_dump(mode="json"),
+                    "answer": outcome.answer.model_dump(mode="json") if outcome.answer else None,
+                    "response": outcome.response.model_dump(mode="json"),
+                }
+                with self.log_path.open("a", encoding="utf-8") as log:
+                    log.write(json.dumps(record) + "\n")
+
+    def get(self, request_id: str) -> StoredEdit | None:
+        with self._lock:
+            return self._edits.get(request_id)

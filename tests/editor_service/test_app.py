@@ -1,0 +1,119 @@
+"""The editor service over REST, on a real uvicorn server on loopback."""
+
+import base64
+import json
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from editor_service.app import create_app
+from editor_service.settings import EditorSettings
+from proto.edit import EditRequest
+from tests.editor_service.server import serve
+from tests.editor_service.test_backends import make_request
+
+PNG = base64.b64encode(cv2.imencode(".png", np.full((64, 64, 3), 128, np.uint8))[1].tobytes()).decode()
+
+
+def _body(**changes) -> dict:
+    request = make_request("same_ahead", "sudden_brake")
+    data = request.model_dump(mode="json")
+    data["bev"] = data["bev"] | {"png_base64": PNG, "width_px": 64, "height_px": 64}
+    data["request_id"] = changes.pop("request_id", "req-1")
+    return data | changes
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    log = tmp_path_factory.mktemp("log") / "edits.jsonl"
+    settings = EditorSettings(VILTA_EDIT_LOG=log, VILTA_MAX_BODY_BYTES=512 * 1024)
+    with serve(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+        yield client, log
+
+
+def test_edit_round_trip_and_stored_views(service):
+    client, log = service
+    response = client.post("/edit", json=_body(request_id="rt-1"))
+    assert response.status_code == 200, response.text
+    answer = response.json()
+    assert answer["status"] == "edited" and answer["backend"] == "scripted"
+    assert len(answer["t_final"]["x"]) == _body()["horizon"]
+    stored = client.get("/edits/rt-1").json()
+    assert stored["response"]["request_id"] == "rt-1" and "png_base64" not in stored["request"]["bev"]
+    picture = client.get("/edits/rt-1.png")
+    assert picture.headers["content-type"] == "image/png"
+    assert cv2.imdecode(np.frombuffer(picture.content, np.uint8), cv2.IMREAD_COLOR) is not None
+    record = json.loads(log.read_text().splitlines()[-1])
+    assert record["request"]["request_id"] == "rt-1" and record["answer"]["waypoints"]
+    assert client.get("/edits/nope").status_code == 404
+
+
+def test_probes_and_metrics(service):
+    client, _ = service
+    assert client.get("/healthz").json() == {"status": "ok"}
+    ready = client.get("/readyz").json()
+    assert ready["ready"] is True and ready["backend"] == "scripted"
+    client.post("/edit", json=_body(request_id="m-1"))
+    text = client.get("/metrics").text
+    assert 'vilta_edits_total{backend="scripted",status="edited"}' in text
+    assert "vilta_backend_latency_seconds_bucket" in text
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"horizon": "many"}, "horizon"),
+        ({"maneuver": "barrel_roll"}, "maneuver"),
+        ({"fps": -1}, "fps"),
+    ],
+)
+def test_invalid_bodies_are_422_naming_the_field(service, change, field):
+    client, _ = service
+    response = client.post("/edit", json=_body(**change))
+    assert response.status_code == 422
+    assert field in json.dumps(response.json()["detail"])
+
+
+def test_bad_images_and_versions_are_422(service):
+    client, _ = service
+    bad_b64 = _body()
+    bad_b64["bev"]["png_base64"] = "not base64!!"
+    response = client.post("/edit", json=bad_b64)
+    assert response.status_code == 422 and "base64" in response.text
+    not_png = _body()
+    not_png["bev"]["png_base64"] = base64.b64encode(b"GIF89a" + b"\0" * 20).decode()
+    response = client.post("/edit", json=not_png)
+    assert response.status_code == 422 and "PNG" in response.text
+    response = client.post("/edit", json=_body(schema_version="2.0"))
+    assert response.status_code == 422 and "'1.0'" in response.text
+
+
+def test_oversized_and_garbage_bodies(service):
+    client, _ = service
+    big = client.post(
+        "/edit", content=b"{" + b" " * (600 * 1024) + b"}", headers={"content-type": "application/json"}
+    )
+    assert big.status_code == 413 and "limit" in big.text
+    garbage = client.post("/edit", content=b"\xff\x00 not json", headers={"content-type": "application/json"})
+    assert garbage.status_code == 400 and "parsing the body" in garbage.text
+
+
+def test_token_is_required_when_set():
+    settings = EditorSettings(VILTA_API_TOKEN="s3cret-token")
+    with serve(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+        assert client.post("/edit", json=_body()).status_code == 401
+        wrong = client.post("/edit", json=_body(), headers={"Authorization": "Bearer nope"})
+        assert wrong.status_code == 401 and "s3cret" not in wrong.text
+        ok = client.post("/edit", json=_body(), headers={"Authorization": "Bearer s3cret-token"})
+        assert ok.status_code == 200
+        assert client.get("/edits/req-1").status_code == 401
+        assert client.get("/healthz").status_code == 200
+
+
+def test_the_openapi_document_describes_edit(service):
+    client, _ = service
+    spec = client.get("/openapi.json").json()
+    assert "/edit" in spec["paths"] and "EditRequest" in json.dumps(spec)
+    assert EditRequest.model_json_schema()["examples"]
