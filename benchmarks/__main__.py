@@ -11,9 +11,9 @@ from pathlib import Path
 
 import torch
 
-from benchmarks import adversary, scene, world
+from benchmarks import adversary, editor, scene, world
 
-SUITES = {"world": world, "scene": scene, "adversary": adversary}
+SUITES = {"world": world, "scene": scene, "adversary": adversary, "editor": editor}
 
 
 def main(argv: list[str] | None = None) -> int:
