@@ -73,6 +73,41 @@ class _TooLarge(Exception):
     pass
 
 
+def build_backend(settings: EditorSettings, client: httpx.AsyncClient):
+    """The configured backend; a missing key or an unavailable backend is a clear start-up error."""
+    common = {
+        "timeout_s": settings.vlm_timeout_s,
+        "retries": settings.vlm_retries,
+        "concurrency": settings.vlm_concurrency,
+    }
+    if settings.backend == "gemini":
+        if settings.gemini_api_key is None:
+            raise ValueError("VILTA_EDITOR_BACKEND=gemini needs GEMINI_API_KEY")
+        return make_backend(
+            "gemini",
+            client=client,
+            api_key=settings.gemini_api_key.get_secret_value(),
+            base_url=settings.gemini_url,
+            model=settings.vlm_model,
+            **common,
+        )
+    if settings.backend == "openai":
+        key = settings.openai_api_key.get_secret_value() if settings.openai_api_key else None
+        return make_backend(
+            "openai",
+            client=client,
+            api_key=key,
+            base_url=settings.openai_url,
+            model=settings.vlm_model,
+            **common,
+        )
+    if settings.backend == "replay":
+        raise ValueError(
+            "VILTA_EDITOR_BACKEND=replay is not built yet; use scripted, resample, gemini or openai"
+        )
+    return make_backend(settings.backend)
+
+
 def create_app(settings: EditorSettings | None = None) -> FastAPI:
     settings = settings or EditorSettings()
 
@@ -82,7 +117,7 @@ def create_app(settings: EditorSettings | None = None) -> FastAPI:
             app.state.http = client
             app.state.editor = EditorState(
                 settings=settings,
-                backend=make_backend(settings.backend),
+                backend=build_backend(settings, client),
                 store=EditStore(settings.keep_edits, settings.edit_log),
                 metrics=EditorMetrics(),
             )

@@ -91,6 +91,7 @@ async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
         return fallback(f"post-processing failed: {err}", answer)
     timings["postprocess"] = (time.perf_counter() - post_start) * 1e3
     timings["total"] = (time.perf_counter() - start) * 1e3
+    usage_for = getattr(backend, "usage_for", None)  # VLM backends count tokens per request
     response = EditResponse(
         request_id=request.request_id,
         status="edited",
@@ -102,5 +103,6 @@ async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
         t_final=to_trajectory(stages.t_final, request.fps),
         backend=backend.name,
         timings_ms=timings,
+        usage=usage_for(request.request_id) if usage_for else None,
     )
     return EditOutcome(response, answer, t_edit, stages)

@@ -49,7 +49,24 @@ def _resample() -> type:
     return ResampleBackend
 
 
-_FACTORIES: dict[str, Callable[[], type]] = {"scripted": _scripted, "resample": _resample}
+def _gemini() -> type:
+    from editor_service.backends.gemini import GeminiBackend
+
+    return GeminiBackend
+
+
+def _openai() -> type:
+    from editor_service.backends.openai_compat import OpenAIBackend
+
+    return OpenAIBackend
+
+
+_FACTORIES: dict[str, Callable[[], type]] = {
+    "scripted": _scripted,
+    "resample": _resample,
+    "gemini": _gemini,
+    "openai": _openai,
+}
 BACKEND_NAMES: tuple[str, ...] = tuple(sorted(_FACTORIES))
 
 

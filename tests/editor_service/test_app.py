@@ -117,3 +117,38 @@ def test_the_openapi_document_describes_edit(service):
     spec = client.get("/openapi.json").json()
     assert "/edit" in spec["paths"] and "EditRequest" in json.dumps(spec)
     assert EditRequest.model_json_schema()["examples"]
+
+
+def _vlm_body(n: int) -> dict:
+    request = make_request("same_ahead", "sudden_brake", horizon=n)
+    data = request.model_dump(mode="json")
+    data["bev"] = data["bev"] | {"png_base64": PNG, "width_px": 64, "height_px": 64}
+    return data | {"request_id": "vlm-1"}
+
+
+def test_service_with_gemini_against_a_local_gemini_server():
+    from tests.editor_service.fake_vlm import FakeVlmServer, gemini_ok
+    from tests.editor_service.test_vlm_backends import answer_dict
+
+    n = 12
+    good = json.dumps(answer_dict(n))
+    replies = [gemini_ok(good, usage=(1500, 300)), gemini_ok("the road is nice"), gemini_ok("still no JSON")]
+    with FakeVlmServer(replies) as fake:
+        settings = EditorSettings(
+            VILTA_EDITOR_BACKEND="gemini",
+            GEMINI_API_KEY="key-never-shown",
+            VILTA_GEMINI_URL=fake.url,
+            VILTA_VLM_RETRIES=0,
+        )
+        with serve(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+            edited = client.post("/edit", json=_vlm_body(n))
+            assert edited.status_code == 200, edited.text
+            assert edited.json()["status"] == "edited" and edited.json()["backend"] == "gemini"
+            assert edited.json()["usage"]["prompt_tokens"] == 1500
+            # Garbage twice (the answer and its one repair): a fallback with the reason, not a 5xx.
+            fallback = client.post("/edit", json=_vlm_body(n) | {"request_id": "vlm-2"})
+            assert fallback.status_code == 200
+            assert fallback.json()["status"] == "fallback" and "JSON" in fallback.json()["reason"]
+            assert "key-never-shown" not in fallback.text
+            assert "key-never-shown" not in client.get("/metrics").text
+        assert fake.calls[0].path.endswith("/v1beta/models/gemini-2.5-flash:generateContent")

@@ -456,8 +456,8 @@ def test_resample_is_fast() -> None:
 
 
 def test_make_backend_builds_backends_by_name() -> None:
-    assert BACKEND_NAMES == ("resample", "scripted")
-    built = {name: make_backend(name) for name in BACKEND_NAMES}
+    assert BACKEND_NAMES == ("gemini", "openai", "resample", "scripted")
+    built = {name: make_backend(name) for name in ("resample", "scripted")}  # the offline ones
     assert isinstance(built["scripted"], ScriptedBackend) and built["scripted"].can_generate
     assert isinstance(built["resample"], ResampleBackend) and not built["resample"].can_generate
     for name, backend in built.items():
@@ -467,7 +467,10 @@ def test_make_backend_builds_backends_by_name() -> None:
 
 
 def test_make_backend_names_the_allowed_backends() -> None:
-    with pytest.raises(ValueError, match=r"unknown editor backend 'gemma'; allowed: 'resample', 'scripted'"):
+    with pytest.raises(
+        ValueError,
+        match=r"unknown editor backend 'gemma'; allowed: 'gemini', 'openai', 'resample', 'scripted'",
+    ):
         make_backend("gemma")
     with pytest.raises(ValueError, match=r"'scripted' does not take options \['temperature'\]"):
         make_backend("scripted", temperature=0.2)

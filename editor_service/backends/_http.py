@@ -1,0 +1,262 @@
+"""What the HTTP VLM backends share: the retrying POST, error reading, redaction and the edit loop.
+
+Retry policy: 429, 500, 503, 504, timeouts and connection errors are retried up to ``retries`` times
+with exponential backoff and full jitter, or after the server's own delay when it gives one
+(``Retry-After`` / ``retry-after-ms`` headers, or a ``google.rpc.RetryInfo`` ``retryDelay`` such as
+``"3s"`` in the error body). Every other status fails at once with a :class:`BackendError` that names
+the status and the server's message. No message or log ever contains the API key.
+
+The edit loop (:meth:`HttpVlmBackend.edit`): prompt -> model -> :func:`parse_answer` ->
+:func:`validate_answer`; on a bad answer ONE repair call follows with :func:`repair_prompt` appended.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import email.utils
+import logging
+import random
+import time
+from abc import ABC, abstractmethod
+from collections import OrderedDict
+from typing import Any
+
+import httpx
+
+from editor_service.answer import AnswerError, VlmAnswer, validate_answer
+from editor_service.backends import BackendError
+from editor_service.parse import parse_answer
+from editor_service.prompt import build_prompt, repair_prompt
+from proto.edit import EditRequest, TokenUsage
+
+log = logging.getLogger(__name__)
+
+RETRYABLE_STATUS = frozenset({429, 500, 503, 504})
+MAX_DELAY_S = 60.0
+"""[s] no single wait is longer than this, whatever the server asks."""
+
+
+def redact(text: str, secret: str | None) -> str:
+    """``text`` with ``secret`` replaced by ``***`` (no-op without a secret)."""
+    return text.replace(secret, "***") if secret else text
+
+
+def _parse_duration(value: Any) -> float | None:
+    """``"3s"``, ``"1.5s"``, ``3`` or ``{"seconds": 3, "nanos": ...}`` -> seconds."""
+    try:
+        if isinstance(value, int | float):
+            return float(value)
+        if isinstance(value, str):
+            return float(value.strip().removesuffix("s"))
+        if isinstance(value, dict):
+            return float(value.get("seconds", 0)) + float(value.get("nanos", 0)) / 1e9
+    except ValueError:
+        return None
+    return None
+
+
+def server_retry_delay(response: httpx.Response, body: Any) -> float | None:
+    """The delay the server asks for, in seconds, or ``None``."""
+    ms = response.headers.get("retry-after-ms")
+    if ms:
+        try:
+            return float(ms) / 1e3
+        except ValueError:
+            pass
+    after = response.headers.get("retry-after")
+    if after:
+        try:
+            return max(0.0, float(after))
+        except ValueError:
+            try:
+                when = email.utils.parsedate_to_datetime(after)
+                return max(0.0, when.timestamp() - time.time())
+            except (TypeError, ValueError):
+                pass
+    error = body.get("error") if isinstance(body, dict) else None
+    details = error.get("details") if isinstance(error, dict) else None
+    if isinstance(details, list):
+        for detail in details:
+            if isinstance(detail, dict) and "retryDelay" in detail:
+                delay = _parse_duration(detail["retryDelay"])
+                if delay is not None:
+                    return max(0.0, delay)
+    return None
+
+
+def error_message(body: Any, fallback: str) -> str:
+    """``error.message`` (with ``error.status`` / ``error.type``) from a Gemini or OpenAI error body."""
+    error = body.get("error") if isinstance(body, dict) else None
+    if isinstance(error, dict):
+        kind = error.get("status") or error.get("type") or error.get("code")
+        message = str(error.get("message", "")).strip() or fallback
+        return f"{kind}: {message}" if kind else message
+    if isinstance(error, str):
+        return error
+    return fallback
+
+
+async def post_json(
+    client: httpx.AsyncClient,
+    url: str,
+    *,
+    headers: dict[str, str],
+    body: dict[str, Any],
+    timeout_s: float,
+    retries: int,
+    backoff_s: float,
+    secret: str | None,
+    what: str,
+) -> dict[str, Any]:
+    """POST ``body`` and return the JSON reply, retrying transient failures (see the module docstring)."""
+    last = "no attempt made"
+    for attempt in range(retries + 1):
+        delay: float | None = None
+        try:
+            response = await client.post(url, json=body, headers=headers, timeout=timeout_s)
+        except httpx.TimeoutException:
+            last = f"{what}: no answer within {timeout_s:g} s"
+        except httpx.TransportError as err:
+            last = redact(f"{what}: connection failed: {type(err).__name__}: {err}", secret)
+        else:
+            try:
+                reply: Any = response.json()
+            except ValueError:
+                reply = None
+            if response.status_code == 200:
+                if not isinstance(reply, dict):
+                    preview = redact(response.text[:200], secret)
+                    raise BackendError(f"{what}: HTTP 200 with a body that is not a JSON object: {preview!r}")
+                return reply
+            message = redact(error_message(reply, response.text[:300] or response.reason_phrase), secret)
+            last = f"{what}: HTTP {response.status_code}: {message}"
+            if response.status_code not in RETRYABLE_STATUS:
+                raise BackendError(last)
+            delay = server_retry_delay(response, reply)
+        if attempt == retries:
+            break
+        if delay is None:
+            delay = random.uniform(0.0, backoff_s * 2**attempt)  # full jitter
+        else:
+            delay += random.uniform(0.0, 0.1 * backoff_s)
+        delay = min(delay, MAX_DELAY_S)
+        log.warning("%s; retry %d/%d in %.2f s", last, attempt + 1, retries, delay)
+        await asyncio.sleep(delay)
+    raise BackendError(f"{last} (gave up after {retries + 1} attempts)")
+
+
+def make_usage(
+    prompt: int, completion: int, total: int | None, prices: dict[str, float] | None
+) -> TokenUsage:
+    """Token counts with the cost estimated from ``prices`` (USD per million input/output tokens)."""
+    prices = prices or {}
+    cost = (
+        prompt * float(prices.get("input_per_mtok", 0.0))
+        + completion * float(prices.get("output_per_mtok", 0.0))
+    ) / 1e6
+    return TokenUsage(
+        prompt_tokens=max(0, prompt),
+        completion_tokens=max(0, completion),
+        total_tokens=max(0, total if total is not None else prompt + completion),
+        cost_usd=max(0.0, cost),
+    )
+
+
+def add_usage(a: TokenUsage | None, b: TokenUsage | None) -> TokenUsage | None:
+    if a is None or b is None:
+        return a or b
+    return TokenUsage(
+        prompt_tokens=a.prompt_tokens + b.prompt_tokens,
+        completion_tokens=a.completion_tokens + b.completion_tokens,
+        total_tokens=a.total_tokens + b.total_tokens,
+        cost_usd=a.cost_usd + b.cost_usd,
+    )
+
+
+class HttpVlmBackend(ABC):
+    """A VLM behind an HTTP API: concurrency limit, repair loop and usage bookkeeping.
+
+    After each :meth:`edit`, ``usage`` (= ``last_usage``) holds the tokens of that edit (both calls
+    when a repair happened); :meth:`usage_for` gives them by request id, which is safe when edits
+    run concurrently.
+    """
+
+    name: str = "http"
+    can_generate: bool = True
+    _USAGE_KEEP = 1024
+
+    def __init__(
+        self,
+        *,
+        api_key: str | None,
+        timeout_s: float,
+        retries: int,
+        concurrency: int,
+        backoff_s: float,
+        prices: dict[str, float] | None,
+    ) -> None:
+        if concurrency < 1:
+            raise ValueError(f"concurrency must be at least 1, got {concurrency}")
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
+        self._api_key = api_key or None
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.backoff_s = float(backoff_s)
+        self.prices = dict(prices) if prices else None
+        self._semaphore = asyncio.Semaphore(concurrency)
+        self.usage: TokenUsage | None = None
+        self.last_usage: TokenUsage | None = None
+        self._usage_by_request: OrderedDict[str, TokenUsage] = OrderedDict()
+
+    def __repr__(self) -> str:  # never show the key
+        return f"{type(self).__name__}(model={getattr(self, 'model', '?')!r})"
+
+    @abstractmethod
+    async def _complete(self, request: EditRequest, prompt: str) -> tuple[str, TokenUsage | None]:
+        """One upstream call: the answer text and its usage (raises :class:`BackendError`)."""
+
+    async def _call(self, request: EditRequest, prompt: str) -> tuple[str, TokenUsage | None]:
+        async with self._semaphore:
+            try:
+                return await self._complete(request, prompt)
+            except BackendError as err:
+                raise BackendError(redact(str(err), self._api_key)) from None
+
+    def _record(self, request: EditRequest, usage: TokenUsage | None) -> None:
+        self.usage = self.last_usage = usage
+        if usage is not None:
+            self._usage_by_request[request.request_id] = usage
+            while len(self._usage_by_request) > self._USAGE_KEEP:
+                self._usage_by_request.popitem(last=False)
+
+    def usage_for(self, request_id: str) -> TokenUsage | None:
+        """The usage of the latest edit of ``request_id`` (removed once read)."""
+        return self._usage_by_request.pop(request_id, None)
+
+    async def edit(self, request: EditRequest) -> VlmAnswer:
+        prompt = build_prompt(request)
+        text, usage = await self._call(request, prompt)
+        try:
+            answer = parse_answer(text)
+            validate_answer(answer, request)
+            self._record(request, usage)
+            return answer
+        except AnswerError as err:
+            first_error = str(err)
+        log.info("answer for %s rejected (%s); asking for a repair", request.request_id, first_error)
+        try:
+            text2, usage2 = await self._call(request, prompt + "\n\n" + repair_prompt(text, first_error))
+        except BackendError:
+            self._record(request, usage)
+            raise
+        usage = add_usage(usage, usage2)
+        self._record(request, usage)
+        try:
+            answer = parse_answer(text2)
+            validate_answer(answer, request)
+        except AnswerError as err:
+            raise BackendError(
+                f"invalid answer after one repair attempt: {err} (first answer: {first_error})"
+            ) from None
+        return answer
