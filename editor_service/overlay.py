@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import base64
+import zlib
 
 import cv2
 import numpy as np
@@ -22,14 +23,32 @@ COLOURS = {  # BGR
 }
 
 
-def decode_png(bev: BevImage) -> np.ndarray:
-    """The BEV as a BGR image; ``ValueError`` naming the problem if it is not base64 PNG."""
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def check_png(bev: BevImage) -> bytes:
+    """The PNG bytes of ``bev``, checked cheaply (base64, signature, a valid IHDR chunk with its CRC);
+    ``ValueError`` naming the problem otherwise. Decoding every pixel would cost more than an edit."""
     try:
         data = base64.b64decode(bev.png_base64, validate=True)
     except ValueError as err:
         raise ValueError(f"bev.png_base64 is not valid base64: {err}") from None
-    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+    if not data.startswith(PNG_SIGNATURE):
         raise ValueError("bev.png_base64 does not hold a PNG image (wrong signature)")
+    header = data[8:33]
+    if len(header) < 25 or header[4:8] != b"IHDR" or int.from_bytes(header[0:4], "big") != 13:
+        raise ValueError("bev.png_base64 holds a truncated PNG (no IHDR chunk)")
+    if zlib.crc32(header[4:21]) != int.from_bytes(header[21:25], "big"):
+        raise ValueError("bev.png_base64 holds a corrupt PNG (IHDR checksum mismatch)")
+    width, height = int.from_bytes(header[8:12], "big"), int.from_bytes(header[12:16], "big")
+    if width == 0 or height == 0:
+        raise ValueError("bev.png_base64 holds an empty PNG (zero width or height)")
+    return data
+
+
+def decode_png(bev: BevImage) -> np.ndarray:
+    """The BEV as a BGR image; ``ValueError`` naming the problem if it is not base64 PNG."""
+    data = check_png(bev)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise ValueError("bev.png_base64 holds a PNG that cannot be decoded")

@@ -7,7 +7,7 @@ import time
 from fastapi import APIRouter, HTTPException, Response, status
 
 from editor_service.deps import Authorized, State
-from editor_service.overlay import decode_png, overlay_png
+from editor_service.overlay import check_png, overlay_png
 from editor_service.pipeline import run_edit
 from proto.edit import EditRequest, EditResponse
 
@@ -23,10 +23,10 @@ router = APIRouter(tags=["edits"])
         422: {"description": "Invalid request (the field is named)"},
     },
 )
-async def edit(request: EditRequest, state: State, _: Authorized) -> EditResponse:
+async def edit(request: EditRequest, state: State, _: Authorized) -> Response:
     """Edit (or generate) the risky agent's trajectory; a VLM's failure is a ``fallback``, not an error."""
     try:
-        decode_png(request.bev)
+        check_png(request.bev)
     except ValueError as err:
         state.metrics.rejected.labels("bad_image").inc()
         raise HTTPException(
@@ -49,7 +49,8 @@ async def edit(request: EditRequest, state: State, _: Authorized) -> EditRespons
         metrics.tokens.labels(backend, "completion").inc(usage.completion_tokens)
     outcome.response.timings_ms["service"] = (time.perf_counter() - start) * 1e3
     state.store.add(request, outcome)
-    return outcome.response
+    # Already a validated model: serialise it once (FastAPI would validate it again on the way out).
+    return Response(outcome.response.model_dump_json(), media_type="application/json")
 
 
 def _stored(state: State, request_id: str):

@@ -152,3 +152,13 @@ def test_service_with_gemini_against_a_local_gemini_server():
             assert "key-never-shown" not in fallback.text
             assert "key-never-shown" not in client.get("/metrics").text
         assert fake.calls[0].path.endswith("/v1beta/models/gemini-2.5-flash:generateContent")
+
+
+def test_truncated_and_corrupt_pngs_are_422(service):
+    client, _ = service
+    raw = base64.b64decode(PNG)
+    for data, words in ((raw[:20], "truncated"), (raw[:29] + b"\x00" + raw[30:], "corrupt")):
+        body = _body()
+        body["bev"]["png_base64"] = base64.b64encode(data).decode()
+        response = client.post("/edit", json=body)
+        assert response.status_code == 422 and words in response.text
