@@ -19,6 +19,7 @@ import random
 import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 import httpx
@@ -107,6 +108,7 @@ async def post_json(
     backoff_s: float,
     secret: str | None,
     what: str,
+    on_retry: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """POST ``body`` and return the JSON reply, retrying transient failures (see the module docstring)."""
     last = "no attempt made"
@@ -141,6 +143,8 @@ async def post_json(
             delay += random.uniform(0.0, 0.1 * backoff_s)
         delay = min(delay, MAX_DELAY_S)
         log.warning("%s; retry %d/%d in %.2f s", last, attempt + 1, retries, delay)
+        if on_retry is not None:
+            on_retry()
         await asyncio.sleep(delay)
     raise BackendError(f"{last} (gave up after {retries + 1} attempts)")
 
@@ -200,6 +204,7 @@ class HttpVlmBackend(ABC):
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
         self._api_key = api_key or None
+        self._retries_since_read = 0
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
         self.backoff_s = float(backoff_s)
@@ -229,6 +234,14 @@ class HttpVlmBackend(ABC):
             self._usage_by_request[request.request_id] = usage
             while len(self._usage_by_request) > self._USAGE_KEEP:
                 self._usage_by_request.popitem(last=False)
+
+    def count_retry(self) -> None:
+        self._retries_since_read += 1
+
+    def take_retries(self) -> int:
+        """Upstream retries since the last call (for the service's retry counter)."""
+        count, self._retries_since_read = self._retries_since_read, 0
+        return count
 
     def usage_for(self, request_id: str) -> TokenUsage | None:
         """The usage of the latest edit of ``request_id`` (removed once read)."""

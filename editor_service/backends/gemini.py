@@ -132,6 +132,7 @@ class GeminiBackend(HttpVlmBackend):
             backoff_s=self.backoff_s,
             secret=self._api_key,
             what=what,
+            on_retry=self.count_retry,
         )
         usage = self._usage(reply.get("usageMetadata"))
         candidates = reply.get("candidates") or []

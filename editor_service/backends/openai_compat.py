@@ -98,6 +98,7 @@ class OpenAIBackend(HttpVlmBackend):
             backoff_s=self.backoff_s,
             secret=self._api_key,
             what=what,
+            on_retry=self.count_retry,
         )
         usage = self._usage(reply.get("usage"))
         choices = reply.get("choices") or []

@@ -43,6 +43,9 @@ async def edit(request: EditRequest, state: State, _: Authorized) -> Response:
     backend = state.backend.name
     metrics.latency.labels(backend).observe(outcome.response.timings_ms.get("backend", 0.0) / 1e3)
     metrics.edits.labels(backend, outcome.response.status).inc()
+    take_retries = getattr(state.backend, "take_retries", None)
+    if take_retries is not None:
+        metrics.retries.labels(backend).inc(take_retries())
     usage = outcome.response.usage
     if usage is not None:
         metrics.tokens.labels(backend, "prompt").inc(usage.prompt_tokens)

@@ -127,18 +127,23 @@ def _vlm_body(n: int) -> dict:
 
 
 def test_service_with_gemini_against_a_local_gemini_server():
-    from tests.editor_service.fake_vlm import FakeVlmServer, gemini_ok
+    from tests.editor_service.fake_vlm import FakeVlmServer, gemini_error, gemini_ok
     from tests.editor_service.test_vlm_backends import answer_dict
 
     n = 12
     good = json.dumps(answer_dict(n))
-    replies = [gemini_ok(good, usage=(1500, 300)), gemini_ok("the road is nice"), gemini_ok("still no JSON")]
+    replies = [
+        gemini_error(503, retry_delay="0.05s"),  # one retry, counted in /metrics
+        gemini_ok(good, usage=(1500, 300)),
+        gemini_ok("the road is nice"),
+        gemini_ok("still no JSON"),
+    ]
     with FakeVlmServer(replies) as fake:
         settings = EditorSettings(
             VILTA_EDITOR_BACKEND="gemini",
             GEMINI_API_KEY="key-never-shown",
             VILTA_GEMINI_URL=fake.url,
-            VILTA_VLM_RETRIES=0,
+            VILTA_VLM_RETRIES=2,
         )
         with serve(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
             edited = client.post("/edit", json=_vlm_body(n))
@@ -150,7 +155,10 @@ def test_service_with_gemini_against_a_local_gemini_server():
             assert fallback.status_code == 200
             assert fallback.json()["status"] == "fallback" and "JSON" in fallback.json()["reason"]
             assert "key-never-shown" not in fallback.text
-            assert "key-never-shown" not in client.get("/metrics").text
+            metrics = client.get("/metrics").text
+            assert "key-never-shown" not in metrics
+            assert 'vilta_vlm_retries_total{backend="gemini"} 1.0' in metrics
+            assert 'vilta_vlm_tokens_total{backend="gemini",kind="prompt"} 1500.0' in metrics
         assert fake.calls[0].path.endswith("/v1beta/models/gemini-2.5-flash:generateContent")
 
 
