@@ -232,6 +232,7 @@ class TownEnv(AbstractEnv):
             "steps": 0,
         }
         self.risky_vehicle = None  # set by the adversary (challenging episodes)
+        self._neighbourhood_key = None  # a new scene: nothing cached from the last one
         self.end_reason: str | None = None
         self.history: dict[int, deque[tuple[float, float, float, float]]] = {}
         self._record_history()
@@ -335,14 +336,24 @@ class TownEnv(AbstractEnv):
     def others(self) -> list:
         return [v for v in self.road.vehicles if v is not self.vehicle]
 
+    def _neighbourhood(self) -> tuple[list, np.ndarray, np.ndarray]:
+        """(other cars, their positions, squared distances to the ego), computed once per frame:
+        the reward, the observation and the driver all read them."""
+        key = (self.steps, len(self.road.vehicles))
+        if getattr(self, "_neighbourhood_key", None) != key:
+            others = self.others()
+            pos = np.array([v.position for v in others]).reshape(-1, 2)
+            self._neighbourhood_cache = (others, pos, np.sum((pos - self.vehicle.position) ** 2, axis=1))
+            self._neighbourhood_key = key
+        return self._neighbourhood_cache
+
     def leader_gap(self) -> float | None:
         """Bumper gap to the nearest car ahead on the route lanes within ``follow_range_m``."""
-        others = self.others()
+        others, pos, d2 = self._neighbourhood()
         if not others:
             return None
         rng = self.config["follow_range_m"]
-        pos = np.array([v.position for v in others])
-        near = np.flatnonzero(np.sum((pos - self.vehicle.position) ** 2, axis=1) < (rng + 5) ** 2)
+        near = np.flatnonzero(d2 < (rng + 5) ** 2)
         if len(near) == 0:
             return None
         arc, dist = self.route.locate(pos[near], rng + 5)
@@ -359,12 +370,10 @@ class TownEnv(AbstractEnv):
 
     def nearest_gap(self) -> float | None:
         """Approximate bumper gap to the nearest car in any direction (centre distance - 5 m)."""
-        others = self.others()
+        others, _, d2 = self._neighbourhood()
         if not others:
             return None
-        pos = np.array([v.position for v in others])
-        d = float(np.sqrt(np.min(np.sum((pos - self.vehicle.position) ** 2, axis=1))))
-        return max(0.0, d - self.vehicle.LENGTH)
+        return max(0.0, float(np.sqrt(np.min(d2))) - self.vehicle.LENGTH)
 
     def _vector(self) -> np.ndarray:
         c = self.config
@@ -381,10 +390,8 @@ class TownEnv(AbstractEnv):
         ]
         k = c["neighbours_count"]
         neighbours = np.zeros((k, NEIGHBOUR_FEATURES))
-        others = self.others()
+        others, _, d2 = self._neighbourhood()
         if others and k:
-            pos = np.array([v.position for v in others])
-            d2 = np.sum((pos - ego.position) ** 2, axis=1)
             order = [i for i in np.argsort(d2, kind="stable")[:k] if d2[i] <= c["neighbours_range_m"] ** 2]
             for row, i in enumerate(order):
                 v = others[i]
@@ -410,14 +417,16 @@ class TownEnv(AbstractEnv):
         )
         return np.clip(vector, -10.0, 10.0).astype(np.float32)
 
-    def boxes(self) -> tuple[Box, list[Box], Box | None]:
-        """Footprints of the ego, the other cars and the risky car (if any)."""
+    def boxes(self, risky_vehicle=None) -> tuple[Box, list[Box], Box | None]:
+        """Footprints of the ego, the other cars and the risky car (``risky_vehicle``, by default the
+        encounter's, if any)."""
+        risky_vehicle = risky_vehicle or self.risky_vehicle
         ego = self.vehicle
         ego_box = Box(ego.position[0], ego.position[1], ego.heading, ego.LENGTH, ego.WIDTH)
         others, risky = [], None
         for v in self.others():
             box = Box(v.position[0], v.position[1], v.heading, v.LENGTH, v.WIDTH)
-            if v is self.risky_vehicle:
+            if v is risky_vehicle:
                 risky = box
             else:
                 others.append(box)

@@ -83,6 +83,10 @@ class Route:
         lateral = -math.sin(heading) * delta[0] + math.cos(heading) * delta[1]
         return float(lateral), heading
 
+    def points_ahead(self, count: int) -> np.ndarray:
+        """The next ``count`` centre-line samples (1 m apart) from the current progress on."""
+        return self.points[self._cursor : self._cursor + count]
+
     def waypoints_ahead(self, count: int, spacing: float) -> np.ndarray:
         """``count`` centre-line points every ``spacing`` m ahead of the progress (clamped at the end)."""
         targets = self.progress + spacing * np.arange(1, count + 1)

@@ -27,17 +27,10 @@ from actors.driver import RouteFollower
 from actors.town.layout import MAPS
 from actors.town.world import layout_of
 from editor_service.backends import make_backend
+from editor_service.overlay import COLOURS
 from editor_service.pipeline import EditOutcome
 from proto.edit import EditRequest, Trajectory
 from services.serial import LocalEditSource
-
-COLOURS = {  # BGR
-    "t_base": (255, 255, 0),
-    "t_edit": (0, 0, 255),
-    "t_b": (0, 255, 0),
-    "t_curve": (0, 255, 255),
-    "t_final": (180, 105, 255),
-}
 
 
 def _xy(trajectory: Trajectory | None) -> np.ndarray | None:

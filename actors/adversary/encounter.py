@@ -174,7 +174,7 @@ class Adversary:
         length = max(agent.speed, 3.0) * horizon_s + 10.0
         lanes = route_lanes(env.road.network, agent.lane_index, getattr(agent, "route", None))
         path = lane_path(env.road.network, lanes, agent.position, length)
-        route = env.route.points[env.route._cursor : env.route._cursor + 60]
+        route = env.route.points_ahead(60)
         d = np.sqrt(np.min(np.sum((path[:, None, :] - route[None, :, :]) ** 2, axis=-1), axis=1))
         if mode == "crossing":
             return bool(d.min() <= self.CROSSING_DISTANCE)

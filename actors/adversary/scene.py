@@ -97,17 +97,8 @@ def build_request(
         horizon,
         fps,
     )
-    route_ahead = env.route.points[env.route._cursor : env.route._cursor + 80]
-    ego_box, others, risky_box = env.boxes()
-    risky_box = next(
-        (
-            b
-            for b in others + ([risky_box] if risky_box else [])
-            if abs(b.x - agent.position[0]) < 1e-9 and abs(b.y - agent.position[1]) < 1e-9
-        ),
-        None,
-    )
-    others = [b for b in others if b is not risky_box]
+    route_ahead = env.route.points_ahead(80)
+    ego_box, others, risky_box = env.boxes(risky_vehicle=agent)
     raster = env.vlm_raster()
     png = vlm_view_png(
         raster,

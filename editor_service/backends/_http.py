@@ -188,6 +188,9 @@ class HttpVlmBackend(ABC):
     name: str = "http"
     can_generate: bool = True
     _USAGE_KEEP = 1024
+    client: httpx.AsyncClient
+    url: str
+    """Set by each backend: where :meth:`_post` sends its calls."""
 
     def __init__(
         self,
@@ -218,6 +221,10 @@ class HttpVlmBackend(ABC):
         return f"{type(self).__name__}(model={getattr(self, 'model', '?')!r})"
 
     @abstractmethod
+    def headers(self) -> dict[str, str]:
+        """The HTTP headers of an upstream call (its credentials included)."""
+
+    @abstractmethod
     async def _complete(self, request: EditRequest, prompt: str) -> tuple[str, TokenUsage | None]:
         """One upstream call: the answer text and its usage (raises :class:`BackendError`)."""
 
@@ -234,6 +241,21 @@ class HttpVlmBackend(ABC):
             self._usage_by_request[request.request_id] = usage
             while len(self._usage_by_request) > self._USAGE_KEEP:
                 self._usage_by_request.popitem(last=False)
+
+    async def _post(self, body: dict[str, Any], what: str) -> dict[str, Any]:
+        """:func:`post_json` to this backend's ``url`` with its headers, limits and secret."""
+        return await post_json(
+            self.client,
+            self.url,
+            headers=self.headers(),
+            body=body,
+            timeout_s=self.timeout_s,
+            retries=self.retries,
+            backoff_s=self.backoff_s,
+            secret=self._api_key,
+            what=what,
+            on_retry=self.count_retry,
+        )
 
     def count_retry(self) -> None:
         self._retries_since_read += 1

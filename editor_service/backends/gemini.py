@@ -16,7 +16,7 @@ import httpx
 
 from editor_service.answer import answer_json_schema
 from editor_service.backends import BackendError
-from editor_service.backends._http import HttpVlmBackend, make_usage, post_json
+from editor_service.backends._http import HttpVlmBackend, make_usage
 from proto.edit import EditRequest, TokenUsage
 
 _DROP_KEYS = frozenset({"additionalProperties", "$schema", "title", "examples", "default", "$defs"})
@@ -122,18 +122,7 @@ class GeminiBackend(HttpVlmBackend):
 
     async def _complete(self, request: EditRequest, prompt: str) -> tuple[str, TokenUsage | None]:
         what = f"gemini {self.model}"
-        reply = await post_json(
-            self.client,
-            self.url,
-            headers=self.headers(),
-            body=self.request_body(request, prompt),
-            timeout_s=self.timeout_s,
-            retries=self.retries,
-            backoff_s=self.backoff_s,
-            secret=self._api_key,
-            what=what,
-            on_retry=self.count_retry,
-        )
+        reply = await self._post(self.request_body(request, prompt), what)
         usage = self._usage(reply.get("usageMetadata"))
         candidates = reply.get("candidates") or []
         if not candidates:

@@ -14,7 +14,7 @@ import httpx
 
 from editor_service.answer import answer_json_schema
 from editor_service.backends import BackendError
-from editor_service.backends._http import HttpVlmBackend, make_usage, post_json
+from editor_service.backends._http import HttpVlmBackend, make_usage
 from proto.edit import EditRequest, TokenUsage
 
 
@@ -88,18 +88,7 @@ class OpenAIBackend(HttpVlmBackend):
 
     async def _complete(self, request: EditRequest, prompt: str) -> tuple[str, TokenUsage | None]:
         what = f"openai {self.model}"
-        reply = await post_json(
-            self.client,
-            self.url,
-            headers=self.headers(),
-            body=self.request_body(request, prompt),
-            timeout_s=self.timeout_s,
-            retries=self.retries,
-            backoff_s=self.backoff_s,
-            secret=self._api_key,
-            what=what,
-            on_retry=self.count_retry,
-        )
+        reply = await self._post(self.request_body(request, prompt), what)
         usage = self._usage(reply.get("usage"))
         choices = reply.get("choices") or []
         if not choices or not isinstance(choices[0], dict):

@@ -102,7 +102,7 @@ def test_scene_request_is_complete_and_valid():
     assert request.risky.x == pytest.approx(agent.position[0])
     assert len(request.risky_past) >= 2 and request.risky_past.x[-1] == pytest.approx(agent.position[0])
     assert request.candidate_lanes and all(len(p) >= 2 for p in request.candidate_lanes)
-    assert request.ego_route[0] == pytest.approx(world.route.points[world.route._cursor].round(3).tolist())
+    assert request.ego_route[0] == pytest.approx(world.route.points_ahead(1)[0].round(3).tolist())
     image = cv2.imdecode(np.frombuffer(base64.b64decode(request.bev.png_base64), np.uint8), cv2.IMREAD_COLOR)
     assert image.shape == (request.bev.height_px, request.bev.width_px, 3)
     assert tuple(image[image.shape[0] // 2, image.shape[1] // 2]) == (255, 255, 255)  # the ego, centred
