@@ -57,11 +57,12 @@ class LearnerSettings(BaseSettings):
     lr: float = Field(1e-4, gt=0, validation_alias=_alias("LR"))
     """Initial learning rate of every optimizer (actor, critic, entropy coefficient)."""
     lr_end: float = Field(5e-7, gt=0, validation_alias=_alias("LR_END"))
-    """Final learning rate: linear decay from ``lr`` over the run's planned updates
-    (``(steps - learning_starts) * utd``; with ``steps=0``, over ``lr_decay_steps``), as SB3's
-    linear schedule of the paper."""
+    """Final learning rate: linear decay from ``lr`` to this over ``lr_decay_steps`` updates (SB3's
+    linear schedule, as in the paper)."""
     lr_decay_steps: int = Field(1_000_000, gt=0, validation_alias=_alias("LR_DECAY_STEPS"))
-    """Updates over which the learning rate decays when the run has no step limit (paper: 1M)."""
+    """Updates over which the learning rate decays (paper: its 1M-step budget at UTD 1). Fixed, not
+    the run's own length: a shorter run is the first part of the paper's schedule. Decaying over a
+    40k-step run instead left an average lr of half the paper's and ~0 for the last quarter."""
     gamma: float = Field(0.98, gt=0, le=1, validation_alias=_alias("GAMMA"))
     """Discount factor."""
     tau: float = Field(0.02, gt=0, le=1, validation_alias=_alias("TAU"))
@@ -108,8 +109,6 @@ class LearnerSettings(BaseSettings):
     @property
     def planned_updates(self) -> int:
         """Updates the learning-rate schedule spans."""
-        if self.steps > 0:
-            return max(1, int((self.steps - self.learning_starts) * self.utd))
         return self.lr_decay_steps
 
     def torch_device(self) -> torch.device:
