@@ -50,14 +50,19 @@ train: setup
 up: setup
 	STEPS=$(or $(STEPS),0) $(PY) -m services.up -f docker-compose.yml
 
+# Make splits function arguments on commas, so the default list is spelled with a $(comma).
+comma := ,
+DEFAULT_MAPS := town-a$(comma)town-b$(comma)town-c
+
 eval: setup
-	$(PY) -m services.evaluate --run $(RUN) --maps $(or $(MAPS),town-a,town-b,town-c) \
+	$(PY) -m services.evaluate --run $(RUN) --maps $(or $(MAPS),$(DEFAULT_MAPS)) \
 		--episodes $(or $(EPISODES),10) $(if $(filter 1 yes true,$(VIDEO)),--video)
 
 experiment: setup
-	$(PY) -m services.experiment --configs $(or $(CONFIGS),sac,vilta) --seeds $(or $(SEEDS),1) \
+	$(PY) -m services.experiment --configs $(or $(CONFIGS),sac$(comma)vilta) --seeds $(or $(SEEDS),1) \
 		$(if $(STEPS),--steps $(STEPS)) $(if $(LEARNING_STARTS),--learning-starts $(LEARNING_STARTS)) \
-		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(MAPS),--maps $(MAPS)) $(if $(NAME),--name $(NAME))
+		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(MAPS),--maps $(MAPS)) $(if $(NAME),--name $(NAME)) \
+		$(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only)
 
 clean:
 	rm -rf $(VENV) bench .pytest_cache .ruff_cache
