@@ -1,3 +1,5 @@
-description: VILTA with one challenging episode per 8 normal ones (the paper's x8).
+description: >-
+  VILTA with one challenging episode per 8 normal ones (the paper's x8, its best ratio in Tab. ablation;
+  the same run as `vilta`, named for the ablation rows).
 scheduler:
   ratio: 8
