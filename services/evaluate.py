@@ -33,7 +33,7 @@ from proto.episode import EpisodeSpec
 from proto.observation import OBSERVATION_DEFAULTS
 from proto.policy import PolicySpec, decode_weights
 from proto.runconfig import load_run_config
-from services.metrics_table import DEFINITIONS, EpisodeResult, markdown, table
+from services.metrics_table import DEFINITIONS, TOTAL_DEFINITION, EpisodeResult, markdown, table
 
 EVAL_SEED = 20260101
 """Fixes the evaluation routes; never used in training (the scheduler draws from ``[SEED, k]``)."""
@@ -265,7 +265,7 @@ def write_results(results: list[EpisodeResult], out: Path, meta: dict[str, Any])
         json.dumps(
             {
                 "meta": meta,
-                "definitions": DEFINITIONS,
+                "definitions": DEFINITIONS | {"Total": TOTAL_DEFINITION},
                 "table": [asdict(r) for r in rows],
                 "episodes": [asdict(r) for r in results],
             },
@@ -274,6 +274,26 @@ def write_results(results: list[EpisodeResult], out: Path, meta: dict[str, Any])
         + "\n"
     )
     return text
+
+
+def eval_settings(maps: list[str], episodes: int, duration_s: float | None) -> dict[str, Any]:
+    """What an evaluation depends on besides the policy (``results.json``'s ``meta.eval``): two
+    evaluations of one policy with equal settings give the same episodes."""
+    from editor_service.settings import EditorSettings
+
+    return {
+        "maps": list(maps),
+        "episodes": episodes,
+        "duration_s": duration_s,
+        "eval_seed": EVAL_SEED,
+        "editor_backend": EditorSettings.load().backend,
+    }
+
+
+def read_results(path: Path) -> tuple[list[EpisodeResult], dict[str, Any]]:
+    """The episodes and meta of a ``results.json`` that :func:`write_results` wrote."""
+    data = json.loads(Path(path).read_text())
+    return [EpisodeResult(**row) for row in data["episodes"]], data.get("meta") or {}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -307,10 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.monotonic() - start
     meta = {
         "runs": runs,
-        "maps": maps,
-        "episodes_per_cell": args.episodes,
-        "eval_seed": EVAL_SEED,
-        "editor_backend": os.environ.get("VILTA_EDITOR_BACKEND", "scripted"),
+        "eval": eval_settings(maps, args.episodes, args.duration),
         "wall_s": round(wall, 1),
         "summary": f"{len(results)} episodes in {wall:.0f} s, deterministic policy, fixed routes (EVAL_SEED)",
     }

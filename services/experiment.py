@@ -1,80 +1,266 @@
-"""``make experiment CONFIGS=sac,vilta,cat SEEDS=3 STEPS=<budget>``: train, evaluate, report.
+"""``make experiment CONFIGS=sac,vilta-x2,vilta,cat SEEDS=3 STEPS=<budget>``: train, evaluate, report.
 
 For every named configuration and seed it trains one run (``make train CONFIG=<c> SEED=<s>`` with
-``RUN_ID=exp-<name>-<c>-s<s>``), evaluates every run on the same fixed episodes, and writes
-``reports/experiments/<name>.md`` with the table (mean +- std over seeds), learning curves (PNG),
-the budget, the hardware, the wall time and the VLM cost from the recorded token usage. It resumes
-where it stopped: a finished run (its ``summary.json`` and ``policy.bin`` exist) is not retrained,
-an interrupted one continues from its last checkpoint.
+``RUN_ID=exp-<name>-<c>-s<s>`` under ``RUNS_DIR``, on the training map ``town-a``), then keeps the
+run's small artefacts where they can be committed, evaluates the run from them, and rebuilds the
+report after every run::
+
+    reports/experiments/<name>.md                      the report (table, curves, budget, cost, ...)
+    reports/experiments/<name>/learning_curves.png
+    reports/experiments/<name>/results.{md,csv,json}   every run's episodes, one table
+    reports/experiments/<name>/runs/<run>/             one finished run, small enough to commit:
+        config.json summary.json metrics.jsonl policy.bin   (never replay buffers or checkpoints)
+        usage.json          its edit log digested: edits by status, recorded and estimated VLM tokens
+        provenance.json     where and with what it was trained (hardware, torch, commit, backend)
+        eval/results.json   its evaluation (also .md, .csv); ``make eval RUN=<this folder>`` redoes it
+
+A run whose artefacts are there is neither trained nor copied again; its evaluation is reused when
+it was made with the same settings (maps, episodes, duration, routes, editor backend), else redone
+from ``policy.bin``. So a later session, on another machine, carries on where the last one stopped,
+and ``REPORT_ONLY=1`` rebuilds the report from what is committed. An interrupted training resumes
+from its checkpoint in ``RUNS_DIR``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
-
-import torch
+from typing import Any
 
 from proto.runconfig import available_configs, load_run_config
-from services.evaluate import evaluate, write_results
+from services.evaluate import eval_settings, evaluate, read_results, write_results
+from services.metrics_table import (
+    ABLATION_METRICS,
+    TOTAL,
+    EpisodeResult,
+    TableRow,
+    ablation_markdown,
+    table,
+)
 
+ROOT = Path(__file__).resolve().parent.parent
 PAPER_STEPS = 1_000_000
-"""The paper's budget; a report at a small fraction of it says its numbers mean nothing yet."""
+"""The paper's budget (Tab. hyper: total timesteps); a report states its own as a fraction of it."""
+TRAIN_MAP = "town-a"
+"""The paper trains in one town (Town 02) and evaluates in three; ours trains in town-a."""
+ARTEFACTS = ("config.json", "summary.json", "metrics.jsonl", "policy.bin")
+"""The files of a finished run that are kept (and committed); checkpoints and replay never are."""
+
+CHARS_PER_TOKEN = 4.0
+"""Text tokens are estimated as characters / 4, Google's rule of thumb for Gemini models
+(ai.google.dev/gemini-api/docs/tokens); number-heavy JSON may take more tokens than that."""
+GEMINI_IMAGE_TOKENS = 258
+"""Gemini 2.x bills an image with both sides <= 384 px as 258 tokens, a larger one as 258 per
+768 x 768 tile (ai.google.dev/gemini-api/docs/tokens)."""
+EXAMPLE_PRICES = {"input_per_mtok": 0.30, "output_per_mtok": 2.50}
+"""[USD per million tokens] used when no ``VILTA_PRICE_*`` is set: gemini-2.5-flash's published
+standard paid tier, as the README quotes it (the editor has no built-in price table)."""
+PAPER_CLAIMS = {
+    ("sac", "CR"): -0.285,
+    ("cat", "CR"): -0.394,
+    ("sac", "RC"): 0.133,
+    ("cat", "RC"): 0.253,
+}
+"""Tab. main, Total Challenging, VILTA (x2) against VLM-RL (our ``sac`` stands there) and CAT."""
 
 
-def run_dir_of(runs_dir: Path, name: str, config: str, seed: int) -> Path:
-    return runs_dir / f"exp-{name}-{config}-s{seed}"
+@dataclass(frozen=True)
+class PlannedRun:
+    config: str
+    seed: int
+    name: str
+    """``exp-<experiment>-<config>-s<seed>``: the training folder's and the artefact folder's name."""
+
+
+def plan(name: str, configs: list[str], seeds: int) -> list[PlannedRun]:
+    return [PlannedRun(c, s, f"exp-{name}-{c}-s{s}") for c in configs for s in range(seeds)]
 
 
 def finished(run: Path) -> bool:
+    """A training folder whose learner wrote its end-of-run files."""
     return (run / "summary.json").is_file() and (run / "policy.bin").is_file()
 
 
-def train_one(run: Path, config: str, seed: int, args: argparse.Namespace) -> int:
-    """``make train`` for one (config, seed); resumes an interrupted run."""
+def collected(art: Path) -> bool:
+    """An artefact folder with every file a report and ``make eval`` need."""
+    return all((art / f).is_file() for f in ARTEFACTS)
+
+
+def train_one(work: Path, run: PlannedRun, args: argparse.Namespace) -> int:
+    """``make train`` for one (config, seed) on the training map; resumes an interrupted run."""
     env = dict(os.environ) | {
-        "CONFIG": config,
-        "SEED": str(seed),
-        "RUN_ID": run.name,
-        "RUNS_DIR": str(run.parent),
+        "CONFIG": run.config,
+        "SEED": str(run.seed),
+        "RUN_ID": work.name,
+        "RUNS_DIR": str(work.parent),
+        # make exports its command line: MAPS= of the evaluation must not become the scheduler's.
+        "MAPS": args.train_maps,
     }
     env.pop("RESUME", None)
-    if (run / "checkpoints").is_dir() and any((run / "checkpoints").iterdir()):
-        env["RESUME"] = str(run)
+    if (work / "checkpoints").is_dir() and any((work / "checkpoints").iterdir()):
+        env["RESUME"] = str(work)
     for flag, var in (("steps", "STEPS"), ("learning_starts", "LEARNING_STARTS"), ("actors", "ACTORS")):
         value = getattr(args, flag)
         if value is not None:
             env[var] = str(value)
-    return subprocess.call([sys.executable, "-m", "services.train"], env=env)
+    return subprocess.call([sys.executable, "-m", "services.train"], env=env, cwd=ROOT)
 
 
-def token_cost(run: Path) -> tuple[int, float]:
-    """Tokens and estimated USD over a run's edit log (0 for the offline backends)."""
-    log = run / "edits.jsonl"
-    tokens, cost = 0, 0.0
-    if log.is_file():
-        for line in log.read_text().splitlines():
-            usage = (json.loads(line).get("response") or {}).get("usage") or {}
-            tokens += int(usage.get("total_tokens", 0))
-            cost += float(usage.get("cost_usd", 0.0))
-    return tokens, cost
+def hardware() -> str:
+    import torch
+
+    gpu = f"CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else "no GPU"
+    return (
+        f"{os.cpu_count()} cores ({platform.processor() or platform.machine()}), {gpu}, "
+        f"torch {torch.__version__}, python {platform.python_version()}, {platform.system()}"
+    )
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out.stdout.strip() or None
+
+
+def edit_log_digest(log: Path) -> dict[str, Any]:
+    """Counts and tokens of a run's edit log (``edits.jsonl``; each line holds the request sent).
+
+    Recorded tokens are what a VLM backend reported (0 for the offline ones). Estimated tokens are
+    what the paper's Gemini would have been sent and answered for the same requests: the prompt the
+    editor builds for each recorded request (``editor_service.prompt.build_prompt``) at
+    ``CHARS_PER_TOKEN``, the BEV image at ``GEMINI_IMAGE_TOKENS`` per 768-px tile, and the recorded
+    answer's JSON (the same shape a VLM writes) as the completion. Thinking tokens are none: the
+    Gemini backend asks for a thinking budget of 0. Repair prompts after a bad answer are not counted.
+    """
+    from editor_service.prompt import build_prompt
+    from proto.edit import EditRequest
+
+    digest: dict[str, Any] = {
+        "edits": 0,
+        "by_status": {},
+        "by_backend": {},
+        "recorded_prompt_tokens": 0,
+        "recorded_completion_tokens": 0,
+        "recorded_total_tokens": 0,
+        "recorded_cost_usd": 0.0,
+        "estimated_prompt_tokens": 0,
+        "estimated_completion_tokens": 0,
+    }
+    if not log.is_file():
+        return digest
+    with log.open() as f:
+        for line in f:
+            if not line.strip():
+                continue
+            row = json.loads(line)
+            response = row.get("response") or {}
+            digest["edits"] += 1
+            for key, value in (
+                ("by_status", response.get("status")),
+                ("by_backend", response.get("backend")),
+            ):
+                digest[key][str(value)] = digest[key].get(str(value), 0) + 1
+            usage = response.get("usage") or {}
+            for key in ("prompt_tokens", "completion_tokens", "total_tokens"):
+                digest[f"recorded_{key}"] += int(usage.get(key, 0))
+            digest["recorded_cost_usd"] += float(usage.get("cost_usd", 0.0))
+            request = EditRequest.model_validate(row["request"])
+            tiles = math.ceil(request.bev.width_px / 768) * math.ceil(request.bev.height_px / 768)
+            image = GEMINI_IMAGE_TOKENS * (
+                1 if max(request.bev.width_px, request.bev.height_px) <= 384 else tiles
+            )
+            digest["estimated_prompt_tokens"] += image + round(len(build_prompt(request)) / CHARS_PER_TOKEN)
+            if row.get("answer") is not None:
+                digest["estimated_completion_tokens"] += round(
+                    len(json.dumps(row["answer"])) / CHARS_PER_TOKEN
+                )
+    return digest
+
+
+def prices() -> tuple[dict[str, float], str]:
+    """The configured VLM prices, else ``EXAMPLE_PRICES``; and where they came from."""
+    from editor_service.settings import EditorSettings
+
+    configured = EditorSettings().prices
+    if configured:
+        return configured, "VILTA_PRICE_INPUT_PER_MTOK / VILTA_PRICE_OUTPUT_PER_MTOK"
+    return dict(EXAMPLE_PRICES), "gemini-2.5-flash standard paid tier (README), no VILTA_PRICE_* set"
+
+
+def estimated_cost_usd(digest: dict[str, Any], price: dict[str, float]) -> float:
+    return (
+        digest["estimated_prompt_tokens"] * price["input_per_mtok"]
+        + digest["estimated_completion_tokens"] * price["output_per_mtok"]
+    ) / 1e6
+
+
+def collect(work: Path, art: Path, run: PlannedRun, train_maps: str) -> None:
+    """Copy a finished training's small files into its artefact folder, with its usage and origin."""
+    art.mkdir(parents=True, exist_ok=True)
+    for name in ARTEFACTS:
+        shutil.copy2(work / name, art / name)
+    (art / "usage.json").write_text(json.dumps(edit_log_digest(work / "edits.jsonl"), indent=2) + "\n")
+    config = json.loads((work / "config.json").read_text())
+    run_config = config.get("run_config") or {}
+    from editor_service.settings import EditorSettings
+
+    provenance = {
+        "config": run.config,
+        "seed": run.seed,
+        "hardware": hardware(),
+        "device": json.loads((work / "summary.json").read_text()).get("device"),
+        "editor_backend": os.environ.get("VILTA_EDITOR_BACKEND")
+        or (run_config.get("editor") or {}).get("backend")
+        or EditorSettings().backend,
+        "train_maps": train_maps,
+        "commit": git_commit(),
+        "collected": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    (art / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
+
+
+def evaluated(art: Path, settings: dict[str, Any]) -> bool:
+    results = art / "eval" / "results.json"
+    return results.is_file() and read_results(results)[1].get("eval") == settings
+
+
+def evaluate_run(art: Path, settings: dict[str, Any], workers: int) -> None:
+    """``make eval RUN=<art>`` with the experiment's settings, written to ``<art>/eval/``."""
+    start = time.monotonic()
+    env = {"duration": settings["duration_s"]} if settings["duration_s"] else None
+    results = evaluate([str(art)], settings["maps"], settings["episodes"], workers=workers, env=env)
+    wall = time.monotonic() - start
+    meta = {
+        "eval": settings,
+        "wall_s": round(wall, 1),
+        "hardware": hardware(),
+        "summary": f"{len(results)} episodes in {wall:.0f} s, deterministic policy, fixed routes",
+    }
+    write_results(results, art / "eval", meta)
 
 
 def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
-    """Mean episode return against env steps, one line per configuration (mean over seeds)."""
+    """Episode return and route completion against env steps: one line per run, a colour per config."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for config, paths in runs.items():
+    for c, (config, paths) in enumerate(runs.items()):
         for ax, key in zip(axes, ("episode.return", "episode.route_completion"), strict=True):
             for i, path in enumerate(paths):
                 rows = [
@@ -87,17 +273,266 @@ def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
                         [r[key] for r in rows],
                         label=config if i == 0 else None,
                         alpha=0.8,
-                        color=f"C{list(runs).index(config)}",
+                        color=f"C{c}",
                     )
-            ax.set_xlabel("env steps")
-            ax.set_ylabel(key)
-            ax.grid(alpha=0.3)
+    for ax, key in zip(axes, ("mean episode return (training)", "route completion (training)"), strict=True):
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(key)
+        ax.grid(alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def differences(
+    rows: list[TableRow], candidate: str, baseline: str, map_name: str, metrics: tuple[str, ...]
+) -> list[dict[str, Any]]:
+    """Per traffic kind and metric: the two means, their difference, and the seeds' spread.
+
+    The spread is sqrt(std_a^2 + std_b^2) of the two rows' stds over seeds (the std of the
+    difference of two independent means of one seed each); ``ratio`` = |difference| / spread."""
+    out = []
+    for traffic in ("challenging", "normal"):
+        pair = {r.model: r for r in rows if (r.map, r.traffic) == (map_name, traffic)}
+        if candidate not in pair or baseline not in pair:
+            continue
+        a, b = pair[candidate], pair[baseline]
+        for m in metrics:
+            delta = a.mean[m] - b.mean[m]
+            spread = math.hypot(a.std[m], b.std[m])
+            out.append(
+                {
+                    "traffic": traffic,
+                    "metric": m,
+                    "candidate": a.mean[m],
+                    "baseline": b.mean[m],
+                    "delta": delta,
+                    "relative": delta / b.mean[m] if b.mean[m] else math.nan,
+                    "spread": spread,
+                    "ratio": abs(delta) / spread if spread > 0 else math.inf if delta else 0.0,
+                    "runs": min(a.runs, b.runs),
+                }
+            )
+    return out
+
+
+def _verdict(d: dict[str, Any]) -> str:
+    if d["runs"] < 2:
+        return "one seed: no spread to compare with"
+    if d["ratio"] < 1:
+        return "within the seeds' spread"
+    if d["ratio"] < 2:
+        return "1-2x the spread"
+    return "more than 2x the spread"
+
+
+def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: str) -> list[str]:
+    lines = [
+        f"**{candidate} against {baseline}**:",
+        "",
+        f"| traffic | metric | {candidate} | {baseline} | Δ | Δ relative | seed spread | abs(Δ) / spread | |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for d in diffs:
+        paper = PAPER_CLAIMS.get((baseline, d["metric"])) if d["traffic"] == "challenging" else None
+        note = _verdict(d) + (f"; paper (x2 vs {baseline}): {paper:+.1%}" if paper is not None else "")
+        lines.append(
+            f"| {d['traffic']} | {d['metric']} | {d['candidate']:.3f} | {d['baseline']:.3f} | "
+            f"{d['delta']:+.3f} | {d['relative']:+.1%} | {d['spread']:.3f} | {d['ratio']:.2f} | {note} |"
+        )
+    beyond = sum(1 for d in diffs if d["runs"] >= 2 and d["ratio"] >= 1)
+    lines += ["", f"{beyond} of {len(diffs)} differences are at least the seeds' spread.", ""]
+    return lines
+
+
+def statement_skeleton(rows: list[TableRow], configs: list[str], train_map: str) -> list[str]:
+    """Facts the plain statement rests on, computed: differences against the seeds' spread."""
+    lines = [
+        "## What the numbers show",
+        "",
+        "_The plain statement is written from the results; below are the facts it rests on, computed "
+        "from the table (Total rows: sums over the maps, as the paper's)._",
+        "",
+    ]
+    unengaged = [
+        f"{r.model} on {r.map}"
+        for r in rows
+        if r.encounters is not None and r.encounters.total == 0 and r.map != TOTAL
+    ]
+    engaged = [r.encounters for r in rows if r.encounters is not None and r.map != TOTAL]
+    if engaged:
+        share = sum(e.engaged_episodes for e in engaged) / max(1, sum(e.episodes for e in engaged))
+        lines += [f"- Challenging episodes that met the adversary: {share:.0%}.", ""]
+    if unengaged:
+        lines += [f"- ⚠ Challenging cells without any encounter: {', '.join(unengaged)}.", ""]
+    candidates = [c for c in configs if c.startswith("vilta")]
+    for baseline in ("sac", "cat"):
+        if baseline not in configs:
+            continue
+        for candidate in candidates:
+            diffs = differences(rows, candidate, baseline, TOTAL, ("RC", "CR", "CPM", "CS"))
+            if diffs:
+                lines += differences_markdown(diffs, candidate, baseline)
+    reference = "vilta-x2"
+    if reference in configs:
+        for other in configs:
+            if other != reference and other.startswith("vilta"):
+                diffs = differences(rows, other, reference, train_map, ABLATION_METRICS)
+                if diffs:
+                    lines += [f"Ablation on {train_map} (Tab. ablation's shape):", ""]
+                    lines += differences_markdown(diffs, other, reference)
+    return lines
+
+
+def load_artefacts(art: Path, run: PlannedRun) -> list[EpisodeResult]:
+    """A run's evaluated episodes, labelled by its run name (not the path it was evaluated under)."""
+    episodes, _ = read_results(art / "eval" / "results.json")
+    return [replace(e, seed_run=run.name) for e in episodes]
+
+
+def build_report(
+    name: str,
+    planned: list[PlannedRun],
+    report_dir: Path,
+    settings: dict[str, Any],
+    train_map: str = TRAIN_MAP,
+) -> Path:
+    """``<report_dir>/<name>.md`` from the artefacts present (any number of the planned runs)."""
+    out = report_dir / name
+    done = [
+        r for r in planned if collected(out / "runs" / r.name) and evaluated(out / "runs" / r.name, settings)
+    ]
+    configs = list(dict.fromkeys(r.config for r in planned))
+    seeds = max(r.seed for r in planned) + 1
+    results = [e for r in done for e in load_artefacts(out / "runs" / r.name, r)]
+    summaries = {r.name: json.loads((out / "runs" / r.name / "summary.json").read_text()) for r in done}
+    steps = sorted({int(s.get("env_steps", 0)) for s in summaries.values()})
+    lines = [
+        f"# Experiment `{name}`",
+        "",
+        f"**Runs done: {len(done)} of {len(planned)} planned** ({len(configs)} configurations x {seeds} "
+        f"seed(s): {', '.join(configs)}).",
+    ]
+    missing = [r.name for r in planned if r not in done]
+    if missing:
+        lines += [
+            "",
+            f"Not done yet: {', '.join(missing)}. `make experiment` with the same arguments carries on.",
+        ]
+    budget = (
+        f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}" if steps else "no"
+    ) + " env steps per run"
+    fraction = f" = {steps[-1] / PAPER_STEPS:.1%} of the paper's {PAPER_STEPS:,}" if steps else ""
+    lines += [
+        "",
+        f"Budget: {budget}{fraction}. Trained on {train_map}; evaluated on {', '.join(settings['maps'])}, "
+        f"{settings['episodes']} episode(s) per map and traffic kind per run"
+        + (f", {settings['duration_s']:g} s episodes" if settings["duration_s"] else ", 120 s episodes")
+        + f", fixed routes (EVAL_SEED {settings['eval_seed']}), deterministic policy, challenging traffic "
+        f"by the `{settings['editor_backend']}` editor backend.",
+        "",
+    ]
+    if steps and steps[-1] < PAPER_STEPS // 10:
+        lines += [
+            f"> **A small budget**: {steps[-1]:,} env steps is {steps[-1] / PAPER_STEPS:.2%} of the paper's "
+            f"{PAPER_STEPS:,}. Read the numbers as this budget's, not as the method's.",
+            "",
+        ]
+    if results:
+        rows = table(results)
+        meta = {"experiment": name, "eval": settings, "runs": [r.name for r in done]}
+        meta["summary"] = f"{len(done)} runs, {len(results)} evaluation episodes"
+        table_md = write_results(results, out, meta)
+        by_config = {c: [out / "runs" / r.name for r in done if r.config == c] for c in configs}
+        curves = learning_curves({c: p for c, p in by_config.items() if p}, out / "learning_curves.png")
+        lines += [
+            "## Results (Tab. main's shape)",
+            "",
+            table_md,
+            f"## Ablation shape: {train_map} (the training map)",
+            "",
+        ]
+        try:
+            lines += [ablation_markdown(rows, train_map)]
+        except ValueError as err:
+            lines += [f"({err})", ""]
+        lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]
+        lines += statement_skeleton(rows, configs, train_map)
+    lines += runs_section(done, out)
+    report = report_dir / f"{name}.md"
+    report.parent.mkdir(parents=True, exist_ok=True)
+    report.write_text("\n".join(lines).rstrip() + "\n")
+    return report
+
+
+def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
+    price, price_source = prices()
+    lines = [
+        "## Runs, hardware and cost",
+        "",
+        "| run | env steps | train wall [s] | eval wall [s] | device | editor backend "
+        "| edits (edited / fallback) | VLM tokens recorded | cost recorded [USD] "
+        "| est. Gemini tokens in / out | est. cost [USD] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    hardware_seen: dict[str, list[str]] = {}
+    total_train = total_est = 0.0
+    total_edits = total_steps = 0
+    for r in done:
+        art = out / "runs" / r.name
+        summary = json.loads((art / "summary.json").read_text())
+        provenance = (
+            json.loads((art / "provenance.json").read_text()) if (art / "provenance.json").is_file() else {}
+        )
+        usage = json.loads((art / "usage.json").read_text()) if (art / "usage.json").is_file() else None
+        _, eval_meta = read_results(art / "eval" / "results.json")
+        hardware_seen.setdefault(provenance.get("hardware", "not recorded"), []).append(r.name)
+        wall = float(summary.get("wall_s", 0.0))
+        total_train += wall
+        if usage is None:
+            edits = tokens = cost = est_tokens = est_cost = "not recorded"
+        else:
+            status = usage["by_status"]
+            edits = f"{status.get('edited', 0)} / {status.get('fallback', 0)}"
+            tokens, cost = str(usage["recorded_total_tokens"]), f"{usage['recorded_cost_usd']:.4f}"
+            est = estimated_cost_usd(usage, price)
+            total_est += est
+            total_edits += usage["edits"]
+            total_steps += int(summary.get("env_steps", 0))
+            est_tokens = f"{usage['estimated_prompt_tokens']:,} / {usage['estimated_completion_tokens']:,}"
+            est_cost = f"{est:.4f}"
+        lines.append(
+            f"| {r.name} | {summary.get('env_steps', '?')} | {wall:.0f} | {eval_meta.get('wall_s', '?')} | "
+            f"{summary.get('device', '?')} | {provenance.get('editor_backend', '?')} | {edits} | {tokens} | "
+            f"{cost} | {est_tokens} | {est_cost} |"
+        )
+    lines += [
+        "",
+        f"Training wall time, summed over the {len(done)} runs: {total_train:.0f} s "
+        f"({total_train / 3600:.1f} h).",
+        "",
+        "Hardware (recorded when each run's artefacts were collected):",
+        "",
+    ]
+    lines += [f"- {hw}: {len(names)} run(s)" for hw, names in hardware_seen.items()]
+    per_edit = total_est / total_edits if total_edits else 0.0
+    at_paper = per_edit * total_edits / total_steps * PAPER_STEPS if total_steps else 0.0
+    lines += [
+        "",
+        f"**Estimated VLM cost** (the recorded tokens are 0 where no VLM key was used): what the paper's "
+        f"Gemini would have cost for the same {total_edits} edit requests, {total_est:.4f} USD over these "
+        f"runs, {per_edit:.5f} USD per edit; at these runs' edits per env step, a run of the paper's "
+        f"{PAPER_STEPS:,} steps would cost about {at_paper:.2f} USD. How: prompt tokens are the prompt "
+        f"the editor builds for each recorded request (`build_prompt`) at {CHARS_PER_TOKEN:g} characters "
+        f"per token, plus {GEMINI_IMAGE_TOKENS} per BEV image (<= 384 px a side); completion tokens are "
+        f"the recorded answer's JSON at the same rate, no thinking (the Gemini backend's budget is 0); "
+        f"repair prompts are not counted. Prices: {price['input_per_mtok']:g} / "
+        f"{price['output_per_mtok']:g} USD per million input / output tokens ({price_source}).",
+    ]
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,9 +542,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: make train's)")
     parser.add_argument("--learning-starts", type=int, default=None)
     parser.add_argument("--actors", type=int, default=None)
-    parser.add_argument("--episodes", type=int, default=3, help="evaluation episodes per map and traffic")
-    parser.add_argument("--maps", default="town-a,town-b,town-c")
+    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per map and traffic")
+    parser.add_argument("--maps", default="town-a,town-b,town-c", help="evaluation maps")
+    parser.add_argument("--train-maps", default=TRAIN_MAP, help="training maps (the scheduler's MAPS)")
     parser.add_argument("--name", default=None, help="default: the configs joined by '-'")
+    parser.add_argument("--report-only", action="store_true", help="train and evaluate nothing")
     parser.add_argument(
         "--eval-duration",
         type=float,
@@ -123,6 +560,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reports-dir", default=os.environ.get("REPORTS_DIR") or "reports/experiments")
     args = parser.parse_args(argv)
     configs = [c for c in args.configs.split(",") if c]
+    args.maps_list = [m for m in args.maps.split(",") if m]
     try:
         for config in configs:
             load_run_config(config)
@@ -134,95 +572,46 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     name = args.name or "-".join(configs)
     runs_dir, report_dir = Path(args.runs_dir), Path(args.reports_dir)
-    start = time.monotonic()
-    runs: dict[str, list[Path]] = {c: [] for c in configs}
-    walls: dict[str, float] = {}
-    trained = False
-    for config in configs:
-        for seed in range(args.seeds):
-            run = run_dir_of(runs_dir, name, config, seed)
-            runs[config].append(run)
-            if finished(run):
-                print(f"experiment {name}: {run.name} finished before, not retrained", flush=True)
-            else:
+    planned = plan(name, configs, args.seeds)
+    settings = eval_settings(args.maps_list, args.episodes, args.eval_duration)
+    failed = 0
+    train_map = args.train_maps.split(",")[0]
+    for run in planned:
+        work, art = runs_dir / run.name, report_dir / name / "runs" / run.name
+        changed = False
+        if collected(art):
+            print(f"experiment {name}: {run.name} finished before, not retrained", flush=True)
+        elif args.report_only:
+            continue
+        else:
+            if not finished(work):
                 print(f"experiment {name}: training {run.name}", flush=True)
-                code = train_one(run, config, seed, args)
-                trained = True
-                if code != 0 or not finished(run):
+                code = train_one(work, run, args)
+                if code != 0 or not finished(work):
                     print(
                         f"experiment {name}: {run.name} failed (exit {code}); rerun to resume",
                         file=sys.stderr,
                     )
-                    return code or 1
-            walls[run.name] = float(json.loads((run / "summary.json").read_text()).get("wall_s", 0.0))
-    all_runs = [str(r) for paths in runs.values() for r in paths]
-    maps = [m for m in args.maps.split(",") if m]
-    eval_env = {"duration": args.eval_duration} if args.eval_duration else None
-    try:
-        results = evaluate(all_runs, maps, args.episodes, workers=args.eval_workers, env=eval_env)
-    except ValueError as err:
-        print(f"make experiment: {err}", file=sys.stderr)
-        return 2
-    out = report_dir / name
-    steps = json.loads(Path(all_runs[0], "summary.json").read_text()).get("env_steps", 0)
-    wall = time.monotonic() - start
-    meta = {
-        "configs": configs,
-        "seeds": args.seeds,
-        "env_steps_per_run": steps,
-        "eval_duration_s": args.eval_duration,
-        "summary": f"{len(all_runs)} runs, {len(results)} evaluation episodes",
-    }
-    table_md = write_results(results, out, meta)
-    curves = learning_curves(runs, out / "learning_curves.png")
-    lines = [
-        f"# Experiment `{name}`",
-        "",
-        f"Configurations: {', '.join(configs)}; {args.seeds} seed(s) each; {steps} env steps per run; "
-        f"evaluation: {args.episodes} episode(s) per map and traffic kind on {', '.join(maps)}"
-        + (f", {args.eval_duration:g} s episodes" if args.eval_duration else "")
-        + ".",
-        "",
-    ]
-    if steps < PAPER_STEPS // 10:
-        lines += [
-            f"> **These numbers mean nothing yet**: {steps} env steps is {steps / PAPER_STEPS:.2%} of the "
-            f"paper's {PAPER_STEPS:,}. The report proves the commands, not the method.",
-            "",
-        ]
-    lines += [
-        "## Results",
-        "",
-        table_md,
-        "## Learning curves",
-        "",
-        f"![learning curves]({name}/{curves.name})",
-        "",
-    ]
-    lines += ["## Runs", "", "| run | config | description | train wall [s] | VLM tokens | est. cost [USD] |"]
-    lines.append("|---|---|---|---|---|---|")
-    for config, paths in runs.items():
-        description = load_run_config(config).description.replace("\n", " ")
-        for run in paths:
-            tokens, cost = token_cost(run)
-            lines.append(
-                f"| {run.name} | {config} | {description} | {walls[run.name]:.0f} | {tokens} | {cost:.4f} |"
-            )
-    lines += [
-        "",
-        "## Hardware",
-        "",
-        f"{os.cpu_count()} cores ({platform.processor() or platform.machine()}), torch {torch.__version__}, "
-        f"{'CUDA ' + torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'no GPU'}; "
-        f"python {platform.python_version()}. Wall time: training {sum(walls.values()):.0f} s "
-        f"(the {len(walls)} runs' own, summed), this invocation {wall:.0f} s (evaluation and report"
-        f"{', and training' if trained else ''}).",
-        "",
-    ]
-    report = report_dir / f"{name}.md"
-    report.write_text("\n".join(lines))
+                    failed = code or 1
+                    break
+            collect(work, art, run, args.train_maps)
+            changed = True
+        if not evaluated(art, settings):
+            if args.report_only:
+                print(f"experiment {name}: {run.name} has no evaluation with these settings", flush=True)
+                continue
+            print(f"experiment {name}: evaluating {run.name}", flush=True)
+            try:
+                evaluate_run(art, settings, args.eval_workers)
+            except ValueError as err:
+                print(f"make experiment: {err}", file=sys.stderr)
+                return 2
+            changed = True
+        if changed:  # a report after every new run: an interrupted session still leaves one
+            build_report(name, planned, report_dir, settings, train_map)
+    report = build_report(name, planned, report_dir, settings, train_map)
     print(f"experiment {name}: report {report}")
-    return 0
+    return failed
 
 
 if __name__ == "__main__":
