@@ -11,11 +11,21 @@ Three stages, each switchable for the ablations (:class:`proto.edit.PostprocessS
    ``w_i = 1 / (1 + exp(M (2i - N) / N))``, ``i = 0 .. N-1``: the rule-based ``T_base`` dominates the
    first frames (continuity with what the car is doing now), ``T_B`` the last ones.
 3. **LQR tracking** (:func:`lqr_track`): a finite-horizon, time-varying LQR on highway-env's kinematic
-   bicycle (:func:`bicycle_step`) drives ``T_curve`` from the agent's current state, with every
-   control clipped to the vehicle spec, and records the result. -> ``T_final``, which is therefore
-   feasible by construction: whatever the input, speeds, steering and accelerations stay in bounds.
+   bicycle (:func:`bicycle_step`) with the steering angle as a fifth state and the steering *rate* as
+   the input, drives ``T_curve`` from the agent's current state and records the result -> ``T_final``.
+   Every step is held inside :class:`MotionLimits` (|steering|, |steering rate|, lateral acceleration
+   ``v^2 kappa``) and the vehicle spec (acceleration, deceleration, speed), so ``T_final`` is a car's
+   motion whatever the input; below ``MotionLimits.standstill_speed`` the wheels are held (a car
+   that barely moves does not swing its wheels to fix a position error).
    With the stage off, ``T_final`` is ``T_curve`` with kinematics read off by finite differences
    (:func:`derive_kinematics`), unclipped: that is the w/o-PP ablation's point.
+
+Mode ``generate`` (the w/o-VLE ablation) has no ``T_base`` to fuse with (the VLM never saw it, and
+fusing would hand it back): :func:`postprocess` is called with ``t_base=None`` and runs B-spline + LQR,
+``T_curve = T_B``. Continuity with the car's present motion, the fusion's purpose, then comes from the
+LQR alone, which starts from the agent's state and is rate-limited.
+
+:func:`motion_limit_report` tells which of those limits any trajectory touches (for analysis).
 
 Conventions (as :mod:`proto.edit`): world frame, metres, radians from +x counter-clockwise, m/s. A
 trajectory of N frames at ``fps``: frame 0 is the current state, frame k is k / fps seconds later.
@@ -37,19 +47,26 @@ from scipy.interpolate import make_splprep
 from proto.edit import PostprocessStages, Trajectory, VehicleSpec, VehicleState
 
 __all__ = [
+    "LIMIT_NAMES",
+    "LQR_MAX_ALONG_ERROR_M",
     "LQR_MAX_POSITION_ERROR_M",
     "LQR_Q",
     "LQR_R",
+    "MOTION_LIMITS",
     "RETIME_SIGMA_FRAMES",
     "SMOOTHING_TOLERANCE_M",
+    "LimitReport",
+    "MotionLimits",
     "PostprocessResult",
     "bicycle_step",
     "bspline_smooth",
     "derive_kinematics",
     "lqr_track",
+    "motion_limit_report",
     "postprocess",
     "sigmoid_fusion",
     "sigmoid_weights",
+    "steering_now",
     "to_trajectory",
 ]
 
@@ -66,22 +83,78 @@ _PIN_WEIGHT = 100.0
 """Weight of frame 0 in the spline fit (others 1): keeps the fit's start near the data's, before the
 exact shift."""
 
-LQR_Q = np.diag([1.0, 1.0, 2.0, 0.5])
-"""State cost on the error in (x [m], y [m], heading [rad], speed [m/s])."""
+LQR_Q = np.diag([1.0, 1.0, 2.0, 0.5, 0.2])
+"""State cost on the error in (x [m], y [m], heading [rad], speed [m/s], steering [rad])."""
 
-LQR_R = np.diag([1.0, 0.05])
-"""Control cost on the deviation from the reference (steering [rad], acceleration [m/s^2])."""
+LQR_R = np.diag([0.3, 0.05])
+"""Control cost on the deviation from the reference (steering rate [rad/s], acceleration [m/s^2])."""
 
 LQR_Q.flags.writeable = LQR_R.flags.writeable = False  # shared by every call: read-only
 
 LQR_MAX_POSITION_ERROR_M = 2.5
-"""The position error fed back is capped at this norm. The linearisation only holds near the
-reference; uncapped, a car far off it (a reference behind it, a teleporting edit) is told to turn
-harder than any heading error can balance, and it circles instead of driving back. Capped, it heads
-for the reference at a bounded angle (the lateral gain is ~0.5 rad/m, so at most ~70 degrees)."""
+"""The position error across the reference's heading that is fed back is capped at this. The
+linearisation only holds near the reference; uncapped, a car far off it (a reference behind it, a
+teleporting edit) is told to turn harder than any heading error can balance, and it circles instead
+of driving back. Capped, it heads for the reference at a bounded angle."""
+
+LQR_MAX_ALONG_ERROR_M = 10.0
+"""The position error along the reference's heading is capped at this. Larger than the lateral cap:
+along the path the error drives the speed, not the steering, and a car left behind (after a U-turn,
+or by a reference that jumps ahead) should catch up as fast as its acceleration allows."""
 
 _MOVING_M = 1e-6
 """A segment shorter than this is a stop: it has no direction of its own."""
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """What makes a trajectory a car's motion: the hard limits :func:`lqr_track` never crosses.
+
+    The one place they are named; pass another instance to :func:`postprocess` (or
+    :func:`motion_limit_report`) to change them. Longitudinal limits (acceleration, deceleration,
+    top speed) and the wheelbase are the vehicle's own, from :class:`proto.edit.VehicleSpec`; the
+    steering limit is the smaller of ``max_steering_rad`` and the spec's.
+    """
+
+    max_steering_rad: float = 0.6
+    """[rad] |front-wheel angle| (highway-env's bicycle allows pi/3, which no road car uses)."""
+    max_steering_rate: float = 1.0
+    """[rad/s] |d steering / dt|: a brisk hand at the wheel (lock to lock in ~1.2 s)."""
+    max_lateral_acceleration: float = 6.0
+    """[m/s^2] ``v^2 kappa`` with the bicycle's curvature ``kappa = 2 sin(beta) / wheelbase``: about
+    what a road car's tyres give before they slide."""
+    standstill_speed: float = 0.5
+    """[m/s] At or below this speed the wheels are held: no steering rate at all."""
+    full_steering_speed: float = 2.0
+    """[m/s] From this speed up the steering rate is the LQR's; between the two it is scaled down
+    linearly (and so is the reference's steering, which a near-stopped path cannot define)."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_steering_rad", "max_steering_rate", "max_lateral_acceleration"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"MotionLimits.{name} must be positive and finite, got {value}")
+        if not 0.0 <= self.standstill_speed < self.full_steering_speed:
+            raise ValueError(
+                "MotionLimits needs 0 <= standstill_speed < full_steering_speed, got "
+                f"{self.standstill_speed} and {self.full_steering_speed}"
+            )
+
+    def steering_limit(self, spec: VehicleSpec) -> float:
+        """[rad] The |steering| bound for a vehicle with ``spec``."""
+        return min(self.max_steering_rad, spec.max_steering_rad)
+
+    def steering_authority(self, speed: float) -> float:
+        """0 at standstill .. 1 at ``full_steering_speed``: the share of the steering rate allowed."""
+        span = self.full_steering_speed - self.standstill_speed
+        return min(max((speed - self.standstill_speed) / span, 0.0), 1.0)
+
+
+MOTION_LIMITS = MotionLimits()
+"""The default limits (the issue's: 0.6 rad, 1 rad/s, 6 m/s^2)."""
+
+LIMIT_NAMES = ("steer", "steer_rate", "lat_acc", "long_acc")
+"""The keys of :attr:`LimitReport.touched` and :attr:`LimitReport.exceeded`."""
 
 
 # --- stage 1: B-spline smoothing --------------------------------------------------------------------
@@ -280,13 +353,13 @@ def derive_kinematics(
 
 
 def _riccati_gains(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Feedback gains (T, 2, 4) of the finite-horizon LQR ``e' = A_k e + B_k du``, terminal cost Q.
+    """Feedback gains (T, 2, S) of the finite-horizon LQR ``e' = A_k e + B_k du``, terminal cost Q.
 
     One backward sweep of the Riccati recursion; the 2x2 inverse is written out (cheaper than a
     LAPACK call on something this small).
     """
-    steps = len(a)
-    gains = np.empty((steps, 2, 4))
+    steps, size = a.shape[0], a.shape[1]
+    gains = np.empty((steps, 2, size))
     at = a.transpose(0, 2, 1)
     bt = b.transpose(0, 2, 1)
     p = q
@@ -303,79 +376,277 @@ def _riccati_gains(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -
     return gains
 
 
+@dataclass(frozen=True)
+class _SteeringEnvelope:
+    """The steering a car may use at a speed, and the speed a steering angle allows (lateral limit)."""
+
+    steer_max: float
+    """[rad] the |steering| limit"""
+    lateral: float
+    """``max_lateral_acceleration * wheelbase / 2``: the bound on ``v^2 sin(beta)``."""
+
+    def steering_at(self, speed: float) -> float:
+        """[rad] |steering| allowed at ``speed``: ``v^2 * 2 sin(beta) / wheelbase <= a_lat``."""
+        v2 = speed * speed
+        if v2 <= self.lateral:  # even beta = pi/2 keeps within the lateral limit
+            return self.steer_max
+        return min(self.steer_max, math.atan(2.0 * math.tan(math.asin(self.lateral / v2))))
+
+    def speed_at(self, steering: float) -> float:
+        """[m/s] The highest speed at which ``steering`` keeps within the lateral limit."""
+        sin_beta = abs(math.sin(math.atan(0.5 * math.tan(steering))))
+        return math.inf if sin_beta < 1e-12 else math.sqrt(self.lateral / sin_beta)
+
+
 def lqr_track(
-    reference_xy: np.ndarray, start: VehicleState, spec: VehicleSpec, fps: float
+    reference_xy: np.ndarray,
+    start: VehicleState,
+    spec: VehicleSpec,
+    fps: float,
+    limits: MotionLimits = MOTION_LIMITS,
+    initial_steering: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Drive the kinematic bicycle along ``reference_xy`` from ``start`` with a time-varying LQR.
 
-    The reference states (x, y, heading, speed) and controls (steering, acceleration) come from the
-    path by finite differences (:func:`_geometry`), clipped to the spec; the bicycle is linearised
-    along them (state ``[x, y, psi, v]``, control ``[delta, a]``); one backward Riccati sweep gives
-    the gains; then the true nonlinear bicycle is rolled out from ``start`` with
+    State ``[x, y, psi, v, delta]`` (the steering angle is a state), control ``[delta_rate, a]``.
+    The reference states and controls come from the path by finite differences (:func:`_geometry`),
+    its steering limited to the envelope below and faded out where the reference is near standstill;
+    the bicycle is linearised along them; one backward Riccati sweep gives the gains; then the true
+    nonlinear bicycle is rolled out from ``start`` (steering ``initial_steering``) with
     ``u = u_ref - K (s - s_ref)`` (heading error wrapped to [-pi, pi], position error capped at
-    ``LQR_MAX_POSITION_ERROR_M``), every control clipped:
-    ``|delta| <= max_steering``, ``-max_dec <= a <= max_acc``, and ``a`` further limited so that the
-    next speed stays in ``[0, max_speed]``. The car cannot reverse: a reference that doubles back is
-    followed as well as forward driving allows (it turns round, or stops).
+    ``LQR_MAX_POSITION_ERROR_M``) and every step held inside the limits:
 
-    Returns length-N arrays ``x, y, heading, speed, steering, acceleration``; frame 0 is ``start``.
+    - ``|delta| <= limits.steering_limit(spec)`` and ``v^2 * 2 sin(beta) / wheelbase <=
+      max_lateral_acceleration``, i.e. a steering bound that shrinks with speed;
+    - ``|delta_rate| <= max_steering_rate``, scaled by :meth:`MotionLimits.steering_authority` of
+      the current speed (0 at standstill: the wheels are held);
+    - ``-max_dec <= a <= max_acc``, the next speed in ``[0, max_speed]``, and ``a`` further limited so
+      that the next speed still admits a steering one rate step away from the present one (so the
+      lateral bound can always be met: the car slows for a bend rather than sliding through it).
+
+    The car cannot reverse: a reference that doubles back is followed as well as forward driving
+    allows (it turns round, or stops). Returns length-N arrays ``x, y, heading, speed, steering,
+    acceleration``; frame 0 is ``start``, with ``initial_steering`` clipped to what its speed allows.
     """
     ref = _as_path(reference_xy, "reference_xy")
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be positive and finite, got {fps}")
     n, dt, half = len(ref), 1.0 / fps, spec.wheelbase / 2.0
-    v_max, a_max, d_max, steer_max = (
-        spec.max_speed,
-        spec.max_acceleration,
-        spec.max_deceleration,
-        spec.max_steering_rad,
-    )
-    max_beta = math.atan(0.5 * math.tan(steer_max))
+    v_max, a_max, d_max = spec.max_speed, spec.max_acceleration, spec.max_deceleration
+    envelope = _SteeringEnvelope(limits.steering_limit(spec), limits.max_lateral_acceleration * half)
+    rate_step = limits.max_steering_rate * dt
+    max_beta = math.atan(0.5 * math.tan(envelope.steer_max))
     g = _geometry(ref, fps, spec.wheelbase, start.heading, max_beta)
     psi_r = g.heading  # unwrapped from start.heading, and heading errors are wrapped anyway
     v_r = np.clip(g.speed, 0.0, v_max)
     a_r = np.clip(np.diff(v_r) * fps, -d_max, a_max)
-    delta_r, beta_r = g.steering[:-1], g.beta[:-1]
+    vr_list = v_r.tolist()
+    bound_r = np.array([envelope.steering_at(v) for v in vr_list])
+    authority_r = np.array([limits.steering_authority(v) for v in vr_list])
+    delta_r_all = np.clip(g.steering, -bound_r, bound_r) * authority_r
+    rate_r = np.clip(np.diff(delta_r_all) * fps, -limits.max_steering_rate, limits.max_steering_rate)
+    delta_r = delta_r_all[:-1]
+    beta_r = np.arctan(0.5 * np.tan(delta_r))
 
-    # Jacobians of the bicycle step at the reference, all N-1 steps at once.
+    # Jacobians of the bicycle step (with steering as a state) at the reference, all N-1 steps at once.
     v, psi = v_r[:-1], psi_r[:-1]
     c, s = np.cos(psi + beta_r) * dt, np.sin(psi + beta_r) * dt
     dbeta = 0.5 / (np.cos(delta_r) ** 2 + 0.25 * np.sin(delta_r) ** 2)  # d beta / d delta
-    a = np.broadcast_to(np.eye(4), (n - 1, 4, 4)).copy()
-    a[:, 0, 2], a[:, 0, 3] = -v * s, c
-    a[:, 1, 2], a[:, 1, 3] = v * c, s
+    a = np.broadcast_to(np.eye(5), (n - 1, 5, 5)).copy()
+    a[:, 0, 2], a[:, 0, 3], a[:, 0, 4] = -v * s, c, -v * s * dbeta
+    a[:, 1, 2], a[:, 1, 3], a[:, 1, 4] = v * c, s, v * c * dbeta
     a[:, 2, 3] = np.sin(beta_r) / half * dt
-    b = np.zeros((n - 1, 4, 2))
-    b[:, 0, 0], b[:, 1, 0] = -v * s * dbeta, v * c * dbeta
-    b[:, 2, 0] = v * np.cos(beta_r) / half * dt * dbeta
+    a[:, 2, 4] = v * np.cos(beta_r) / half * dt * dbeta
+    b = np.zeros((n - 1, 5, 2))
+    b[:, 4, 0] = dt
     b[:, 3, 1] = dt
     gains = _riccati_gains(a, b, LQR_Q, LQR_R).tolist()
 
-    xr, yr, pr, vr = ref[:, 0].tolist(), ref[:, 1].tolist(), psi_r.tolist(), v_r.tolist()
-    dr, ar = delta_r.tolist(), a_r.tolist()
+    xr, yr, pr = ref[:, 0].tolist(), ref[:, 1].tolist(), psi_r.tolist()
+    dr, wr, ar = delta_r_all.tolist(), rate_r.tolist(), a_r.tolist()
     out = np.empty((6, n))
     x, y, heading, speed = start.x, start.y, start.heading, start.speed
-    two_pi, cap = 2.0 * math.pi, LQR_MAX_POSITION_ERROR_M
+    bound = envelope.steering_at(speed)
+    delta = min(max(float(initial_steering), -bound), bound)
+    two_pi, cap, cap_along = 2.0 * math.pi, LQR_MAX_POSITION_ERROR_M, LQR_MAX_ALONG_ERROR_M
+    cr, sr = np.cos(psi_r).tolist(), np.sin(psi_r).tolist()
     for k in range(n - 1):
-        ex, ey, ev = x - xr[k], y - yr[k], speed - vr[k]
-        distance = math.hypot(ex, ey)
-        if distance > cap:
-            ex, ey = ex * cap / distance, ey * cap / distance
+        ex, ey, ev, ed = x - xr[k], y - yr[k], speed - vr_list[k], delta - dr[k]
         epsi = (heading - pr[k] + math.pi) % two_pi - math.pi
+        along, across = ex * cr[k] + ey * sr[k], ey * cr[k] - ex * sr[k]
+        reach = cap_along if abs(epsi) < 0.5 else cap  # catch up only when facing the right way
+        if abs(along) > reach or abs(across) > cap:
+            along = min(max(along, -reach), reach)
+            across = min(max(across, -cap), cap)
+            ex, ey = along * cr[k] - across * sr[k], along * sr[k] + across * cr[k]
         (k0, k1) = gains[k]
-        steer = dr[k] - (k0[0] * ex + k0[1] * ey + k0[2] * epsi + k0[3] * ev)
-        accel = ar[k] - (k1[0] * ex + k1[1] * ey + k1[2] * epsi + k1[3] * ev)
-        steer = min(max(steer, -steer_max), steer_max)
+        rate = wr[k] - (k0[0] * ex + k0[1] * ey + k0[2] * epsi + k0[3] * ev + k0[4] * ed)
+        accel = ar[k] - (k1[0] * ex + k1[1] * ey + k1[2] * epsi + k1[3] * ev + k1[4] * ed)
         lo = max(-d_max, -speed * fps)
-        hi = max(lo, min(a_max, (v_max - speed) * fps))
+        hi = max(
+            lo, min(a_max, (v_max - speed) * fps, (envelope.speed_at(abs(delta) - rate_step) - speed) * fps)
+        )
         accel = min(max(accel, lo), hi)
-        out[:, k] = (x, y, heading, speed, steer, accel)
-        x, y, heading, next_speed = bicycle_step(x, y, heading, speed, steer, accel, dt, spec.wheelbase)
+        out[:, k] = (x, y, heading, speed, delta, accel)
+        x, y, heading, next_speed = bicycle_step(x, y, heading, speed, delta, accel, dt, spec.wheelbase)
         if speed <= v_max:  # only rounding can take it out of range
             next_speed = min(max(next_speed, 0.0), v_max)
+        step = rate * dt * limits.steering_authority(speed)
+        step = min(max(step, -rate_step), rate_step)
         speed = max(next_speed, 0.0)
-    out[:, n - 1] = (x, y, heading, speed, out[4, n - 2], out[5, n - 2])
+        bound = envelope.steering_at(speed)
+        delta = min(max(delta + step, -bound), bound)
+    out[:, n - 1] = (x, y, heading, speed, delta, out[5, n - 2])
     return dict(zip(("x", "y", "heading", "speed", "steering", "acceleration"), out, strict=True))
+
+
+# --- limits of a trajectory, for analysis ----------------------------------------------------------
+
+
+def _steering_from_heading(
+    heading: np.ndarray, speed: np.ndarray, fps: float, wheelbase: float, first: float
+) -> np.ndarray:
+    """Invert the bicycle's heading update: ``sin(beta_k) = (psi_{k+1} - psi_k) fps (L/2) / v_k``.
+
+    Exact for a trajectory the bicycle produced. Where the car does not move the steering cannot be
+    read: it holds the last value (``first`` before any motion). The last frame repeats.
+    """
+    rate = np.diff(np.unwrap(heading)) * fps
+    v = speed[:-1]
+    moving = v > 1e-6
+    sin_beta = np.divide(rate * (wheelbase / 2.0), v, out=np.zeros(len(v)), where=moving)
+    steer = np.arctan(2.0 * np.tan(np.arcsin(np.clip(sin_beta, -1.0, 1.0))))
+    last = np.maximum.accumulate(np.where(moving, np.arange(len(v)), -1))
+    steer = np.where(last >= 0, steer[np.maximum(last, 0)], first)
+    return np.concatenate((steer, steer[-1:]))
+
+
+def steering_now(past: Trajectory, wheelbase: float) -> float:
+    """[rad] The steering a past trajectory (last frame = now) ends with, from its heading and speed.
+
+    0 when the past has no heading and speed, or fewer than 2 frames.
+    """
+    if past.heading is None or past.speed is None or len(past) < 2:
+        return 0.0
+    heading = np.asarray(past.heading[-2:], dtype=float)
+    speed = np.asarray(past.speed[-2:], dtype=float)
+    if not (np.all(np.isfinite(heading)) and np.all(np.isfinite(speed))):
+        return 0.0
+    return float(_steering_from_heading(heading, speed, past.fps, wheelbase, 0.0)[0])
+
+
+@dataclass(frozen=True)
+class LimitReport:
+    """Which motion limits a trajectory touches, and what it does (see :func:`motion_limit_report`)."""
+
+    steering: np.ndarray
+    """(N,) [rad] the steering, derived from the trajectory's own heading and speed."""
+    steering_rate: np.ndarray
+    """(N-1,) [rad/s], or (N,) with ``initial_steering`` given (its first entry: the step into frame 0)."""
+    lateral_acceleration: np.ndarray
+    """(N-1,) [m/s^2] ``v_k^2 * 2 sin(beta_k) / wheelbase``, signed (left positive)."""
+    longitudinal_acceleration: np.ndarray
+    """(N-1,) [m/s^2] ``(v_{k+1} - v_k) fps``."""
+    peaks: dict[str, float]
+    """``max_abs_steer``, ``max_abs_steer_rate``, ``max_abs_lat_acc``, ``max_acc``, ``max_dec`` (>= 0)."""
+    touched: dict[str, bool]
+    """Per name in :data:`LIMIT_NAMES`: reaches the limit, within ``tolerance`` of it or beyond."""
+    exceeded: dict[str, bool]
+    """Per name in :data:`LIMIT_NAMES`: goes beyond the limit (by more than rounding)."""
+
+    @property
+    def touches_any(self) -> bool:
+        return any(self.touched.values())
+
+    @property
+    def exceeds_any(self) -> bool:
+        return any(self.exceeded.values())
+
+
+def motion_limit_report(
+    trajectory: Trajectory,
+    *,
+    initial_heading: float | None = None,
+    initial_steering: float | None = None,
+    spec: VehicleSpec | None = None,
+    limits: MotionLimits = MOTION_LIMITS,
+    tolerance: float = 0.01,
+) -> LimitReport:
+    """Which of the motion limits (:data:`LIMIT_NAMES`) ``trajectory`` touches, and its peaks.
+
+    With ``heading`` and ``speed`` in the trajectory (every ``T_final`` has them), the steering is
+    read off the trajectory's own heading and speed by inverting the bicycle's heading update
+    (exact for a ``T_final`` of :func:`lqr_track`); a given ``steering`` field is not trusted, only
+    its first value seeds frames before the car first moves. With positions only (``T_base``,
+    ``T_edit``), heading, speed and steering come from :func:`derive_kinematics` with
+    ``initial_heading``, which is then required (the heading before the path first moves: without
+    it the first bend would be measured from +x).
+
+    A limit is *touched* when a value comes within ``tolerance`` (relative) of it, *exceeded* when it
+    goes beyond by more than 1e-6 (relative). ``steer`` compares ``|steering|`` with
+    ``limits.steering_limit(spec)``; ``steer_rate`` ``|d steering / dt|`` (including the step from
+    ``initial_steering`` into frame 0, when given) with ``max_steering_rate``; ``lat_acc``
+    ``|v^2 kappa|`` with ``max_lateral_acceleration``; ``long_acc`` the speed change per second with
+    ``spec.max_acceleration`` and ``-spec.max_deceleration``. ``spec`` defaults to ``VehicleSpec()``.
+
+    >>> report = motion_limit_report(response.t_final, initial_steering=0.0, spec=request.risky_spec)
+    >>> report.touches_any, report.touched["lat_acc"], report.peaks["max_abs_steer"]
+    """
+    spec = spec or VehicleSpec()
+    fps = float(trajectory.fps)
+    xy = np.stack([np.asarray(trajectory.x, float), np.asarray(trajectory.y, float)], axis=1)
+    path = _as_path(xy, "trajectory")
+    if trajectory.heading is not None and trajectory.speed is not None:
+        heading = np.asarray(trajectory.heading, float)
+        speed = np.asarray(trajectory.speed, float)
+        if initial_steering is not None:
+            first = float(initial_steering)
+        elif trajectory.steering is not None:
+            first = float(trajectory.steering[0])
+        else:
+            first = 0.0
+        steering = _steering_from_heading(heading, speed, fps, spec.wheelbase, first)
+    else:
+        if initial_heading is None:
+            raise ValueError(
+                "trajectory has no heading and speed: pass initial_heading (the heading at frame 0), "
+                "from which they are derived"
+            )
+        derived = derive_kinematics(path, fps, wheelbase=spec.wheelbase, initial_heading=initial_heading)
+        speed, steering = derived["speed"], derived["steering"]
+    chain = steering if initial_steering is None else np.concatenate(([float(initial_steering)], steering))
+    rate = np.diff(chain) * fps
+    v = speed[:-1]
+    lateral = v * v * 2.0 * np.sin(np.arctan(0.5 * np.tan(steering[:-1]))) / spec.wheelbase
+    longitudinal = np.diff(speed) * fps
+
+    def peak(values: np.ndarray) -> float:
+        return float(np.max(np.abs(values))) if len(values) else 0.0
+
+    peaks = {
+        "max_abs_steer": peak(steering),
+        "max_abs_steer_rate": peak(rate),
+        "max_abs_lat_acc": peak(lateral),
+        "max_acc": float(max(longitudinal.max(initial=0.0), 0.0)),
+        "max_dec": float(max(-longitudinal.min(initial=0.0), 0.0)),
+    }
+    pairs = {
+        "steer": [(peaks["max_abs_steer"], limits.steering_limit(spec))],
+        "steer_rate": [(peaks["max_abs_steer_rate"], limits.max_steering_rate)],
+        "lat_acc": [(peaks["max_abs_lat_acc"], limits.max_lateral_acceleration)],
+        "long_acc": [(peaks["max_acc"], spec.max_acceleration), (peaks["max_dec"], spec.max_deceleration)],
+    }
+    touched = {name: any(p >= lim * (1.0 - tolerance) for p, lim in pairs[name]) for name in LIMIT_NAMES}
+    exceeded = {name: any(p > lim * (1.0 + 1e-6) for p, lim in pairs[name]) for name in LIMIT_NAMES}
+    return LimitReport(
+        steering=steering,
+        steering_rate=rate,
+        lateral_acceleration=lateral,
+        longitudinal_acceleration=longitudinal,
+        peaks=peaks,
+        touched=touched,
+        exceeded=exceeded,
+    )
 
 
 # --- the pipeline ---------------------------------------------------------------------------------
@@ -388,34 +659,41 @@ class PostprocessResult:
     t_b: np.ndarray
     """(N, 2) smoothed ``T_edit`` (``T_edit`` itself with the stage off)."""
     t_curve: np.ndarray
-    """(N, 2) fused with ``T_base`` (``T_B`` with the stage off)."""
+    """(N, 2) fused with ``T_base`` (``T_B`` with the stage off, or without a ``T_base``)."""
     t_final: dict[str, np.ndarray]
     """Length-N arrays ``x, y, heading, speed, steering, acceleration``."""
 
 
 def postprocess(
     t_edit: np.ndarray,
-    t_base: np.ndarray,
+    t_base: np.ndarray | None,
     start: VehicleState,
     spec: VehicleSpec,
     fps: float,
     stages: PostprocessStages,
+    limits: MotionLimits = MOTION_LIMITS,
+    initial_steering: float = 0.0,
 ) -> PostprocessResult:
     """Run the enabled stages on ``T_edit`` (N, 2), world frame, frame 0 = now.
+
+    ``t_base=None`` (mode ``generate``: there is no ``T_base`` the trajectory may lean on) skips the
+    fusion whatever ``stages`` says: ``T_curve = T_B``. ``limits`` and ``initial_steering`` (the
+    car's steering now, e.g. :func:`steering_now` of its past) go to :func:`lqr_track`.
 
     Raises ``ValueError`` with a message on malformed input (shape, frame counts, non-finite values,
     fps): the caller answers with a fallback to ``T_base``.
     """
     edit = _as_path(t_edit, "t_edit")
-    base = _as_path(t_base, "t_base")
-    if len(edit) != len(base):
+    base = None if t_base is None else _as_path(t_base, "t_base")
+    if base is not None and len(edit) != len(base):
         raise ValueError(f"t_edit has {len(edit)} frames but t_base has {len(base)}")
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be positive and finite, got {fps}")
     t_b = bspline_smooth(edit) if stages.bspline else edit.copy()
-    t_curve = sigmoid_fusion(base, t_b, stages.fusion_m) if stages.fusion else t_b.copy()
+    fuse = stages.fusion and base is not None
+    t_curve = sigmoid_fusion(base, t_b, stages.fusion_m) if fuse else t_b.copy()
     if stages.lqr:
-        t_final = lqr_track(t_curve, start, spec, fps)
+        t_final = lqr_track(t_curve, start, spec, fps, limits=limits, initial_steering=initial_steering)
     else:
         t_final = derive_kinematics(t_curve, fps, wheelbase=spec.wheelbase, initial_heading=start.heading)
     return PostprocessResult(t_b=t_b, t_curve=t_curve, t_final=t_final)
