@@ -9,7 +9,15 @@ import pytest
 
 from proto.policy import PolicyNet, PolicySpec, WeightsHeader, encode_weights
 from services.evaluate import eval_episodes, evaluate, load_model, tasks_for, write_results
-from services.metrics_table import MIN_KM, EpisodeResult, cell_metrics, markdown, table
+from services.metrics_table import (
+    MIN_KM,
+    PAPER_METRICS,
+    EpisodeResult,
+    ablation_markdown,
+    cell_metrics,
+    markdown,
+    table,
+)
 
 
 def result(**kw) -> EpisodeResult:
@@ -35,7 +43,8 @@ def test_cell_metrics_match_a_hand_computation() -> None:
     )
     m = cell_metrics([clean, crash])
     assert m["RC"] == pytest.approx(0.625)
-    assert m["TD"] == pytest.approx(375.0)
+    assert m["TD"] == pytest.approx(750.0)  # the paper's TD: the sum over the cell's episodes
+    assert m["TD_per_episode"] == pytest.approx(375.0)
     assert m["CR"] == pytest.approx(0.5)
     assert m["CS"] == pytest.approx(9.0)  # (0 + 18) / 2: clean episodes count as 0 km/h
     assert m["AS"] == pytest.approx(18.0)
@@ -45,23 +54,96 @@ def test_cell_metrics_match_a_hand_computation() -> None:
     assert cell_metrics([early])["CPM"] == pytest.approx(1 / MIN_KM)
 
 
-def test_table_has_cells_totals_and_std_over_runs() -> None:
-    rows = [
-        result(seed_run="r0", map="town-a", collided=True, collision_speed_kmh=10.0),
-        result(seed_run="r1", map="town-a"),
-        result(seed_run="r0", map="town-b"),
-        result(seed_run="r1", map="town-b"),
-        result(seed_run="r0", map="town-a", traffic="challenging"),
+def two_runs_two_maps() -> list[EpisodeResult]:
+    """Normal traffic, runs r0 and r1 of model m, two episodes per map (hand-computed below)."""
+    return [
+        # r0 town-a: RC .75, TD 750, CR .5, CPM (0 + 1/.25)/2 = 2, CS 9, AS 18
+        result(seed_run="r0", route_completion=1.0, distance_m=500.0, avg_speed_kmh=24.0),
+        result(
+            seed_run="r0",
+            route_completion=0.5,
+            distance_m=250.0,
+            collided=True,
+            collision_speed_kmh=18.0,
+            avg_speed_kmh=12.0,
+        ),
+        # r0 town-b: RC .3, TD 400, CR .5, CPM (1/.1 + 0)/2 = 5, CS 5, AS 15
+        result(
+            seed_run="r0",
+            map="town-b",
+            route_completion=0.2,
+            distance_m=100.0,
+            collided=True,
+            collision_speed_kmh=10.0,
+            avg_speed_kmh=10.0,
+        ),
+        result(seed_run="r0", map="town-b", route_completion=0.4, distance_m=300.0, avg_speed_kmh=20.0),
+        # r1 town-a: RC 1, TD 2000, CR 0, CPM 0, CS 0, AS 30
+        result(seed_run="r1", route_completion=1.0, distance_m=1000.0, avg_speed_kmh=30.0),
+        result(seed_run="r1", route_completion=1.0, distance_m=1000.0, avg_speed_kmh=30.0),
+        # r1 town-b: RC .5, TD 1000, CR 0, CPM 0, CS 0, AS 20
+        result(seed_run="r1", map="town-b", route_completion=0.6, distance_m=600.0, avg_speed_kmh=20.0),
+        result(seed_run="r1", map="town-b", route_completion=0.4, distance_m=400.0, avg_speed_kmh=20.0),
     ]
-    out = table(rows)
-    cell = next(r for r in out if r.map == "town-a" and r.traffic == "normal")
-    assert (cell.runs, cell.episodes) == (2, 2)
-    assert cell.mean["CR"] == pytest.approx(0.5) and cell.std["CR"] == pytest.approx(0.5)
-    total = next(r for r in out if r.map == "Total" and r.traffic == "normal")
-    assert total.episodes == 4 and total.mean["CR"] == pytest.approx(0.25)
-    assert [r.map for r in out] == ["town-a", "town-a", "town-b", "Total", "Total"]
-    text = markdown(out)
-    assert "| Total | Normal | m | 2 | 4 |" in text and "CPM_pooled" in text
+
+
+def test_total_rows_sum_the_maps_as_the_paper_does() -> None:
+    """Tab. main's Total is the sum of the towns (2.38 = .93 + .77 + .68), per run, then mean +- std."""
+    rows = table(two_runs_two_maps())
+    assert [(r.map, r.traffic) for r in rows] == [
+        ("town-a", "normal"),
+        ("town-b", "normal"),
+        ("Total", "normal"),
+    ]
+    total = rows[-1]
+    assert (total.runs, total.episodes) == (2, 8)
+    # r0 Total: RC 1.05, TD 1150, CR 1.0, CPM 7, CS 14, AS 33; r1: RC 1.5, TD 3000, CR 0, CPM 0, CS 0, AS 50.
+    expected_mean = {"RC": 1.275, "TD": 2075.0, "CR": 0.5, "CPM": 3.5, "CS": 7.0, "AS": 41.5}
+    expected_std = {"RC": 0.225, "TD": 925.0, "CR": 0.5, "CPM": 3.5, "CS": 7.0, "AS": 8.5}
+    for m in PAPER_METRICS:
+        assert total.mean[m] == pytest.approx(expected_mean[m]), m
+        assert total.std[m] == pytest.approx(expected_std[m]), m
+    # Pooled columns pool the episodes of both maps: r0 RC (1 + .5 + .2 + .4)/4, r1 (1 + 1 + .6 + .4)/4.
+    assert total.mean["RC_pooled"] == pytest.approx((0.525 + 0.75) / 2)
+    assert total.mean["CR_pooled"] == pytest.approx((0.5 + 0.0) / 2)
+    assert total.mean["TD_per_episode"] == pytest.approx((287.5 + 750.0) / 2)
+    assert total.mean["CPM_pooled"] == pytest.approx((2 / 1.15 + 0.0) / 2)
+    town_a = rows[0]
+    assert town_a.mean["TD"] == pytest.approx((750.0 + 2000.0) / 2) and town_a.std["CR"] == pytest.approx(
+        0.25
+    )
+    text = markdown(rows)
+    total_line = next(line for line in text.splitlines() if line.startswith("| Total | Normal | m | 2 | 8 |"))
+    assert "| 2075.0 ± 925.0 | 0.50 ± 0.50 | 3.50 ± 3.50 | 7.00 ± 7.00 | 41.50 ± 8.50 |" in total_line
+    assert "RC 2.38 = .93 + .77 + .68" in text and "CPM_pooled" in text and "pooled (not the paper's)" in text
+    ablation = ablation_markdown(rows, "town-a")
+    assert "| N | m | 2 | 0.88 ± 0.12 | 0.25 ± 0.25 | 1.00 ± 1.00 |" in ablation
+
+
+def test_a_total_needs_every_map_of_every_run() -> None:
+    episodes = [e for e in two_runs_two_maps() if not (e.seed_run == "r1" and e.map == "town-b")]
+    with pytest.raises(ValueError, match=r"run r1 .* evaluated on \['town-a'\].*needs all of them"):
+        table(episodes)
+
+
+def test_challenging_cells_count_encounters_and_flag_none() -> None:
+    episodes = [
+        result(traffic="challenging", edits_edited=2, edits_fallback=1),
+        result(traffic="challenging", index=1),
+        result(traffic="challenging", map="town-b"),
+        result(traffic="challenging", map="town-b", index=1),
+        result(map="town-a"),
+        result(map="town-b"),
+    ]
+    rows = {(r.map, r.traffic): r for r in table(episodes)}
+    a = rows["town-a", "challenging"].encounters
+    assert (a.edited, a.fallback, a.engaged_episodes, a.episodes) == (2, 1, 1, 2)
+    assert rows["town-b", "challenging"].encounters.total == 0
+    assert rows["town-a", "normal"].encounters is None
+    text = markdown(list(rows.values()))
+    assert "| 2 / 1 | 1/2 |" in text
+    assert "| 0 / 0 ⚠ no encounter | 0/2 |" in text
+    assert text.count("⚠ no encounter") == 2  # the town-b row, and the definition under the table
 
 
 def make_run(path: Path, obs: str = "vector", config_obs: str | None = None) -> Path:
