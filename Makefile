@@ -56,7 +56,8 @@ DEFAULT_MAPS := town-a$(comma)town-b$(comma)town-c
 
 eval: setup
 	$(PY) -m services.evaluate --run $(RUN) --maps $(or $(MAPS),$(DEFAULT_MAPS)) \
-		--episodes $(or $(EPISODES),10) $(if $(filter 1 yes true,$(VIDEO)),--video)
+		--episodes $(or $(EPISODES),10) $(if $(filter 1 yes true,$(VIDEO)),--video) \
+		$(if $(EVAL_DURATION),--duration $(EVAL_DURATION))
 
 experiment: setup
 	$(PY) -m services.experiment --configs $(or $(CONFIGS),sac$(comma)vilta) --seeds $(or $(SEEDS),1) \
