@@ -1,0 +1,79 @@
+"""The experiment report's computed parts: the edit-log digest and cost estimate, the spread skeleton."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from editor_service.prompt import build_prompt
+from services.experiment import (
+    CHARS_PER_TOKEN,
+    EXAMPLE_PRICES,
+    GEMINI_IMAGE_TOKENS,
+    differences,
+    edit_log_digest,
+    estimated_cost_usd,
+    statement_skeleton,
+)
+from services.metrics_table import table
+from tests.editor_service.test_backends import make_request
+from tests.editor_service.test_replay import record
+from tests.services.test_evaluate import result
+
+
+def test_the_edit_log_digest_counts_edits_and_estimates_gemini_tokens(tmp_path: Path) -> None:
+    """A log the real editor store wrote for real scripted edits (one of which the backend refuses)."""
+    requests = [
+        make_request("same_ahead", "sudden_brake", request_id="brake"),
+        make_request("adjacent_right", "cut_in_right", request_id="cut"),
+        make_request("crossing", "cut_in_left", request_id="no-fit"),
+    ]
+    log = tmp_path / "edits.jsonl"
+    outcomes = record(log, requests)
+    digest = edit_log_digest(log)
+    statuses = [o.response.status for o in outcomes]
+    assert digest["edits"] == 3 and digest["by_status"] == {s: statuses.count(s) for s in set(statuses)}
+    assert digest["by_backend"] == {"scripted": 3}
+    assert digest["recorded_total_tokens"] == 0 and digest["recorded_cost_usd"] == 0.0  # no VLM
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    assert all(r["request"]["bev"]["width_px"] <= 384 for r in rows)  # one 258-token image each
+    prompt = sum(GEMINI_IMAGE_TOKENS + round(len(build_prompt(r)) / CHARS_PER_TOKEN) for r in requests)
+    answers = sum(round(len(json.dumps(r["answer"])) / CHARS_PER_TOKEN) for r in rows if r["answer"])
+    assert digest["estimated_prompt_tokens"] == prompt and prompt > 3 * GEMINI_IMAGE_TOKENS
+    assert digest["estimated_completion_tokens"] == answers
+    cost = estimated_cost_usd(digest, EXAMPLE_PRICES)
+    assert cost == pytest.approx((prompt * 0.30 + answers * 2.50) / 1e6)
+    assert edit_log_digest(tmp_path / "missing.jsonl")["edits"] == 0  # a run without edits (sac)
+
+
+def test_differences_compare_the_means_with_the_seeds_spread() -> None:
+    episodes = []
+    for model, crashes in (("vilta-x2", (0, 1)), ("sac", (1, 1))):  # per run: crashed or not
+        for run, crashed in enumerate(crashes):
+            for map_name in ("town-a", "town-b"):
+                episodes.append(
+                    result(
+                        model=model,
+                        seed_run=f"{model}-{run}",
+                        map=map_name,
+                        traffic="challenging",
+                        collided=bool(crashed),
+                        collision_speed_kmh=10.0 * crashed,
+                        edits_edited=1,
+                    )
+                )
+    rows = table(episodes)
+    by_metric = {d["metric"]: d for d in differences(rows, "vilta-x2", "sac", "Total", ("CR", "RC"))}
+    cr = by_metric["CR"]
+    # Total CR per run is the sum over the two maps: vilta-x2 runs 0 and 2, sac runs 2 and 2.
+    assert (cr["candidate"], cr["baseline"], cr["delta"]) == (1.0, 2.0, -1.0)
+    assert cr["relative"] == pytest.approx(-0.5)
+    assert cr["spread"] == pytest.approx(math.hypot(1.0, 0.0)) and cr["ratio"] == pytest.approx(1.0)
+    assert by_metric["RC"]["delta"] == 0.0 and by_metric["RC"]["ratio"] == 0.0
+    text = "\n".join(statement_skeleton(rows, ["sac", "vilta-x2"], "town-a"))
+    assert "**vilta-x2 against sac**" in text and "paper (x2 vs sac): -28.5%" in text
+    assert "| challenging | CR | 1.000 | 2.000 | -1.000 | -50.0% | 1.000 | 1.00 | 1-2x the spread" in text
+    assert "met the adversary: 100%" in text
