@@ -6,6 +6,12 @@ from ``T_base``. Only a request whose own ``T_base`` cannot be executed (schema-
 give no finite trajectory, e.g. ``fps = 5e-324``) raises :class:`UnusableRequest`: there is no
 fallback to give, and it is the client's to fix.
 
+Post-processing by mode: ``edit`` (VILTA) runs the request's stages, B-spline -> sigmoid fusion with
+``T_base`` -> LQR; ``generate`` (w/o VLE) runs B-spline -> LQR: the fusion is skipped, because fusing
+with ``T_base`` would hand the ablation the very trajectory it must not see (the LQR, starting from the
+car's present state with rate limits, keeps the continuity the fusion is for). A fallback's ``T_final``
+is ``T_base`` as given (the car keeps its rule-based future), in both modes.
+
 >>> response = await run_edit(request, backend)
 >>> response.status, response.reason
 ('edited', None)
@@ -21,7 +27,13 @@ from pydantic import ValidationError
 
 from editor_service.answer import AnswerError, VlmAnswer, validate_answer
 from editor_service.backends import BackendError, EditorBackend
-from editor_service.postprocess import PostprocessResult, derive_kinematics, postprocess, to_trajectory
+from editor_service.postprocess import (
+    PostprocessResult,
+    derive_kinematics,
+    postprocess,
+    steering_now,
+    to_trajectory,
+)
 from proto.edit import EditRequest, EditResponse, TokenUsage, Trajectory
 
 
@@ -117,7 +129,13 @@ async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
     post_start = time.perf_counter()
     try:
         stages = postprocess(
-            t_edit, _xy(request.t_base), request.risky, request.risky_spec, request.fps, request.postprocess
+            t_edit,
+            _xy(request.t_base) if request.mode == "edit" else None,  # generate: never fused with T_base
+            request.risky,
+            request.risky_spec,
+            request.fps,
+            request.postprocess,
+            initial_steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
         )
         t_final = to_trajectory(stages.t_final, request.fps)
         t_edit_out = Trajectory(fps=request.fps, x=t_edit[:, 0].tolist(), y=t_edit[:, 1].tolist())

@@ -5,6 +5,9 @@ current position, the same frame the answer's waypoints use, so that the model n
 The agent's absolute position is given once for reference. Long polylines are subsampled.
 
 >>> text = build_prompt(request)                      # mode "edit" shows T_base, "generate" does not
+
+The kinematic limits quoted are the ones the post-processing enforces (:data:`MOTION_LIMITS` and the
+request's vehicle spec), so a model that keeps to them is executed as written.
 >>> text2 = text + "\\n\\n" + repair_prompt(answer_text, "expected 40 waypoints, got 37")
 """
 
@@ -16,6 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from editor_service.postprocess import MOTION_LIMITS
 from proto.edit import EditRequest, Trajectory, VehicleState
 
 MAX_ROUTE_POINTS = 20
@@ -92,6 +96,7 @@ def build_prompt(request: EditRequest) -> str:
     fps = request.fps
     origin = (request.risky.x, request.risky.y)
     bev = request.bev
+    spec = request.risky_spec
     editing = request.mode == "edit"
     task = "EDIT the given base trajectory of the risky agent" if editing else "WRITE a future trajectory"
     lines = [
@@ -123,10 +128,11 @@ def build_prompt(request: EditRequest) -> str:
         f"Now: {_state(request.risky, origin)}.",
         f"Past positions (oldest first, last = now): "
         f"{_pairs(_trajectory_xy(request.risky_past), origin, MAX_ROUTE_POINTS)}",
-        f"Kinematic limits: max steering {request.risky_spec.max_steering_rad:.3f} rad, max acceleration "
-        f"{request.risky_spec.max_acceleration:g} m/s^2, max deceleration "
-        f"{request.risky_spec.max_deceleration:g} m/s^2, max speed {request.risky_spec.max_speed:g} m/s, "
-        f"wheelbase {request.risky_spec.wheelbase:g} m.",
+        f"Kinematic limits: max steering {MOTION_LIMITS.steering_limit(spec):.3f} rad, max steering rate "
+        f"{MOTION_LIMITS.max_steering_rate:g} rad/s, max lateral acceleration "
+        f"{MOTION_LIMITS.max_lateral_acceleration:g} m/s^2 (speed^2 x curvature), max acceleration "
+        f"{spec.max_acceleration:g} m/s^2, max deceleration {spec.max_deceleration:g} m/s^2, max speed "
+        f"{spec.max_speed:g} m/s, wheelbase {spec.wheelbase:g} m.",
         f"Relative position to the ego: {request.relative_mode} "
         f"({_RELATIVE_TEXT.get(request.relative_mode, request.relative_mode)}).",
     ]

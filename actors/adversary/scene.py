@@ -1,7 +1,10 @@
 """From the world to an ``EditRequest``: states, past trajectories, ``T_base``, lanes and the picture.
 
 The picture is the VLM's view (:func:`actors.bev.vlm_view_png`, paper colours) with the ego's
-future route (green), the risky agent's past trajectory (orange) and ``T_base`` (cyan) drawn in.
+future route (green), the risky agent's past trajectory (orange) and, in mode ``edit`` only,
+``T_base`` (cyan). Mode ``generate`` (the w/o-VLE ablation) must not show the VLM ``T_base``: the
+request still carries it (the editor falls back to it), but the picture does not draw it and the
+prompt does not quote it.
 """
 
 from __future__ import annotations
@@ -106,7 +109,7 @@ def build_request(
         others,
         risky_box,
         route_ahead,
-        paths=[(agent_past[:, :2], COLOR_PAST), (base, COLOR_T_BASE)],
+        paths=[(agent_past[:, :2], COLOR_PAST)] + ([(base, COLOR_T_BASE)] if mode == "edit" else []),
         half_extent_m=VLM_HALF_EXTENT,
     )
     side = round(2 * VLM_HALF_EXTENT / raster.scale)
