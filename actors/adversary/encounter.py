@@ -1,14 +1,23 @@
-"""Encounters in a challenging episode: trigger, ask the edit source, and let the risky car drive.
+"""Encounters in a challenging episode: place the risky agent, trigger, ask the edit source, drive.
 
-The env calls :meth:`Adversary.before_step` at the start of every step. In a challenging episode,
-when no encounter is running and the cooldown has passed, the closest car inside the hazard circle
-becomes the risky agent: the scene goes to the edit source and the env *pauses at that frame*
-(simulation time frozen) until the answer comes or the wall-clock deadline passes; then the
-encounter falls back to ``T_base`` with reason ``late``. The risky car replays ``T_final``'s states
-frame by frame (it does not re-run any controller) and then drives itself again.
+One car of the traffic is the episode's risky agent (paper: "one of which is designated as a risky
+agent"). At reset it is put where it will meet the ego early, whatever the ego does
+(:func:`actors.adversary.risky.plan_placement`: ahead or behind in the ego's lane, in the other lane
+of its direction, oncoming, or on a side road of the next intersection). The encounter triggers when
+it is inside the hazard circle and either stands where its planned mode says with the ego under way
+(``trigger_speed_ms``), or ``trigger_patience_s`` have passed (an ego that stands still meets it
+too). Its maneuver is read off the geometry at that moment (paper Tab. hm). With
+``max_encounters`` > 1 (off by default), later encounters follow the paper's rule: the closest car
+inside the hazard circle whose maneuver fits.
 
-``info["adversary_events"]`` lists, per encounter, the maneuver, backend, status, reason, latency,
-the closest the risky car came to the ego and whether the ego crashed into it.
+At the trigger the scene goes to the edit source and the env *pauses at that frame* (simulation time
+frozen) until the answer comes or the wall-clock deadline passes; then the encounter falls back to
+``T_base`` with reason ``late``. The risky car replays ``T_final``'s states frame by frame (it does
+not re-run any controller) and then drives itself again.
+
+``info["adversary_events"]`` lists, per encounter, the maneuver, the planned and read relative modes,
+backend, status, reason, latency, trigger time, the closest the risky car came to the ego (centres
+and footprints) and whether the ego crashed into it.
 """
 
 from __future__ import annotations
@@ -21,9 +30,21 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from actors.adversary.risky import RiskyChoice, choose_risky
+from actors.adversary.risky import (
+    MANEUVERS,
+    MAX_LATERAL,
+    Placement,
+    RiskyChoice,
+    choose_risky,
+    is_at_intersection,
+    lateral_offset,
+    plan_placement,
+    relative_mode,
+)
 from actors.adversary.scene import build_request
 from actors.adversary.tbase import lane_path, route_lanes
+from actors.adversary.threat import Footprints, footprint_gap
+from actors.town.layout import ROAD_SPEED_LIMIT
 from proto.edit import EditResponse, EditSource, PostprocessStages, Trajectory
 
 ADVERSARY_DEFAULTS = {
@@ -33,7 +54,12 @@ ADVERSARY_DEFAULTS = {
     "edit_mode": "edit",  # "edit" (VILTA) or "generate" (the w/o-VLE ablation)
     "edit_deadline_s": 30.0,  # wall-clock wait for an answer before falling back (reason "late")
     "encounter_cooldown_s": 6.0,  # simulated time between the end of one encounter and the next
-    "max_encounters": 4,  # per episode
+    "max_encounters": 1,  # per episode: the paper's one risky agent; > 1 adds encounters by the
+    # paper's closest-car rule after the first (an option, off by default)
+    "place_risky_agent": True,  # put the risky agent near the ego at reset (see the module docstring)
+    "trigger_speed_ms": 3.0,  # [m/s] the risky agent triggers in its planned mode once the ego is under way
+    "trigger_patience_s": 2.5,  # [s] after this it triggers in whatever mode it is in (a standing ego)
+    "risky_wait_s": 20.0,  # [s] a risky agent that has not met the ego by then gives way to the closest-car rule
     "postprocess_bspline": True,  # post-processing stages the editor runs (w/o PP: all False)
     "postprocess_fusion": True,
     "postprocess_lqr": True,
@@ -54,6 +80,14 @@ class EncounterEvent:
     min_distance_m: float
     ego_crashed_into_risky: bool
     risky_id: int
+    planned_mode: str | None = None
+    """Where the risky agent was put at reset (None: a car chosen by the closest-car rule)."""
+    time_s: float = 0.0
+    """Simulated time of the trigger."""
+    trigger_distance_m: float = 0.0
+    """Centre distance to the ego at the trigger."""
+    min_gap_m: float = math.inf
+    """Closest approach between the footprints while the risky car drove its script [m]."""
 
 
 def positions_to_states(trajectory: Trajectory) -> list[tuple[float, float, float, float]]:
@@ -68,6 +102,10 @@ def positions_to_states(trajectory: Trajectory) -> list[tuple[float, float, floa
     return list(zip(x.tolist(), y.tolist(), heading.tolist(), speed.tolist(), strict=True))
 
 
+PLACEMENT_CLEARANCE = 8.0
+"""[m] The risky agent is not put where another car is this close (the traffic stays as spawned)."""
+
+
 class Adversary:
     """The encounter state machine of one env (see the module docstring)."""
 
@@ -80,6 +118,53 @@ class Adversary:
         self.risky = None
         self.cooldown_until = 0.0
         self.rng = np.random.default_rng(env.episode.traffic_seed)
+        self._validate()
+        self.placement: Placement | None = None
+        self.designated = None
+        """The episode's risky agent until its encounter triggers (or it gives way)."""
+        if env.episode.kind == "challenging" and self.config["place_risky_agent"]:
+            self._place_risky_agent()
+
+    def _validate(self) -> None:
+        c = self.config
+        if not isinstance(c["max_encounters"], int) or c["max_encounters"] < 1:
+            raise ValueError(
+                f"config 'max_encounters'={c['max_encounters']!r} is invalid; allowed: an integer >= 1"
+            )
+        for key in ("trigger_speed_ms", "trigger_patience_s", "risky_wait_s", "hazard_radius_m"):
+            if not c[key] >= 0:
+                raise ValueError(f"config {key!r}={c[key]!r} is invalid; allowed: a number >= 0")
+
+    def _place_risky_agent(self) -> None:
+        """Move the car nearest the planned place there (a car of the traffic becomes the risky
+        agent; the traffic count does not change). No place fits: the closest-car rule only."""
+        env = self.env
+        placement = plan_placement(env.road.network, env.route, self.rng)
+        cars = [v for v in env.others() if hasattr(v, "drive_script")]
+        if placement is None or not cars:
+            return
+        network = env.road.network
+        lane = network.get_lane(placement.lane)
+        target = lane.position(placement.s, 0)
+        distances = [float(np.linalg.norm(v.position - target)) for v in cars]
+        order = np.argsort(distances, kind="stable")
+        car = cars[int(order[0])]
+        if len(cars) > 1 and distances[int(order[1])] < PLACEMENT_CLEARANCE:
+            return  # another car is right there: keep the traffic as spawned
+        car.position = np.array(target, dtype=float)
+        car.heading = float(lane.heading_at(placement.s))
+        car.speed = float(placement.speed)
+        car.target_lane_index = placement.lane
+        car.route = list(placement.route)
+        car.target_speed = float(placement.speed) if placement.cruise else ROAD_SPEED_LIMIT
+        car.on_state_update()
+        car.lane_index, car.lane = placement.lane, lane
+        past = env.history.get(car.vehicle_id)
+        if past is not None:
+            past.clear()
+            past.append((float(target[0]), float(target[1]), car.heading, car.speed))
+        self.placement = placement
+        self.designated = car
 
     @property
     def config(self) -> dict:
@@ -94,9 +179,13 @@ class Adversary:
         now = env.steps / env.config["simulation_frequency"]
         if now < self.cooldown_until or len(self.events) >= self.config["max_encounters"]:
             return
-        choice = self.choose()
+        if self.designated is not None and now >= self.config["risky_wait_s"]:
+            self.designated = None  # it never met the ego: the paper's rule from now on
+        choice = self.choose_designated(now) if self.designated is not None else self.choose()
         if choice is None:
             return
+        planned = self.placement.planned_mode if self.designated is not None else None
+        self.designated = None
         others = env.others()
         agent = others[choice.vehicle_index]
         request_id = f"{self.actor_id}/{env.episode.episode_id}/enc-{len(self.events)}"
@@ -131,10 +220,53 @@ class Adversary:
             min_distance_m=float(np.linalg.norm(agent.position - env.vehicle.position)),
             ego_crashed_into_risky=False,
             risky_id=agent.vehicle_id,
+            planned_mode=planned,
+            time_s=now,
+            trigger_distance_m=choice.distance,
+            min_gap_m=self._gap(agent),
         )
         self.events.append(self.active)
 
     _no_answer_reason: str | None = None
+
+    def choose_designated(self, now: float) -> RiskyChoice | None:
+        """The designated risky agent, if it is time (see the module docstring), else None."""
+        env, agent = self.env, self.designated
+        others = env.others()
+        if agent.crashed or agent not in others or agent.scripted is not None:
+            self.designated = None
+            return None
+        ego = env.vehicle
+        d = float(np.linalg.norm(agent.position - ego.position))
+        if d > self.config["hazard_radius_m"]:
+            return None
+        at_intersection = is_at_intersection(
+            env.raster.layout, float(ego.position[0]), float(ego.position[1])
+        )
+        mode = relative_mode(ego.position, ego.heading, agent.position, agent.heading, at_intersection)
+        under_way = ego.speed >= self.config["trigger_speed_ms"]
+        if not (mode == self.placement.planned_mode and under_way):
+            if now < self.config["trigger_patience_s"]:
+                return None
+            if abs(lateral_offset(ego.position, ego.heading, agent.position)) > MAX_LATERAL[mode]:
+                return None  # on another road: its maneuver would not fit yet
+            if mode == "opposite" and self._passed(agent):
+                return None
+        options = MANEUVERS[mode]
+        maneuver = options[int(self.rng.integers(len(options)))] if len(options) > 1 else options[0]
+        return RiskyChoice(others.index(agent), mode, maneuver, at_intersection, d)
+
+    def _passed(self, agent) -> bool:
+        """Is an oncoming car already behind the ego?"""
+        ego = self.env.vehicle
+        forward = np.array([math.cos(ego.heading), math.sin(ego.heading)])
+        return float(forward @ (agent.position - ego.position)) < 0.0
+
+    def _gap(self, agent) -> float:
+        ego = self.env.vehicle
+        a = Footprints.of(ego.position[None], ego.heading, ego.LENGTH, ego.WIDTH)
+        b = Footprints.of(agent.position[None], agent.heading, agent.LENGTH, agent.WIDTH)
+        return float(footprint_gap(a, b)[0])
 
     def choose(self) -> RiskyChoice | None:
         """The risky agent now (an index into ``env.others()``), or None: the closest car inside the
@@ -164,6 +296,8 @@ class Adversary:
     """[m] A crossing agent's lane path must come this close to the ego's route ahead."""
     ROUTE_OFFSET = 10.0
     """[m] An oncoming or adjacent agent's lane path must stay this close to the ego's route."""
+    ROUTE_BEHIND = 30.0
+    """[m] The route the fit is measured against starts this far behind the ego."""
 
     def _path_fits(self, agent, mode: str) -> bool:
         """Does the agent's lane path ahead meet (crossing) or run along (others) the ego's route?"""
@@ -174,7 +308,10 @@ class Adversary:
         length = max(agent.speed, 3.0) * horizon_s + 10.0
         lanes = route_lanes(env.road.network, agent.lane_index, getattr(agent, "route", None))
         path = lane_path(env.road.network, lanes, agent.position, length)
-        route = env.route.points_ahead(60)
+        # the route from a little behind the ego: an oncoming car's path runs on past it
+        lo = int(np.searchsorted(env.route.arc, env.route.progress - self.ROUTE_BEHIND))
+        hi = int(np.searchsorted(env.route.arc, env.route.progress + 60.0)) + 1
+        route = env.route.points[lo:hi]
         d = np.sqrt(np.min(np.sum((path[:, None, :] - route[None, :, :]) ** 2, axis=-1), axis=1))
         if mode == "crossing":
             return bool(d.min() <= self.CROSSING_DISTANCE)
@@ -204,6 +341,8 @@ class Adversary:
         env, agent = self.env, self.risky
         d = float(np.linalg.norm(agent.position - env.vehicle.position))
         self.active.min_distance_m = min(self.active.min_distance_m, d)
+        if d < 12.0:  # footprints 12 m apart centre to centre cannot be closer than ~6.6 m
+            self.active.min_gap_m = min(self.active.min_gap_m, self._gap(agent))
         if env.vehicle.crashed and env.vehicle.crashed_with == agent.vehicle_id:
             self.active.ego_crashed_into_risky = True
         if agent.scripted is None or agent.crashed:
@@ -217,5 +356,6 @@ class Adversary:
         return [
             asdict(e)
             | {"min_distance_m": round(e.min_distance_m, 3) if math.isfinite(e.min_distance_m) else None}
+            | {"min_gap_m": round(e.min_gap_m, 3) if math.isfinite(e.min_gap_m) else None}
             for e in self.events
         ]

@@ -135,3 +135,131 @@ def choose_risky(
         maneuver = options[int(rng.integers(len(options)))] if len(options) > 1 else options[0]
         return RiskyChoice(int(k), mode, maneuver, at_intersection, float(d[k]))
     return None
+
+
+# --------------------------------------------------------------------------------------------
+# Where the episode's risky agent starts (so that it meets the ego, whatever the ego does)
+
+PLACEMENTS: dict[str, float] = {
+    "same_ahead": 0.16,
+    "same_behind": 0.16,
+    "adjacent": 0.28,
+    "opposite": 0.26,
+    "crossing": 0.14,
+}
+"""Weights of the places the risky agent is put at the start of a challenging episode. ``adjacent``
+is the other lane of the ego's direction (its left or its right, by the ego's lane), so it holds
+both cut-ins; ``opposite`` holds both of its maneuvers. The maneuver itself is still read off the
+geometry at the trigger (:func:`relative_mode`, paper Tab. hm)."""
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the risky agent starts: a lane, a position along it, a speed, and the lanes it drives."""
+
+    kind: str
+    planned_mode: RelativeMode
+    lane: tuple[str, str, int]
+    s: float
+    speed: float
+    route: list[tuple[str, str, int]]
+    cruise: bool
+    """Hold ``speed`` (a slow car ahead) instead of speeding up to the limit."""
+
+
+def _reverse(index: tuple[str, str, int], lane_id: int) -> tuple[str, str, int]:
+    """The road lane running the other way on the same road: ``A.E.out -> B.W.in`` becomes
+    ``B.W.out -> A.E.in``."""
+    a, b = index[0].rsplit(".", 1)[0], index[1].rsplit(".", 1)[0]
+    return (f"{b}.out", f"{a}.in", lane_id)
+
+
+def plan_placement(network, route, rng: np.random.Generator) -> Placement | None:
+    """A place for the risky agent around the ego's start (``route`` is the ego's
+    :class:`actors.route.Route`, at progress 0), by :data:`PLACEMENTS`; None if none fits."""
+    kinds = list(PLACEMENTS)
+    weights = np.array([PLACEMENTS[k] for k in kinds])
+    order = rng.choice(len(kinds), size=len(kinds), replace=False, p=weights / weights.sum())
+    for k in order:
+        placement = _place(kinds[int(k)], network, route, rng)
+        if placement is not None:
+            return placement
+    return None
+
+
+def _place(kind: str, network, route, rng: np.random.Generator) -> Placement | None:
+    start = route.lanes[0]
+    lane = network.get_lane(start)
+    s0 = float(lane.local_coordinates(route.points[0])[0])
+    k = start[2]
+    if kind == "same_ahead":
+        s = s0 + rng.uniform(10.0, 14.0)
+        speed = rng.uniform(3.0, 4.5)
+        if s > lane.length - 2.0:
+            return None
+        return Placement(kind, "same_ahead", start, s, speed, list(route.lanes), cruise=True)
+    if kind == "same_behind":
+        s = s0 - rng.uniform(12.0, 16.0)
+        if s < 1.0:
+            return None
+        return Placement(kind, "same_behind", start, s, rng.uniform(5.0, 6.0), list(route.lanes), False)
+    if kind == "adjacent":
+        other = (start[0], start[1], 1 - k)
+        s = s0 + rng.uniform(-6.0, 0.0)
+        if s < 1.0:
+            return None
+        mode: RelativeMode = "adjacent_left" if k == 1 else "adjacent_right"  # lane 0 is by the centre line
+        return Placement(kind, mode, other, s, rng.uniform(4.5, 5.5), [other], cruise=True)
+    if kind == "opposite":
+        reverse = _reverse(start, 0)
+        if reverse not in network.road_lane_keys:
+            return None
+        ahead = min(s0 + rng.uniform(28.0, 36.0), lane.length - 1.0)
+        s = float(network.get_lane(reverse).local_coordinates(lane.position(ahead, 0))[0])
+        if s < 1.0:
+            return None
+        return Placement(kind, "opposite", reverse, s, rng.uniform(5.0, 6.5), [reverse], cruise=False)
+    if kind == "crossing":
+        return _place_crossing(network, route, s0, rng)
+    raise ValueError(f"unknown placement {kind!r}; allowed: {sorted(PLACEMENTS)}")
+
+
+def _place_crossing(network, route, s0: float, rng: np.random.Generator) -> Placement | None:
+    """On a side road of the ego's next intersection, on a connector that crosses the ego's, timed
+    to reach the box about when an ego driving at town speed would. Only connectors that turn into
+    the ego's road towards it: should the ego never get there, the car then comes down the ego's
+    road towards it (an oncoming encounter instead of none)."""
+    if len(route.lanes) < 3:
+        return None
+    ego_connector = route.lanes[1]
+    ego_heading = float(network.get_lane(route.lanes[0]).heading_at(s0))
+    approach_arm = ego_connector[0].rsplit(".", 1)[0]  # x1y0.S
+    options = []
+    for connector in sorted(network.conflicts.get(ego_connector, ())):
+        feeders = [
+            (a, connector[0], connector[2])
+            for a, exits in network.graph.items()
+            if connector[0] in exits and (a, connector[0], connector[2]) in network.road_lane_keys
+        ]
+        if not feeders:
+            continue
+        feeder = feeders[0]
+        heading = float(network.get_lane(feeder).heading_at(network.get_lane(feeder).length))
+        if not math.pi / 4 < abs(wrap(heading - ego_heading)) < 3 * math.pi / 4:
+            continue  # oncoming or same-direction traffic: not a crossing
+        towards_ego = connector[1].rsplit(".", 1)[0] == approach_arm
+        options.append((not towards_ego, connector, feeder))
+    best = [o for o in options if not o[0]]
+    if not best:  # no turn towards the ego here (a T-junction): a standing ego would never meet it
+        return None
+    _, connector, feeder = best[int(rng.integers(len(best)))]
+    feeder_lane = network.get_lane(feeder)
+    distance_ego = network.get_lane(route.lanes[0]).length - s0
+    speed = rng.uniform(5.0, 6.5)
+    arrive_s = 1.5 + distance_ego / 5.5  # an ego that starts at rest and drives ~20 km/h
+    s = feeder_lane.length - float(
+        np.clip(speed * arrive_s * rng.uniform(0.8, 1.0), 4.0, feeder_lane.length - 2)
+    )
+    exits = sorted(network.graph.get(connector[1], {}))
+    after = [(connector[1], exits[0], connector[2])] if exits else []
+    return Placement("crossing", "crossing", feeder, s, speed, [feeder, connector, *after], cruise=False)
