@@ -19,7 +19,7 @@ from fastapi.exception_handlers import request_validation_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
-from editor_service.backends import EditorBackend, make_backend
+from editor_service.backends import build_backend
 from editor_service.deps import EditorState
 from editor_service.metrics import EditorMetrics
 from editor_service.routers import edits, health
@@ -80,46 +80,6 @@ class BodyLimit:
 
 class _TooLarge(Exception):
     pass
-
-
-def build_backend(settings: EditorSettings, client: httpx.AsyncClient) -> EditorBackend:
-    """The configured backend; a missing key or log, or an unavailable backend, is a clear start-up error."""
-    common = {
-        "timeout_s": settings.vlm_timeout_s,
-        "retries": settings.vlm_retries,
-        "concurrency": settings.vlm_concurrency,
-        "prices": settings.prices,
-    }
-    if settings.backend == "gemini":
-        if settings.gemini_api_key is None:
-            raise ValueError("VILTA_EDITOR_BACKEND=gemini needs GEMINI_API_KEY")
-        return make_backend(
-            "gemini",
-            client=client,
-            api_key=settings.gemini_api_key.get_secret_value(),
-            base_url=settings.gemini_url,
-            model=settings.vlm_model,
-            **common,
-        )
-    if settings.backend == "openai":
-        key = settings.openai_api_key.get_secret_value() if settings.openai_api_key else None
-        return make_backend(
-            "openai",
-            client=client,
-            api_key=key,
-            base_url=settings.openai_url,
-            model=settings.vlm_model,
-            **common,
-        )
-    if settings.backend == "replay":
-        log_path = settings.replay_log or settings.edit_log
-        if log_path is None:
-            raise ValueError(
-                "VILTA_EDITOR_BACKEND=replay needs VILTA_REPLAY_LOG (or VILTA_EDIT_LOG): "
-                "the recorded edit log to answer from"
-            )
-        return make_backend("replay", log_path=log_path)
-    return make_backend(settings.backend)
 
 
 def query_handler(state: EditorState) -> QueryHandler:

@@ -5,14 +5,13 @@ from __future__ import annotations
 import os
 import socket
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import AliasChoices, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from editor_service.backends import BackendName
 from proto.runconfig import apply_section, load_run_config
-
-BackendName = Literal["scripted", "resample", "gemini", "openai", "replay"]
 
 
 class EditorSettings(BaseSettings):
@@ -21,9 +20,23 @@ class EditorSettings(BaseSettings):
     model_config = SettingsConfigDict(extra="ignore", populate_by_name=True, env_ignore_empty=True)
 
     backend: BackendName = Field("scripted", validation_alias="VILTA_EDITOR_BACKEND")
-    """Which editor answers: ``scripted`` (offline, rule-based), ``resample`` (CAT-style), ``gemini``,
-    ``openai`` (any OpenAI-compatible server) or ``replay`` (answers from a recorded edit log)."""
+    """Which editor answers: a registered backend (``editor_service.backends``; the README's table),
+    ``scripted`` (offline, rule-based) by default."""
     vlm_model: str = Field("gemini-2.5-flash", validation_alias="VILTA_VLM_MODEL")
+    """The model id for ``gemini`` / ``openai``; its family sets the thinking and temperature defaults."""
+    vlm_temperature: Annotated[float, Field(ge=0.0, le=2.0)] | Literal["auto", "omit"] = Field(
+        "auto", validation_alias="VILTA_VLM_TEMPERATURE"
+    )
+    """A number to send; ``omit``: leave it to the server; ``auto``: the family's default (0.2; left
+    out for Gemini 3, as Google advises, and for OpenAI reasoning models, which take only 1)."""
+    vlm_thinking_budget: int | None = Field(None, ge=-1, validation_alias="VILTA_VLM_THINKING_BUDGET")
+    """[tokens] Gemini 2.5's ``thinkingBudget``: -1 dynamic, 0 off (flash, flash-lite), else a cap
+    within the model's range; unset: 0, or 128 for ``gemini-2.5-pro`` (which cannot turn it off)."""
+    vlm_thinking_level: str | None = Field(None, validation_alias="VILTA_VLM_THINKING_LEVEL")
+    """Gemini 3's ``thinkingLevel``: ``minimal``, ``low``, ``medium`` or ``high``; unset: ``low``."""
+    vlm_reasoning_effort: str | None = Field(None, validation_alias="VILTA_VLM_REASONING_EFFORT")
+    """The ``openai`` backend's ``reasoning_effort`` (``none``, ``minimal``, ``low``, ``medium``,
+    ``high``, ``xhigh``); unset: not sent (the model's default)."""
     gemini_api_key: SecretStr | None = Field(None, validation_alias="GEMINI_API_KEY")
     gemini_url: str = Field("https://generativelanguage.googleapis.com", validation_alias="VILTA_GEMINI_URL")
     """Scheme and host only."""

@@ -8,6 +8,9 @@ the status and the server's message. No message or log ever contains the API key
 
 The edit loop (:meth:`HttpVlmBackend.edit`): prompt -> model -> :func:`parse_answer` ->
 :func:`validate_answer`; on a bad answer ONE repair call follows with :func:`repair_prompt` appended.
+A reply that is no answer at all (cut off at the token limit, blocked, refused) is a
+:class:`BackendError` naming the reason, with no repair call (it would be cut off or blocked again);
+its tokens are billed, so they are recorded like those of an answer (:meth:`HttpVlmBackend.usage_for`).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import httpx
 
@@ -29,6 +32,9 @@ from editor_service.backends import BackendError
 from editor_service.parse import parse_answer
 from editor_service.prompt import build_prompt, repair_prompt
 from proto.edit import EditRequest, TokenUsage
+
+if TYPE_CHECKING:
+    from editor_service.settings import EditorSettings
 
 log = logging.getLogger(__name__)
 
@@ -166,6 +172,26 @@ def make_usage(
     )
 
 
+Temperature = float | Literal["auto", "omit"]
+"""A number to send, ``"omit"`` to leave it to the server, or ``"auto"``: the model family's default
+(what each backend's ``default_temperature`` says)."""
+DEFAULT_TEMPERATURE = 0.2
+"""Sent where a model takes any temperature: low, for consistent geometry between requests."""
+
+
+def resolve_temperature(value: Temperature, auto: float | None) -> float | None:
+    """The temperature to send (``None``: leave it out) for ``value``, with ``auto`` the family's own."""
+    if value == "auto":
+        return auto
+    if value == "omit":
+        return None
+    if isinstance(value, str):
+        raise ValueError(f"temperature must be a number, 'auto' or 'omit', got {value!r}")
+    if not 0.0 <= float(value) <= 2.0:
+        raise ValueError(f"temperature must be within [0, 2], got {value}")
+    return float(value)
+
+
 def add_usage(a: TokenUsage | None, b: TokenUsage | None) -> TokenUsage | None:
     if a is None or b is None:
         return a or b
@@ -217,6 +243,18 @@ class HttpVlmBackend(ABC):
         self.last_usage: TokenUsage | None = None
         self._usage_by_request: OrderedDict[str, TokenUsage] = OrderedDict()
 
+    @staticmethod
+    def settings_options(settings: EditorSettings) -> dict[str, Any]:
+        """The options every HTTP VLM backend takes from the service's settings."""
+        return {
+            "timeout_s": settings.vlm_timeout_s,
+            "retries": settings.vlm_retries,
+            "concurrency": settings.vlm_concurrency,
+            "prices": settings.prices,
+            "model": settings.vlm_model,
+            "temperature": settings.vlm_temperature,
+        }
+
     def __repr__(self) -> str:  # never show the key
         return f"{type(self).__name__}(model={getattr(self, 'model', '?')!r})"
 
@@ -226,14 +264,15 @@ class HttpVlmBackend(ABC):
 
     @abstractmethod
     async def _complete(self, request: EditRequest, prompt: str) -> tuple[str, TokenUsage | None]:
-        """One upstream call: the answer text and its usage (raises :class:`BackendError`)."""
+        """One upstream call: the answer text and its usage, or :class:`BackendError` (carrying the
+        usage when the reply was billed, e.g. cut off at the token limit or blocked)."""
 
     async def _call(self, request: EditRequest, prompt: str) -> tuple[str, TokenUsage | None]:
         async with self._semaphore:
             try:
                 return await self._complete(request, prompt)
             except BackendError as err:
-                raise BackendError(redact(str(err), self._api_key)) from None
+                raise BackendError(redact(str(err), self._api_key), usage=err.usage) from None
 
     def _record(self, request: EditRequest, usage: TokenUsage | None) -> None:
         self.usage = self.last_usage = usage
@@ -271,7 +310,11 @@ class HttpVlmBackend(ABC):
 
     async def edit(self, request: EditRequest) -> VlmAnswer:
         prompt = build_prompt(request)
-        text, usage = await self._call(request, prompt)
+        try:
+            text, usage = await self._call(request, prompt)
+        except BackendError as err:
+            self._record(request, err.usage)
+            raise
         try:
             answer = parse_answer(text)
             validate_answer(answer, request)
@@ -282,8 +325,8 @@ class HttpVlmBackend(ABC):
         log.info("answer for %s rejected (%s); asking for a repair", request.request_id, first_error)
         try:
             text2, usage2 = await self._call(request, prompt + "\n\n" + repair_prompt(text, first_error))
-        except BackendError:
-            self._record(request, usage)
+        except BackendError as err:
+            self._record(request, add_usage(usage, err.usage))
             raise
         usage = add_usage(usage, usage2)
         self._record(request, usage)

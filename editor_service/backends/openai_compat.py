@@ -2,24 +2,73 @@
 
 The BEV PNG goes as a ``data:`` URL ``image_url`` content part, then the prompt text; the answer is
 constrained with ``response_format`` ``json_schema`` (strict) from :func:`answer_json_schema`. The
-temperature is always sent (Ollama's OpenAI endpoint otherwise defaults to 1.0). The key, when set,
-travels only in the ``Authorization: Bearer`` header.
+key, when set, travels only in the ``Authorization: Bearer`` header.
+
+**Temperature**: 0.2 by default (Ollama's OpenAI endpoint otherwise uses 1.0). OpenAI's reasoning
+models (the o-series, the gpt-5 family but ``gpt-5-chat``) reject any value but 1, so it is left out
+for them by default, and another value is refused at start-up, unless ``reasoning_effort`` is
+``none`` (gpt-5.1 and later then take sampling settings). ``"omit"`` leaves it out anywhere.
+**Reasoning effort** (``reasoning_effort``) is sent only when set: one of ``none``, ``minimal``,
+``low``, ``medium``, ``high``, ``xhigh`` (which of them a model takes is the model's).
+
+**Replies that are no answer** are a :class:`BackendError` naming the reason, carrying the billed
+usage: ``finish_reason`` ``length`` (cut off at the token limit; reasoning tokens count against it),
+``content_filter``, ``tool_calls`` / ``function_call``, and a ``message.refusal``. Any other finish
+reason with content is an answer (compatible servers name a natural stop differently, e.g. TGI's
+``eos_token``). ``usage.completion_tokens`` already includes
+``completion_tokens_details.reasoning_tokens``.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import re
+from typing import TYPE_CHECKING, Any
 
 import httpx
 
 from editor_service.answer import answer_json_schema
-from editor_service.backends import BackendError
-from editor_service.backends._http import HttpVlmBackend, make_usage
+from editor_service.backends import BackendError, register_backend
+from editor_service.backends._http import (
+    DEFAULT_TEMPERATURE,
+    HttpVlmBackend,
+    Temperature,
+    make_usage,
+    resolve_temperature,
+)
 from proto.edit import EditRequest, TokenUsage
 
+if TYPE_CHECKING:
+    from editor_service.settings import EditorSettings
 
+REASONING_EFFORTS = ("none", "minimal", "low", "medium", "high", "xhigh")
+"""The API's ``reasoning_effort`` values."""
+_REASONING_MODEL = re.compile(r"^(o\d|gpt-5(?!.*-chat))")
+"""OpenAI's reasoning models by name (``o1``, ``o3-mini``, ``o4-mini``, ``gpt-5``, ``gpt-5.1``, not
+``gpt-5-chat-latest``); a ``provider/`` prefix is ignored."""
+_NOT_AN_ANSWER = {
+    "length": "the answer was cut off at the token limit (reasoning tokens count against it)",
+    "content_filter": "the answer was withheld by the content filter",
+    "tool_calls": "the model called a tool instead of answering",
+    "function_call": "the model called a function instead of answering",
+}
+
+
+def is_reasoning_model(model: str) -> bool:
+    """Whether ``model`` is one of OpenAI's reasoning models (temperature 1 only)."""
+    return bool(_REASONING_MODEL.match(model.rsplit("/", 1)[-1].lower()))
+
+
+@register_backend(
+    settings=(
+        "VILTA_OPENAI_URL",
+        "OPENAI_API_KEY",
+        "VILTA_VLM_MODEL",
+        "VILTA_VLM_REASONING_EFFORT",
+        "VILTA_VLM_TEMPERATURE",
+    )
+)
 class OpenAIBackend(HttpVlmBackend):
-    """A vision chat model behind an OpenAI-compatible ``/v1/chat/completions``."""
+    """A vision chat model behind an OpenAI-compatible ``/v1/chat/completions`` (vLLM, Ollama, OpenAI)."""
 
     name = "openai"
     can_generate = True
@@ -34,7 +83,8 @@ class OpenAIBackend(HttpVlmBackend):
         timeout_s: float = 60.0,
         retries: int = 3,
         concurrency: int = 8,
-        temperature: float = 0.2,
+        temperature: Temperature = "auto",
+        reasoning_effort: str | None = None,
         prices: dict[str, float] | None = None,
         backoff_s: float = 1.0,
     ) -> None:
@@ -49,7 +99,32 @@ class OpenAIBackend(HttpVlmBackend):
         self.client = client
         self.base_url = base_url.rstrip("/")
         self.model = model
-        self.temperature = float(temperature)
+        if reasoning_effort is not None and reasoning_effort not in REASONING_EFFORTS:
+            raise ValueError(
+                f"reasoning effort {reasoning_effort!r} is not one of the API's values: "
+                f"{', '.join(REASONING_EFFORTS)}"
+            )
+        self.reasoning_effort = reasoning_effort
+        """Sent as ``reasoning_effort`` when set."""
+        reasoning = is_reasoning_model(model) and reasoning_effort != "none"
+        self.temperature = resolve_temperature(temperature, None if reasoning else DEFAULT_TEMPERATURE)
+        """Sent as ``temperature``; ``None``: left out (the server's default)."""
+        if reasoning and self.temperature not in (None, 1.0):
+            raise ValueError(
+                f"{model} is an OpenAI reasoning model: it takes only temperature 1, got "
+                f"{self.temperature:g} (leave VILTA_VLM_TEMPERATURE unset, or set it to 1 or 'omit')"
+            )
+
+    @classmethod
+    def from_settings(cls, settings: EditorSettings, client: httpx.AsyncClient) -> OpenAIBackend:
+        key = settings.openai_api_key.get_secret_value() if settings.openai_api_key else None
+        return cls(
+            client,
+            api_key=key,
+            base_url=settings.openai_url,
+            reasoning_effort=settings.vlm_reasoning_effort,
+            **cls.settings_options(settings),
+        )
 
     @property
     def url(self) -> str:
@@ -58,9 +133,8 @@ class OpenAIBackend(HttpVlmBackend):
     def request_body(self, request: EditRequest, prompt: str) -> dict[str, Any]:
         """The exact JSON body sent for ``request`` with ``prompt``."""
         image_url = f"data:image/png;base64,{request.bev.png_base64}"
-        return {
+        body: dict[str, Any] = {
             "model": self.model,
-            "temperature": self.temperature,
             "messages": [
                 {
                     "role": "user",
@@ -79,6 +153,11 @@ class OpenAIBackend(HttpVlmBackend):
                 },
             },
         }
+        if self.temperature is not None:
+            body["temperature"] = self.temperature
+        if self.reasoning_effort is not None:
+            body["reasoning_effort"] = self.reasoning_effort
+        return body
 
     def headers(self) -> dict[str, str]:
         headers = {"content-type": "application/json"}
@@ -92,16 +171,22 @@ class OpenAIBackend(HttpVlmBackend):
         usage = self._usage(reply.get("usage"))
         choices = reply.get("choices") or []
         if not choices or not isinstance(choices[0], dict):
-            raise BackendError(f"{what}: the reply has no choices")
+            raise BackendError(f"{what}: the reply has no choices", usage=usage)
+        finish = choices[0].get("finish_reason")
         message = choices[0].get("message") or {}
+        if message.get("refusal"):
+            raise BackendError(
+                f"{what}: the model refused: {message['refusal']} (finish_reason {finish})", usage=usage
+            )
+        if finish in _NOT_AN_ANSWER:
+            raise BackendError(f"{what}: {_NOT_AN_ANSWER[finish]}: finish_reason {finish}", usage=usage)
         content = message.get("content")
         if isinstance(content, list):  # some servers return content parts
             content = "".join(str(p.get("text", "")) for p in content if isinstance(p, dict))
         if not content or not str(content).strip():
-            refusal = message.get("refusal")
-            finish = choices[0].get("finish_reason")
-            why = f"refusal: {refusal}" if refusal else f"finish_reason {finish or 'unknown'}"
-            raise BackendError(f"{what}: the reply has no content ({why})")
+            raise BackendError(
+                f"{what}: the reply has no content (finish_reason {finish or 'unknown'})", usage=usage
+            )
         return str(content), usage
 
     def _usage(self, meta: Any) -> TokenUsage | None:
@@ -113,4 +198,4 @@ class OpenAIBackend(HttpVlmBackend):
         return make_usage(prompt, completion, int(total) if total is not None else None, self.prices)
 
 
-__all__ = ["OpenAIBackend"]
+__all__ = ["REASONING_EFFORTS", "OpenAIBackend", "is_reasoning_model"]

@@ -38,14 +38,19 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import ValidationError
 
 from editor_service.answer import VlmAnswer
-from editor_service.backends import BackendError
+from editor_service.backends import BackendError, register_backend
 from proto.edit import EditRequest
+
+if TYPE_CHECKING:
+    import httpx
+
+    from editor_service.settings import EditorSettings
 
 log = logging.getLogger(__name__)
 
@@ -173,8 +178,9 @@ def read_log(path: Path) -> tuple[list[Recording], int]:
     return recordings, skipped
 
 
+@register_backend(settings=("VILTA_REPLAY_LOG", "VILTA_EDIT_LOG"))
 class ReplayBackend:
-    """Answers from the edit log at ``log_path`` (read once, at start-up)."""
+    """Answers from a recorded edit log (``VILTA_EDIT_LOG``): same request id, else the nearest scene."""
 
     name = "replay"
     can_generate = True
@@ -207,6 +213,16 @@ class ReplayBackend:
             sum(map(len, self.by_key.values())),
             skipped,
         )
+
+    @classmethod
+    def from_settings(cls, settings: EditorSettings, client: httpx.AsyncClient) -> ReplayBackend:
+        log_path = settings.replay_log or settings.edit_log
+        if log_path is None:
+            raise ValueError(
+                "VILTA_EDITOR_BACKEND=replay needs VILTA_REPLAY_LOG (or VILTA_EDIT_LOG): "
+                "the recorded edit log to answer from"
+            )
+        return cls(log_path)
 
     def __len__(self) -> int:
         return len(self.by_id)

@@ -33,18 +33,50 @@ class Call:
     time: float
 
 
-def gemini_ok(text: str, finish: str = "STOP", usage: tuple[int, int] = (1000, 200)) -> Reply:
+def gemini_usage(usage: tuple[int, int], thoughts: int = 0) -> dict[str, int]:
+    """``usageMetadata``: prompt and candidate tokens, thinking tokens apart (as the API counts them)."""
+    meta = {
+        "promptTokenCount": usage[0],
+        "candidatesTokenCount": usage[1],
+        "totalTokenCount": usage[0] + usage[1] + thoughts,
+    }
+    if thoughts:
+        meta["thoughtsTokenCount"] = thoughts
+    return meta
+
+
+def gemini_ok(
+    text: str, finish: str = "STOP", usage: tuple[int, int] = (1000, 200), thoughts: int = 0
+) -> Reply:
+    """A candidate with ``text`` that stopped with ``finish`` (``MAX_TOKENS``: a cut-off answer)."""
     return Reply(
         body={
             "candidates": [
                 {"content": {"role": "model", "parts": [{"text": text}]}, "finishReason": finish, "index": 0}
             ],
-            "usageMetadata": {
-                "promptTokenCount": usage[0],
-                "candidatesTokenCount": usage[1],
-                "totalTokenCount": usage[0] + usage[1],
-            },
+            "usageMetadata": gemini_usage(usage, thoughts),
             "modelVersion": "gemini-2.5-flash",
+        }
+    )
+
+
+def gemini_no_answer(
+    finish: str, usage: tuple[int, int] = (1000, 0), thoughts: int = 0, message: str | None = None
+) -> Reply:
+    """A candidate without content, stopped by ``finish`` (``SAFETY``, ``RECITATION``, or ``MAX_TOKENS``
+    when thinking used up the output limit), with its billed usage and optional ``finishMessage``."""
+    candidate: dict[str, Any] = {"finishReason": finish, "index": 0}
+    if message is not None:
+        candidate["finishMessage"] = message
+    return Reply(body={"candidates": [candidate], "usageMetadata": gemini_usage(usage, thoughts)})
+
+
+def gemini_blocked(reason: str = "SAFETY", prompt_tokens: int = 1000) -> Reply:
+    """A prompt blocked before generation: no candidates, ``promptFeedback.blockReason``."""
+    return Reply(
+        body={
+            "promptFeedback": {"blockReason": reason},
+            "usageMetadata": {"promptTokenCount": prompt_tokens, "totalTokenCount": prompt_tokens},
         }
     )
 
@@ -67,17 +99,31 @@ def gemini_error(
     return Reply(status=code, body={"error": error})
 
 
-def openai_ok(text: str, usage: tuple[int, int] = (1000, 200)) -> Reply:
+def openai_ok(
+    text: str | None,
+    usage: tuple[int, int] = (1000, 200),
+    finish: str = "stop",
+    refusal: str | None = None,
+    reasoning_tokens: int | None = None,
+) -> Reply:
+    """A choice with ``text`` that stopped with ``finish`` (``length``: cut off; ``content_filter``),
+    or a ``refusal``; ``reasoning_tokens`` are part of ``completion_tokens``, as the API counts them."""
+    counts: dict[str, Any] = {
+        "prompt_tokens": usage[0],
+        "completion_tokens": usage[1],
+        "total_tokens": sum(usage),
+    }
+    if reasoning_tokens is not None:
+        counts["completion_tokens_details"] = {"reasoning_tokens": reasoning_tokens}
+    message = {"role": "assistant", "content": text, "refusal": refusal}
     return Reply(
         body={
             "id": "chatcmpl-1",
             "object": "chat.completion",
             "created": 0,
             "model": "fake",
-            "choices": [
-                {"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}
-            ],
-            "usage": {"prompt_tokens": usage[0], "completion_tokens": usage[1], "total_tokens": sum(usage)},
+            "choices": [{"index": 0, "message": message, "finish_reason": finish}],
+            "usage": counts,
         }
     )
 

@@ -13,18 +13,21 @@ import httpx
 import pytest
 
 from editor_service.answer import AnswerError, answer_json_schema
-from editor_service.backends import BackendError, EditorBackend, make_backend
+from editor_service.backends import BackendError, EditorBackend, build_backend, make_backend
 from editor_service.backends._http import HttpVlmBackend
 from editor_service.backends.gemini import GeminiBackend, gemini_schema
 from editor_service.backends.openai_compat import OpenAIBackend
 from editor_service.parse import parse_answer
 from editor_service.prompt import build_prompt, repair_prompt
+from editor_service.settings import EditorSettings
 from proto.edit import EditRequest
 from tests.editor_service.fake_vlm import (
     Call,
     FakeVlmServer,
     Reply,
+    gemini_blocked,
     gemini_error,
+    gemini_no_answer,
     gemini_ok,
     openai_error,
     openai_ok,
@@ -178,15 +181,124 @@ def test_not_json_at_all_is_a_backend_error(flavour: Flavour) -> None:
     assert len(server.calls) == 2
 
 
-def test_gemini_safety_stop_is_a_backend_error_without_retry() -> None:
-    blocked = Reply(body={"candidates": [{"finishReason": "SAFETY", "index": 0}]})
-    error, server, _ = serve(GEMINI, [blocked])
-    assert isinstance(error, BackendError) and "SAFETY" in str(error)
-    assert len(server.calls) == 1
-    no_candidates = Reply(body={"promptFeedback": {"blockReason": "SAFETY"}, "usageMetadata": {}})
-    error, server, _ = serve(GEMINI, [no_candidates])
-    assert isinstance(error, BackendError) and "no candidates" in str(error) and "SAFETY" in str(error)
-    assert len(server.calls) == 1
+# ---------------------------------------------------------------------------------------------
+# Replies that are no answer: a backend error naming the reason, no repair call, the usage kept
+
+
+PRICES = {"input_per_mtok": 1.0, "output_per_mtok": 10.0}
+
+
+def _cost(prompt: int, completion: int) -> float:
+    return (prompt * PRICES["input_per_mtok"] + completion * PRICES["output_per_mtok"]) / 1e6
+
+
+CUT = answer_text()[: len(answer_text()) // 2]
+"""An answer cut off half way, as a model at its output limit leaves it."""
+
+
+@pytest.mark.parametrize(
+    ("flavour", "reply", "words", "usage"),
+    [
+        (
+            GEMINI,
+            gemini_ok(CUT, "MAX_TOKENS", (1000, 150), thoughts=350),
+            ["MAX_TOKENS", "cut off"],
+            (1000, 500),
+        ),
+        (
+            GEMINI,
+            gemini_no_answer("MAX_TOKENS", (1000, 0), thoughts=800),
+            ["MAX_TOKENS", "cut off"],
+            (1000, 800),
+        ),
+        (GEMINI, gemini_no_answer("SAFETY", (1000, 0)), ["finishReason SAFETY"], (1000, 0)),
+        (
+            GEMINI,
+            gemini_no_answer("RECITATION", (900, 40), message="cites"),
+            ["RECITATION: cites"],
+            (900, 40),
+        ),
+        (GEMINI, gemini_no_answer("PROHIBITED_CONTENT", (800, 0)), ["PROHIBITED_CONTENT"], (800, 0)),
+        (GEMINI, gemini_blocked("OTHER", 700), ["prompt blocked", "blockReason OTHER"], (700, 0)),
+        (
+            OPENAI,
+            openai_ok(CUT, (1000, 500), finish="length", reasoning_tokens=300),
+            ["finish_reason length", "cut off"],
+            (1000, 500),
+        ),
+        (OPENAI, openai_ok(None, (1000, 0), finish="content_filter"), ["content_filter"], (1000, 0)),
+        (
+            OPENAI,
+            openai_ok(None, (1000, 12), refusal="I can't help with that."),
+            ["refused", "can't help"],
+            (1000, 12),
+        ),
+        (
+            OPENAI,
+            openai_ok(None, (1000, 30), finish="tool_calls"),
+            ["called a tool", "tool_calls"],
+            (1000, 30),
+        ),
+    ],
+    ids=[
+        "gemini-max-tokens",
+        "gemini-thinking-used-the-limit",
+        "gemini-safety",
+        "gemini-recitation",
+        "gemini-prohibited",
+        "gemini-prompt-blocked",
+        "openai-length",
+        "openai-content-filter",
+        "openai-refusal",
+        "openai-tool-call",
+    ],
+)
+def test_no_answer_is_a_backend_error_with_its_usage(
+    flavour: Flavour, reply: Reply, words: list[str], usage: tuple[int, int]
+) -> None:
+    error, server, backend = serve(flavour, [reply, flavour.ok(answer_text())], prices=PRICES)
+    assert isinstance(error, BackendError), error
+    for word in words:
+        assert word in str(error), (word, str(error))
+    assert len(server.calls) == 1  # no repair call: it would be cut off or blocked again
+    billed = backend.usage_for(request().request_id)  # what the pipeline puts in the fallback
+    assert billed is not None and error.usage == billed
+    assert (billed.prompt_tokens, billed.completion_tokens) == usage
+    assert billed.cost_usd == pytest.approx(_cost(*usage))
+
+
+@FLAVOURS
+def test_a_repair_that_is_cut_off_bills_both_calls(flavour: Flavour) -> None:
+    cut = (
+        gemini_ok(CUT, "MAX_TOKENS", (1100, 300))
+        if flavour is GEMINI
+        else openai_ok(CUT, (1100, 300), "length")
+    )
+    error, server, backend = serve(flavour, [flavour.ok(answer_text(N - 3)), cut], prices=PRICES)
+    assert isinstance(error, BackendError) and "cut off" in str(error)
+    assert len(server.calls) == 2
+    billed = backend.usage_for(request().request_id)
+    assert billed is not None and (billed.prompt_tokens, billed.completion_tokens) == (2100, 500)
+    assert billed.cost_usd == pytest.approx(_cost(1000, 200) + _cost(1100, 300))
+
+
+def test_gemini_thinking_tokens_are_billed_as_output() -> None:
+    answer, _, backend = serve(GEMINI, [gemini_ok(answer_text(), usage=(1000, 200), thoughts=600)])
+    assert not isinstance(answer, Exception), answer
+    assert backend.usage is not None
+    assert (backend.usage.completion_tokens, backend.usage.total_tokens) == (800, 1800)
+
+
+def test_openai_reasoning_tokens_are_counted_once() -> None:
+    reply = openai_ok(answer_text(), (1000, 700), reasoning_tokens=500)  # 500 of the 700 are reasoning
+    answer, _, backend = serve(OPENAI, [reply])
+    assert not isinstance(answer, Exception), answer
+    assert backend.usage is not None and backend.usage.completion_tokens == 700
+
+
+def test_openai_other_finish_reasons_with_content_are_answers() -> None:
+    answer, _, _ = serve(OPENAI, [openai_ok(answer_text(), finish="eos_token")])  # TGI's natural stop
+    assert not isinstance(answer, Exception), answer
 
 
 # ---------------------------------------------------------------------------------------------
@@ -318,9 +430,10 @@ def _gemini_expected_schema() -> dict[str, Any]:
     ("model", "kw", "thinking"),
     [
         ("gemini-2.5-flash", {}, {"thinkingBudget": 0}),
-        ("gemini-2.5-flash", {"thinking_level": "low", "thinking_budget": 512}, {"thinkingBudget": 512}),
-        ("gemini-3-pro-preview", {"thinking_level": "low"}, {"thinkingLevel": "low"}),
-        ("gemini-3-pro-preview", {"thinking_budget": 512}, None),
+        ("gemini-2.5-flash", {"thinking_budget": 512}, {"thinkingBudget": 512}),
+        ("gemini-2.5-pro", {}, {"thinkingBudget": 128}),
+        ("gemini-3-pro-preview", {"thinking_level": "high"}, {"thinkingLevel": "high"}),
+        ("gemini-2.0-flash", {}, None),
     ],
 )
 def test_gemini_golden_request(model: str, kw: dict[str, Any], thinking: dict[str, Any] | None) -> None:
@@ -376,6 +489,150 @@ def test_openai_golden_request() -> None:
             "json_schema": {"name": "vilta_edit", "schema": answer_json_schema(N), "strict": True},
         },
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# Thinking and temperature, per model family, from the settings
+
+
+def _gemini_config(**kw: Any) -> dict[str, Any]:
+    """The ``generationConfig`` a Gemini backend built with ``kw`` sends."""
+    backend = GeminiBackend(httpx.AsyncClient(), api_key=KEY, **kw)
+    config = backend.request_body(request(), "prompt")["generationConfig"]
+    return {k: v for k, v in config.items() if k in ("temperature", "thinkingConfig")}
+
+
+@pytest.mark.parametrize(
+    ("kw", "expected"),
+    [
+        ({"model": "gemini-2.5-flash"}, {"temperature": 0.2, "thinkingConfig": {"thinkingBudget": 0}}),
+        ({"model": "gemini-2.5-flash-lite"}, {"temperature": 0.2, "thinkingConfig": {"thinkingBudget": 0}}),
+        ({"model": "gemini-2.5-pro"}, {"temperature": 0.2, "thinkingConfig": {"thinkingBudget": 128}}),
+        (
+            {"model": "gemini-2.5-pro", "thinking_budget": -1},
+            {"temperature": 0.2, "thinkingConfig": {"thinkingBudget": -1}},
+        ),
+        ({"model": "gemini-2.5-flash", "temperature": "omit"}, {"thinkingConfig": {"thinkingBudget": 0}}),
+        ({"model": "gemini-3-pro-preview"}, {"thinkingConfig": {"thinkingLevel": "low"}}),
+        (
+            {"model": "gemini-3-flash-preview", "thinking_level": "MINIMAL"},
+            {"thinkingConfig": {"thinkingLevel": "minimal"}},
+        ),
+        (
+            {"model": "gemini-3-pro-preview", "temperature": 1.0},
+            {"temperature": 1.0, "thinkingConfig": {"thinkingLevel": "low"}},
+        ),
+        ({"model": "models/gemini-2.0-flash", "temperature": 0}, {"temperature": 0.0}),
+    ],
+)
+def test_gemini_thinking_and_temperature_defaults(kw: dict[str, Any], expected: dict[str, Any]) -> None:
+    assert _gemini_config(**kw) == expected
+
+
+@pytest.mark.parametrize(
+    ("kw", "words"),
+    [
+        (
+            {"model": "gemini-2.5-pro", "thinking_budget": 0},
+            ["gemini-2.5-pro cannot turn thinking off", "128..32768"],
+        ),
+        ({"model": "gemini-2.5-flash", "thinking_budget": 30000}, ["30000", "0 (off) or 1..24576"]),
+        ({"model": "gemini-2.5-flash-lite", "thinking_budget": 100}, ["100", "512..24576"]),
+        (
+            {"model": "gemini-3-pro-preview", "thinking_level": "maximal"},
+            ["'maximal'", "minimal, low, medium, high"],
+        ),
+        (
+            {"model": "gemini-3-pro-preview", "thinking_budget": 512},
+            ["Gemini 3", "thinking level", "VILTA_VLM_THINKING_LEVEL"],
+        ),
+        (
+            {"model": "gemini-2.5-flash", "thinking_level": "low"},
+            ["thinking budget", "VILTA_VLM_THINKING_BUDGET"],
+        ),
+        ({"model": "gemini-2.5-flash", "temperature": 3.0}, ["[0, 2]"]),
+    ],
+)
+def test_gemini_settings_the_model_does_not_take_are_refused(kw: dict[str, Any], words: list[str]) -> None:
+    with pytest.raises(ValueError) as caught:
+        GeminiBackend(httpx.AsyncClient(), api_key=KEY, **kw)
+    for word in words:
+        assert word in str(caught.value), (word, str(caught.value))
+
+
+def _openai_body(**kw: Any) -> dict[str, Any]:
+    body = OpenAIBackend(httpx.AsyncClient(), **kw).request_body(request(), "prompt")
+    return {k: v for k, v in body.items() if k in ("temperature", "reasoning_effort")}
+
+
+@pytest.mark.parametrize(
+    ("kw", "expected"),
+    [
+        ({"model": "qwen2.5-vl"}, {"temperature": 0.2}),
+        ({"model": "qwen2.5-vl", "temperature": "omit"}, {}),
+        ({"model": "o3"}, {}),
+        ({"model": "o4-mini", "reasoning_effort": "low"}, {"reasoning_effort": "low"}),
+        ({"model": "gpt-5-mini", "temperature": 1}, {"temperature": 1.0}),
+        ({"model": "openai/gpt-5"}, {}),
+        ({"model": "gpt-5-chat-latest"}, {"temperature": 0.2}),
+        (
+            {"model": "gpt-5.1", "reasoning_effort": "none", "temperature": 0.3},
+            {"temperature": 0.3, "reasoning_effort": "none"},
+        ),
+    ],
+)
+def test_openai_temperature_and_reasoning_effort(kw: dict[str, Any], expected: dict[str, Any]) -> None:
+    assert _openai_body(**kw) == expected
+
+
+def test_openai_settings_the_model_does_not_take_are_refused() -> None:
+    with pytest.raises(
+        ValueError, match=r"o3 is an OpenAI reasoning model: it takes only temperature 1, got 0.2"
+    ):
+        OpenAIBackend(httpx.AsyncClient(), model="o3", temperature=0.2)
+    with pytest.raises(
+        ValueError, match=r"'extreme' is not one of the API's values: none, minimal, low, medium"
+    ):
+        OpenAIBackend(httpx.AsyncClient(), model="gpt-5", reasoning_effort="extreme")
+
+
+def test_thinking_and_temperature_come_from_the_settings() -> None:
+    async def bodies(server: FakeVlmServer, **env: Any) -> dict[str, Any]:
+        settings = EditorSettings(VILTA_ZENOH=False, **env)
+        async with httpx.AsyncClient() as client:
+            await build_backend(settings, client).edit(request())
+        return server.calls[-1].body
+
+    with FakeVlmServer([gemini_ok(answer_text())]) as server:
+        env = {"VILTA_EDITOR_BACKEND": "gemini", "GEMINI_API_KEY": KEY, "VILTA_GEMINI_URL": server.url}
+        body = asyncio.run(
+            bodies(server, **env, VILTA_VLM_MODEL="gemini-3-flash-preview", VILTA_VLM_THINKING_LEVEL="medium")
+        )
+        assert body["generationConfig"]["thinkingConfig"] == {"thinkingLevel": "medium"}
+        assert "temperature" not in body["generationConfig"]
+        body = asyncio.run(
+            bodies(
+                server,
+                **env,
+                VILTA_VLM_MODEL="gemini-2.5-pro",
+                VILTA_VLM_THINKING_BUDGET="256",
+                VILTA_VLM_TEMPERATURE="0.7",
+            )
+        )
+        assert body["generationConfig"]["thinkingConfig"] == {"thinkingBudget": 256}
+        assert body["generationConfig"]["temperature"] == 0.7
+        with pytest.raises(ValueError, match="cannot turn thinking off"):
+            asyncio.run(
+                bodies(server, **env, VILTA_VLM_MODEL="gemini-2.5-pro", VILTA_VLM_THINKING_BUDGET="0")
+            )
+    with FakeVlmServer([openai_ok(answer_text())]) as server:
+        env = {"VILTA_EDITOR_BACKEND": "openai", "VILTA_OPENAI_URL": server.url + "/v1"}
+        body = asyncio.run(
+            bodies(server, **env, VILTA_VLM_MODEL="o4-mini", VILTA_VLM_REASONING_EFFORT="high")
+        )
+        assert body["reasoning_effort"] == "high" and "temperature" not in body
+        body = asyncio.run(bodies(server, **env, VILTA_VLM_MODEL="llava", VILTA_VLM_TEMPERATURE="omit"))
+        assert "temperature" not in body and "reasoning_effort" not in body
 
 
 def test_openai_without_a_key_sends_no_authorization() -> None:
@@ -463,3 +720,44 @@ def test_parse_answer_forgives_and_explains() -> None:
         parse_answer(json.dumps(missing))
     with pytest.raises(AnswerError, match="risk_level"):
         parse_answer(json.dumps({**answer_dict(), "risk_level": "Extreme"}))
+
+
+# ---------------------------------------------------------------------------------------------
+# Through the service: the fallback's usage and /metrics count the billed tokens of failed calls
+
+
+def test_the_service_bills_truncated_and_blocked_answers() -> None:
+    from editor_service.app import create_app
+    from tests.editor_service.server import serve as serve_app
+    from tests.editor_service.test_app import PNG
+
+    replies = [
+        gemini_ok(CUT, "MAX_TOKENS", (1000, 100), thoughts=400),
+        gemini_blocked("SAFETY", 900),
+    ]
+    body = request().model_dump(mode="json")
+    body["bev"] |= {"png_base64": PNG, "width_px": 64, "height_px": 64}
+    with FakeVlmServer(replies) as fake:
+        settings = EditorSettings(
+            VILTA_EDITOR_BACKEND="gemini",
+            GEMINI_API_KEY=KEY,
+            VILTA_GEMINI_URL=fake.url,
+            VILTA_ZENOH=False,
+            VILTA_PRICE_INPUT_PER_MTOK=PRICES["input_per_mtok"],
+            VILTA_PRICE_OUTPUT_PER_MTOK=PRICES["output_per_mtok"],
+        )
+        with serve_app(create_app(settings)) as url, httpx.Client(base_url=url, timeout=30) as client:
+            cut = client.post("/edit", json=body | {"request_id": "cut-1"}).json()
+            blocked = client.post("/edit", json=body | {"request_id": "blocked-1"}).json()
+            metrics = client.get("/metrics").text
+    assert len(fake.calls) == 2  # neither got a repair call
+    assert cut["status"] == "fallback" and "finishReason MAX_TOKENS" in cut["reason"]
+    assert cut["usage"]["prompt_tokens"] == 1000 and cut["usage"]["completion_tokens"] == 500
+    assert cut["usage"]["cost_usd"] == pytest.approx(_cost(1000, 500))
+    assert blocked["status"] == "fallback" and "blockReason SAFETY" in blocked["reason"]
+    assert blocked["usage"]["prompt_tokens"] == 900
+    assert 'vilta_vlm_tokens_total{backend="gemini",kind="prompt"} 1900.0' in metrics
+    assert 'vilta_vlm_tokens_total{backend="gemini",kind="completion"} 500.0' in metrics
+    spent = next(line for line in metrics.splitlines() if line.startswith("vilta_vlm_cost_usd_total"))
+    assert float(spent.split()[-1]) == pytest.approx(_cost(1900, 500))
+    assert KEY not in metrics and KEY not in cut["reason"]
