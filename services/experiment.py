@@ -106,6 +106,7 @@ def train_one(work: Path, run: PlannedRun, args: argparse.Namespace) -> int:
         "MAPS": args.train_maps,
     }
     env.pop("RESUME", None)
+    env.pop("RATIO", None)  # each configuration names its ratio (vilta-x2 must not run at RATIO=8)
     if (work / "checkpoints").is_dir() and any((work / "checkpoints").iterdir()):
         env["RESUME"] = str(work)
     for flag, var in (("steps", "STEPS"), ("learning_starts", "LEARNING_STARTS"), ("actors", "ACTORS")):
@@ -319,6 +320,16 @@ def differences(
     return out
 
 
+HIGHER_IS_BETTER = {"RC": True, "TD": True, "CR": False, "CPM": False, "CS": False, "AS": True}
+"""The arrows of Tab. main."""
+
+
+def _direction(d: dict[str, Any]) -> str:
+    if d["delta"] == 0:
+        return "equal"
+    return "better" if (d["delta"] > 0) == HIGHER_IS_BETTER[d["metric"]] else "worse"
+
+
 def _verdict(d: dict[str, Any]) -> str:
     if d["runs"] < 2:
         return "one seed: no spread to compare with"
@@ -333,18 +344,27 @@ def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: 
     lines = [
         f"**{candidate} against {baseline}**:",
         "",
-        f"| traffic | metric | {candidate} | {baseline} | Δ | Δ relative | seed spread | abs(Δ) / spread | |",
+        f"| traffic | metric | {candidate} | {baseline} | Δ | Δ relative | seed spread | abs(Δ) / spread "
+        f"| {candidate} is |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for d in diffs:
         paper = PAPER_CLAIMS.get((baseline, d["metric"])) if d["traffic"] == "challenging" else None
-        note = _verdict(d) + (f"; paper (x2 vs {baseline}): {paper:+.1%}" if paper is not None else "")
+        note = f"{_direction(d)}, {_verdict(d)}" + (
+            f"; paper (x2 vs {baseline}): {paper:+.1%}" if paper is not None else ""
+        )
         lines.append(
             f"| {d['traffic']} | {d['metric']} | {d['candidate']:.3f} | {d['baseline']:.3f} | "
             f"{d['delta']:+.3f} | {d['relative']:+.1%} | {d['spread']:.3f} | {d['ratio']:.2f} | {note} |"
         )
-    beyond = sum(1 for d in diffs if d["runs"] >= 2 and d["ratio"] >= 1)
-    lines += ["", f"{beyond} of {len(diffs)} differences are at least the seeds' spread.", ""]
+    beyond = [d for d in diffs if d["runs"] >= 2 and d["ratio"] >= 1]
+    worse = [f"{d['traffic']} {d['metric']}" for d in diffs if _direction(d) == "worse"]
+    lines += [
+        "",
+        f"{len(beyond)} of {len(diffs)} differences are at least the seeds' spread; {candidate} is worse "
+        f"than {baseline} in: {', '.join(worse) or 'none'}.",
+        "",
+    ]
     return lines
 
 

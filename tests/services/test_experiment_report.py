@@ -75,5 +75,9 @@ def test_differences_compare_the_means_with_the_seeds_spread() -> None:
     assert by_metric["RC"]["delta"] == 0.0 and by_metric["RC"]["ratio"] == 0.0
     text = "\n".join(statement_skeleton(rows, ["sac", "vilta-x2"], "town-a"))
     assert "**vilta-x2 against sac**" in text and "paper (x2 vs sac): -28.5%" in text
-    assert "| challenging | CR | 1.000 | 2.000 | -1.000 | -50.0% | 1.000 | 1.00 | 1-2x the spread" in text
+    assert (
+        "| challenging | CR | 1.000 | 2.000 | -1.000 | -50.0% | 1.000 | 1.00 | better, 1-2x the spread"
+        in text
+    )
+    assert "3 of 4 differences are at least the seeds' spread; vilta-x2 is worse than sac in: none." in text
     assert "met the adversary: 100%" in text
