@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test lint format bench train up eval experiment render inspect analyze clean
+.PHONY: setup test lint format bench train up eval experiment render inspect analyze clean compose-test
 
 setup: $(STAMP)
 
@@ -64,6 +64,12 @@ experiment: setup
 		$(if $(STEPS),--steps $(STEPS)) $(if $(LEARNING_STARTS),--learning-starts $(LEARNING_STARTS)) \
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(MAPS),--maps $(MAPS)) $(if $(NAME),--name $(NAME)) \
 		$(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only)
+
+# The compose files in real containers (needs a Docker engine; not part of `make test`): builds the
+# image, runs the stack on one host, then remote actors from a second project (tests/compose/).
+remote runs one check.|remote runs one check.
+compose-test: setup
+	env UID=$$(id -u) GID=$$(id -g) $(PY) -m tests.compose $(if $(ONLY),--only $(ONLY))
 
 clean:
 	rm -rf $(VENV) bench .pytest_cache .ruff_cache
