@@ -67,7 +67,8 @@ experiment: setup
 
 # The compose files in real containers (needs a Docker engine; not part of `make test`): builds the
 # image, runs the stack on one host, then remote actors from a second project (tests/compose/).
-remote runs one check.|remote runs one check.
+# UID/GID exported (bash keeps UID unexported) so the containers write runs/ as the caller.
+# ONLY=stack or ONLY=remote runs one check.
 compose-test: setup
 	env UID=$$(id -u) GID=$$(id -g) $(PY) -m tests.compose $(if $(ONLY),--only $(ONLY))
 
