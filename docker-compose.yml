@@ -1,25 +1,53 @@
 # VILTA: the whole training topology, one image for every service (DESIGN.md section 7).
 #
-#   docker compose up --build                 # in containers
-#   docker compose up --scale actor=4         # more actors
-#   .venv/bin/python -m services.up           # the same file as local processes, no Docker (make train / make up)
+#   docker compose up --build --exit-code-from learner   # a finite run (STEPS), ends as `make train` does
+#   docker compose up --scale actor=4                    # more actors
+#   .venv/bin/python -m services.up                      # the same file as local processes, no Docker (make train / make up)
 #
 # Settings reach the services through ${VAR:-default} interpolation from the shell or from `.env`
 # (copy .env.example; never write a secret into this file). Ports are variables too, so tests and
 # parallel runs on one host can pick free ones. Production (Zenoh auth + access control):
-# docker-compose.prod.yml, see README "Containers".
+# docker-compose.prod.yml; actors on other machines: docker-compose.actors.yml; see README "Containers".
+#
+# Runs on Docker Engine 20.10 (Debian stable) and current engines with Compose v2: no keys that need
+# a newer engine (healthcheck start_interval needs Engine 25, so the intervals are short instead).
 
 name: vilta
 
 x-image: &image
-  image: vilta:latest
-  build: .
+  image: ${VILTA_IMAGE:-vilta:latest}
+  # tini as PID 1: signals reach the service, zombies are reaped.
+  init: true
+  # Bounded container logs (Docker's default json-file log grows without limit).
+  logging:
+    driver: json-file
+    options:
+      max-size: 10m
+      max-file: "3"
+
+# The entrypoint runs each service as the owner of ./runs: the host's user (UID/GID when exported or
+# in .env; bash does not export UID), so checkpoints, edit logs and summaries are the user's files.
+x-user: &user
+  VILTA_UID: ${UID:-}
+  VILTA_GID: ${GID:-}
 
 services:
   router:
     <<: *image
+    # The one build (every service runs this image; compose builds it once, before starting any).
+    build:
+      context: .
+      args:
+        # Today's defaults; override for mirrors and offline machines (README "Containers").
+        BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
+        # Empty = pip's default index.
+        TORCH_INDEX_URL: ${TORCH_INDEX_URL-https://download.pytorch.org/whl/cpu}
+        PIP_FIND_LINKS: ${PIP_FIND_LINKS:-}
+      # `host` where a wheel server or proxy listens on the build machine's loopback.
+      network: ${BUILD_NETWORK:-default}
     command: ["python", "-m", "services.router"]
     environment:
+      <<: *user
       ZENOH_LISTEN: tcp/0.0.0.0:${ZENOH_PORT:-7447}
       # Where the healthcheck looks for the router (the router itself dials nobody).
       ZENOH_CONNECT: tcp/127.0.0.1:${ZENOH_PORT:-7447}
@@ -31,13 +59,13 @@ services:
       timeout: 5s
       retries: 15
       start_period: 10s
-      start_interval: 1s
     restart: on-failure
 
   editor:
     <<: *image
     command: ["python", "-m", "editor_service", "--host", "0.0.0.0", "--port", "${EDITOR_PORT:-8080}"]
     environment:
+      <<: *user
       # Empty = unset: the CONFIG's editor section, else the service's default (scripted).
       VILTA_EDITOR_BACKEND: ${BACKEND:-}
       CONFIG: ${CONFIG:-}
@@ -58,7 +86,6 @@ services:
       timeout: 5s
       retries: 15
       start_period: 30s
-      start_interval: 1s
     depends_on:
       router:
         condition: service_healthy
@@ -68,6 +95,7 @@ services:
     <<: *image
     command: ["python", "-m", "services.scheduler"]
     environment:
+      <<: *user
       # Empty = unset: the CONFIG's scheduler section, else the defaults (RATIO 8, MAPS town-a).
       RATIO: ${RATIO:-}
       SEED: ${SEED:-0}
@@ -83,6 +111,7 @@ services:
     <<: *image
     command: ["python", "-m", "learner"]
     environment:
+      <<: *user
       STEPS: ${STEPS:-40000}
       OBS: ${OBS:-vector}
       DEVICE: ${DEVICE:-auto}
@@ -107,6 +136,7 @@ services:
     deploy:
       replicas: ${ACTORS:-2}
     environment:
+      <<: *user
       ENVS_PER_ACTOR: ${ENVS_PER_ACTOR:-2}
       OBS: ${OBS:-vector}
       CONFIG: ${CONFIG:-}

@@ -25,11 +25,12 @@ from pydantic import SecretStr
 
 from proto.transport import open_session
 from services.router import config_from_file
-from services.up import load_project
+from services.up import ComposeError, load_project
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "docker-compose.yml"
 PROD = REPO / "docker-compose.prod.yml"
+ACTORS = REPO / "docker-compose.actors.yml"
 ACL = REPO / "deploy" / "zenoh" / "router.json5"
 CHECK_JSONSCHEMA = Path(sys.executable).parent / "check-jsonschema"
 SERVICES = ("router", "editor", "scheduler", "learner", "actor")
@@ -55,7 +56,7 @@ def raw_services(path: Path) -> dict:
 
 
 def test_compose_files_match_the_compose_spec() -> None:
-    result = schema_check(COMPOSE, PROD)
+    result = schema_check(COMPOSE, PROD, ACTORS)
     assert result.returncode == 0, result.stdout + result.stderr
 
 
@@ -119,8 +120,59 @@ def test_launcher_reads_the_compose_file(tmp_path: Path) -> None:
     }
 
 
+# Keys Docker Engine 20.10 (Debian stable) refuses: healthcheck start_interval needs Engine >= 25.
+NEWER_ENGINE_KEYS = {"healthcheck": {"start_interval"}}
+
+
+@pytest.mark.parametrize("path", [COMPOSE, PROD, ACTORS], ids=lambda p: p.name)
+def test_compose_files_run_on_engine_20_10(path: Path) -> None:
+    for name, spec in raw_services(path).items():
+        for section, keys in NEWER_ENGINE_KEYS.items():
+            used = keys & set(spec.get(section) or {})
+            assert not used, f"{path.name}: {name}.{section} uses {used} (needs Docker Engine >= 25)"
+
+
+def test_one_build_for_the_one_image() -> None:
+    """Only the router builds; every service runs that image (compose builds it once, before any starts)."""
+    services = raw_services(COMPOSE)
+    assert [name for name, spec in services.items() if "build" in spec] == ["router"]
+    assert len({spec["image"] for spec in services.values()}) == 1
+
+
+def test_remote_actors_are_the_main_files_actors_joining_as_vilta_actor() -> None:
+    """docker-compose.actors.yml's actor is docker-compose.yml's, less its dependencies on the main
+    host's services, plus the remote router and the production overlay's actor user."""
+    main, remote = raw_services(COMPOSE)["actor"], raw_services(ACTORS)["actor"]
+    assert set(raw_services(ACTORS)) == {"actor"}
+    assert "depends_on" not in remote
+    for key in ("command", "deploy", "restart", "init", "logging"):
+        assert remote[key] == main[key], key
+    assert remote["image"] == main["image"]
+    assert remote["build"] == raw_services(COMPOSE)["router"]["build"]
+    main_env = {k: v for k, v in main["environment"].items() if not k.startswith("ZENOH_")}
+    remote_env = {k: v for k, v in remote["environment"].items() if not k.startswith("ZENOH_")}
+    assert remote_env == main_env
+    prod_actor = raw_services(PROD)["actor"]["environment"]
+    assert remote["environment"]["ZENOH_USER"] == prod_actor["ZENOH_USER"] == "vilta-actor"
+    assert remote["environment"]["ZENOH_PASSWORD"].startswith("${ZENOH_ACTOR_PASSWORD:?")
+    assert remote["environment"]["ZENOH_CONNECT"].startswith("${ZENOH_CONNECT:?")
+
+
+def test_launcher_reads_the_actors_file(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.env"
+    empty.write_text("")
+    environ = {"ZENOH_CONNECT": "tcp/10.0.0.5:7447", "ZENOH_ACTOR_PASSWORD": "pw", "ACTORS": "3"}
+    project = load_project(ACTORS, env_file=empty, environ=environ)
+    actor = project.services["actor"]
+    assert project.order == ["actor"] and actor.replicas == 3
+    assert actor.environment["ZENOH_CONNECT"] == "tcp/10.0.0.5:7447"
+    assert actor.environment["ZENOH_USER"] == "vilta-actor"
+    with pytest.raises(ComposeError, match="ZENOH_CONNECT"):
+        load_project(ACTORS, env_file=empty, environ={"ZENOH_ACTOR_PASSWORD": "pw"})
+
+
 def test_no_secret_values_in_the_compose_files() -> None:
-    for path in (COMPOSE, PROD):
+    for path in (COMPOSE, PROD, ACTORS):
         for name, spec in raw_services(path).items():
             for key, value in (spec.get("environment") or {}).items():
                 if any(word in key for word in ("KEY", "PASSWORD", "TOKEN")):
