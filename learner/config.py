@@ -39,6 +39,15 @@ class LearnerSettings(BaseSettings):
     """Observation type; ``bev`` (the paper's CNN) wants a GPU learner."""
     device: Literal["auto", "cpu", "cuda"] = Field("auto", validation_alias=_alias("DEVICE"))
     """Where the networks train; ``auto`` = cuda when available."""
+    precision: Literal["auto", "fp32", "bf16"] = Field("auto", validation_alias=_alias("PRECISION"))
+    """Arithmetic of the gradient steps: ``bf16`` runs the forward passes under autocast (matmuls on
+    AMX / tensor cores; weights, optimizer state and losses stay fp32), ``fp32`` runs everything in
+    fp32. ``auto`` = bf16 where the hardware has fast bf16 matmuls (a CPU with AMX, a CUDA device
+    with bf16 support), else fp32; measured by ``make bench`` (``learner_updates_per_s.*``) and by
+    the fp32-vs-bf16 learning comparison in ``reports/``."""
+    compile: bool = Field(False, validation_alias=_alias("COMPILE"))
+    """``torch.compile`` the SAC loss (inductor; needs a C++ compiler on CPU). Off by default: the
+    first steps pay minutes of compilation on 2 cores."""
     seed: int = Field(0, validation_alias=_alias("SEED"))
     """Seeds torch, numpy (replay sampling) and the network init."""
     run_id: str = Field("", validation_alias=_alias("RUN_ID"))
@@ -116,8 +125,21 @@ class LearnerSettings(BaseSettings):
             return torch.device("cuda" if torch.cuda.is_available() else "cpu")
         return torch.device(self.device)
 
+    def torch_precision(self, device: torch.device) -> torch.dtype:
+        """The autocast dtype (``torch.bfloat16``) or ``torch.float32`` for this device."""
+        if self.precision == "auto":
+            return torch.bfloat16 if fast_bf16(device) else torch.float32
+        return torch.bfloat16 if self.precision == "bf16" else torch.float32
+
     def threads(self) -> int:
         return self.torch_threads or max(1, (os.cpu_count() or 2) // 2)
+
+
+def fast_bf16(device: torch.device) -> bool:
+    """Whether ``device`` multiplies bf16 matrices natively (AMX on a CPU, bf16 on a CUDA GPU)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.cpu._is_amx_tile_supported())
 
 
 def load_settings(**overrides: Any) -> tuple[LearnerSettings, RunConfig]:

@@ -85,13 +85,17 @@ class Learner:
         self.loss, self.policy = make_loss(spec, gamma=settings.gamma, alpha_init=settings.alpha_init)
         self.loss.to(self.device)
         self.target_update = SoftUpdate(self.loss, tau=settings.tau)
-        # One Adam per loss part, as torchrl's SAC recipe and SB3 do.
+        self.dtype = settings.torch_precision(self.device)
+        """``torch.bfloat16``: forward passes under autocast; ``torch.float32``: plain fp32."""
+        self._loss_fn = torch.compile(self.loss) if settings.compile else self.loss
+        # One Adam per loss part, as torchrl's SAC recipe and SB3 do; fused: one kernel per step.
+        groups = {
+            "actor": self.loss.actor_network_params.flatten_keys().values(),
+            "critic": self.loss.qvalue_network_params.flatten_keys().values(),
+            "alpha": [self.loss.log_alpha],
+        }
         self.optimizers = {
-            "actor": torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(), lr=settings.lr),
-            "critic": torch.optim.Adam(
-                self.loss.qvalue_network_params.flatten_keys().values(), lr=settings.lr
-            ),
-            "alpha": torch.optim.Adam([self.loss.log_alpha], lr=settings.lr),
+            name: torch.optim.Adam(params, lr=settings.lr, fused=True) for name, params in groups.items()
         }
         # Linear decay lr -> lr_end over the planned updates (SB3's linear schedule; paper Tab. hyper).
         end = settings.lr_end / settings.lr
@@ -201,7 +205,8 @@ class Learner:
     def update(self) -> dict[str, float]:
         """One SAC gradient step (critic, actor, entropy coefficient) and a soft target update."""
         batch = self.replay.sample(self.settings.batch_size, self.device)
-        out = self.loss(batch)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
+            out = self._loss_fn(batch)
         total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)

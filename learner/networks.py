@@ -21,6 +21,8 @@ SB3's ``ContinuousCritic`` does:
 
 from __future__ import annotations
 
+import itertools
+import math
 import warnings
 
 import torch
@@ -31,7 +33,7 @@ from torchrl.data import Bounded
 from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import SACLoss
 
-from proto.policy import BevEncoder, PolicyNet, PolicySpec, make_encoder, mlp
+from proto.policy import BevEncoder, PolicyNet, PolicySpec, fp32_layer, make_encoder
 
 OBS_VECTOR = ("observation", "vector")
 OBS_BEV = ("observation", "bev")
@@ -57,15 +59,35 @@ def make_actor(spec: PolicySpec, net: PolicyNet | None = None) -> ProbabilisticA
     )
 
 
+class TwinLinear(nn.Module):
+    """Two independent linear layers evaluated as one batched matmul: ``(2, N, in) -> (2, N, out)``.
+
+    Each head's weight and bias start as ``nn.Linear``'s would (uniform in +-1/sqrt(in)), so the
+    pair is exactly two ``nn.Linear`` layers; only the evaluation is fused (one ``baddbmm`` instead of
+    two ``addmm``, which keeps AMX's tiles fuller under bf16)."""
+
+    def __init__(self, in_features: int, out_features: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(torch.empty(2, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(2, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
 class TwinQNet(nn.Module):
-    """Both Q values of SAC from one module: ``(vector[, bev], action) -> (..., 2)``."""
+    """Both Q values of SAC from one module: ``(vector[, bev], action) -> (..., 2)``.
+
+    The two heads are independent MLPs (their own parameters, their own init), stored as
+    :class:`TwinLinear` layers so each layer of both heads is one batched matmul."""
 
     def __init__(self, spec: PolicySpec) -> None:
         super().__init__()
         self.encoder: BevEncoder | None
         self.encoder, in_dim = make_encoder(spec)  # one encoder shared by both heads
-        self.q1 = mlp([in_dim + spec.action_dim, *spec.hidden], 1)
-        self.q2 = mlp([in_dim + spec.action_dim, *spec.hidden], 1)
+        sizes = [in_dim + spec.action_dim, *spec.hidden, 1]
+        self.heads = nn.ModuleList(TwinLinear(a, b) for a, b in itertools.pairwise(sizes))
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         *obs, action = inputs
@@ -74,7 +96,13 @@ class TwinQNet(nn.Module):
         if x.shape[:-1] != action.shape[:-1]:
             x = x.expand(*action.shape[:-1], x.shape[-1])
         xa = torch.cat([x, action], dim=-1)
-        return torch.cat([self.q1(xa), self.q2(xa)], dim=-1)
+        batch = xa.shape[:-1]
+        h = xa.reshape(1, -1, xa.shape[-1]).expand(2, -1, -1)
+        *body, out = self.heads
+        for layer in body:
+            h = torch.relu(layer(h))
+        h = fp32_layer(out, h)
+        return h.squeeze(-1).movedim(0, -1).reshape(*batch, 2)  # (..., 2): q1, q2
 
 
 def make_critic(spec: PolicySpec) -> TensorDictModule:

@@ -137,6 +137,13 @@ def make_encoder(spec: PolicySpec) -> tuple[BevEncoder | None, int]:
     return None, spec.vector_dim
 
 
+def fp32_layer(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)`` in fp32 even under a bf16 autocast: the output layers of the actor and the
+    critic stay exact (a bf16 Q value near 50 is rounded to 0.25, coarser than the TD signal)."""
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.float())
+
+
 class PolicyNet(nn.Module):
     """obs -> ``(loc, scale)`` of a tanh-normal over ``[-1, 1]^action_dim``."""
 
@@ -151,7 +158,10 @@ class PolicyNet(nn.Module):
         self, vector: torch.Tensor, bev: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         x = vector if self.encoder is None else self.encoder(vector, bev)
-        loc, raw = self.mlp(x).chunk(2, dim=-1)
+        *body, head = self.mlp
+        for layer in body:
+            x = layer(x)
+        loc, raw = fp32_layer(head, x).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1.0)
         return loc, log_std.exp()
 

@@ -12,7 +12,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from learner.core import Learner
 from proto.chunks import TransitionChunk
-from proto.policy import PolicyRunner
+from proto.policy import PolicyRunner, PolicySpec
 from tests.learner.conftest import small_settings, spec_for
 
 
@@ -64,7 +64,8 @@ def test_bev_shares_one_encoder_between_both_q_heads(bev_chunks: list[Transition
     learner = _learner(obs="bev", learning_starts=0, batch_size=8)
     names = list(learner.loss.qvalue_network_params.flatten_keys().keys())
     assert sum("encoder.cnn.0.weight" in n for n in names) == 1
-    assert any("q1" in n for n in names) and any("q2" in n for n in names)
+    heads = [n for n in names if n.startswith("module.heads.") or ".heads." in n]
+    assert heads and all(learner.loss.qvalue_network_params.flatten_keys()[n].shape[1] == 2 for n in heads)
     for chunk in bev_chunks:
         learner.ingest(chunk)
     stats = learner.update()
@@ -146,3 +147,25 @@ def test_broadcast_weights_give_the_learners_deterministic_actions(
     metrics = learner.metrics()
     for key in ("loss_qvalue", "loss_actor", "alpha", "entropy", "sps", "updates_per_s", "lost_chunks"):
         assert key in metrics
+
+
+def test_twin_heads_are_two_independent_mlps() -> None:
+    """TwinQNet's batched layers compute exactly two separate MLPs, each with its own init."""
+    from learner.networks import TwinQNet
+
+    spec = PolicySpec(obs_type="vector", vector_dim=5, hidden=(7, 3))
+    net = TwinQNet(spec)
+    obs, action = torch.randn(4, 5), torch.randn(4, 2)
+    q = net(obs, action)
+    assert q.shape == (4, 2)
+    xa = torch.cat([obs, action], -1)
+    for k in range(2):
+        h = xa
+        for i, layer in enumerate(net.heads):
+            h = h @ layer.weight[k] + layer.bias[k]
+            h = torch.relu(h) if i < len(net.heads) - 1 else h
+        torch.testing.assert_close(q[:, k], h[:, 0])
+    first = net.heads[0]
+    assert not torch.equal(first.weight[0], first.weight[1])
+    # leading batch dims of any rank (torchrl expands them for sampled actions)
+    assert net(obs.expand(3, 4, 5), action.expand(3, 4, 2)).shape == (3, 4, 2)
