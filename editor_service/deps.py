@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException, Request, status
+from pydantic import BaseModel
 
 from editor_service.backends import EditorBackend
 from editor_service.metrics import EditorMetrics
@@ -32,6 +33,18 @@ def get_state(request: Request) -> EditorState:
 
 
 State = Annotated[EditorState, Depends(get_state)]
+
+
+class ErrorMessage(BaseModel):
+    """The body of a refusal (401, 404, 413): what is wrong, in words."""
+
+    detail: str
+
+
+AUTH_RESPONSES: dict[int | str, dict] = {
+    401: {"model": ErrorMessage, "description": "Missing or wrong token (only when VILTA_API_TOKEN is set)"}
+}
+"""The OpenAPI responses of a route that depends on :data:`Authorized`."""
 
 
 def require_token(state: State, authorization: Annotated[str | None, Header()] = None) -> None:

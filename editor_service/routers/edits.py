@@ -8,8 +8,9 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
+from pydantic import BaseModel, Field
 
-from editor_service.deps import Authorized, State
+from editor_service.deps import AUTH_RESPONSES, Authorized, ErrorMessage, State
 from editor_service.overlay import overlay_png
 from editor_service.service import BadRequest, serve_edit
 from proto.edit import EditRequest, EditResponse
@@ -44,20 +45,32 @@ class Utf8JsonRoute(APIRoute):
         return checked
 
 
-router = APIRouter(tags=["edits"], route_class=Utf8JsonRoute)
+router = APIRouter(tags=["edits"], route_class=Utf8JsonRoute, responses=AUTH_RESPONSES)
+_NOT_FOUND: dict[int | str, dict] = {
+    404: {"model": ErrorMessage, "description": "No recent edit with that request id (VILTA_KEEP_EDITS)"}
+}
+
+
+class EditRecord(BaseModel):
+    """A stored edit, as ``GET /edits/{request_id}`` shows it."""
+
+    request: dict[str, Any] = Field(description="The EditRequest, without bev.png_base64")
+    response: EditResponse
 
 
 @router.post(
     "/edit",
     response_model=EditResponse,
     responses={
-        401: {"description": "Missing or wrong token"},
-        413: {"description": "Body too large"},
-        422: {"description": "Invalid request (the field is named)"},
+        413: {"model": ErrorMessage, "description": "Body over VILTA_MAX_BODY_BYTES"},
     },
 )
 async def edit(request: EditRequest, state: State, _: Authorized) -> Response:
-    """Edit (or generate) the risky agent's trajectory; a VLM's failure is a ``fallback``, not an error."""
+    """Edit (or generate) the risky agent's trajectory; a VLM's failure is a ``fallback``, not an error.
+
+    422 names the field: an invalid body, bad base64 or an image that is not a PNG, a body that is
+    not UTF-8, a ``schema_version`` this editor does not serve, a ``T_base`` that cannot be executed.
+    """
     try:
         response = await serve_edit(state, request, transport="rest")
     except BadRequest as err:
@@ -80,7 +93,12 @@ def _stored(state: State, request_id: str):
 
 
 @router.get(
-    "/edits/{request_id}.png", response_class=Response, responses={200: {"content": {"image/png": {}}}}
+    "/edits/{request_id}.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}},
+        **_NOT_FOUND,
+    },
 )
 async def edit_picture(request_id: str, state: State, _: Authorized) -> Response:
     """The overlay picture: T_base cyan, T_edit red, T_B green, T_curve yellow, T_final pink."""
@@ -88,9 +106,9 @@ async def edit_picture(request_id: str, state: State, _: Authorized) -> Response
     return Response(overlay_png(stored.request, stored.outcome), media_type="image/png")
 
 
-@router.get("/edits/{request_id}")
-async def edit_record(request_id: str, state: State, _: Authorized) -> dict:
+@router.get("/edits/{request_id}", response_model=EditRecord, responses=_NOT_FOUND)
+async def edit_record(request_id: str, state: State, _: Authorized) -> EditRecord:
     """A recent edit: the request (without its image) and the response."""
     stored = _stored(state, request_id)
     request = stored.request.model_dump(mode="json", exclude={"bev": {"png_base64"}})
-    return {"request": request, "response": stored.outcome.response.model_dump(mode="json")}
+    return EditRecord(request=request, response=stored.outcome.response)

@@ -153,6 +153,18 @@ def test_the_openapi_document_describes_edit(service):
     spec = client.get("/openapi.json").json()
     assert "/edit" in spec["paths"] and "EditRequest" in json.dumps(spec)
     assert EditRequest.model_json_schema()["examples"]
+    paths = spec["paths"]
+    documented = {
+        (path, status): sorted(answer.get("content", {}))
+        for path, operations in paths.items()
+        for operation in operations.values()
+        for status, answer in operation["responses"].items()
+    }
+    assert {"401", "413", "422"} <= {status for path, status in documented if path == "/edit"}
+    assert documented[("/edits/{request_id}", "404")] == ["application/json"]
+    assert documented[("/edits/{request_id}.png", "200")] == ["image/png"]
+    assert documented[("/readyz", "503")] == ["application/json"]
+    assert documented[("/metrics", "200")] == ["text/plain"]
 
 
 def _metric(text: str, name: str) -> float:
