@@ -179,19 +179,6 @@ DEFAULT_TEMPERATURE = 0.2
 """Sent where a model takes any temperature: low, for consistent geometry between requests."""
 
 
-def resolve_temperature(value: Temperature, auto: float | None) -> float | None:
-    """The temperature to send (``None``: leave it out) for ``value``, with ``auto`` the family's own."""
-    if value == "auto":
-        return auto
-    if value == "omit":
-        return None
-    if isinstance(value, str):
-        raise ValueError(f"temperature must be a number, 'auto' or 'omit', got {value!r}")
-    if not 0.0 <= float(value) <= 2.0:
-        raise ValueError(f"temperature must be within [0, 2], got {value}")
-    return float(value)
-
-
 def add_usage(a: TokenUsage | None, b: TokenUsage | None) -> TokenUsage | None:
     if a is None or b is None:
         return a or b
@@ -254,6 +241,20 @@ class HttpVlmBackend(ABC):
             "model": settings.vlm_model,
             "temperature": settings.vlm_temperature,
         }
+
+    @staticmethod
+    def resolve_temperature(value: Temperature, *, takes_any: bool) -> float | None:
+        """The temperature to send (``None``: leave it out) for ``value``; ``"auto"`` is
+        :data:`DEFAULT_TEMPERATURE` where the model ``takes_any`` value, else left out."""
+        if value == "auto":
+            return DEFAULT_TEMPERATURE if takes_any else None
+        if value == "omit":
+            return None
+        if isinstance(value, str):
+            raise ValueError(f"temperature must be a number, 'auto' or 'omit', got {value!r}")
+        if not 0.0 <= float(value) <= 2.0:
+            raise ValueError(f"temperature must be within [0, 2], got {value}")
+        return float(value)
 
     def __repr__(self) -> str:  # never show the key
         return f"{type(self).__name__}(model={getattr(self, 'model', '?')!r})"

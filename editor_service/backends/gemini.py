@@ -36,13 +36,7 @@ import httpx
 
 from editor_service.answer import answer_json_schema
 from editor_service.backends import BackendError, register_backend
-from editor_service.backends._http import (
-    DEFAULT_TEMPERATURE,
-    HttpVlmBackend,
-    Temperature,
-    make_usage,
-    resolve_temperature,
-)
+from editor_service.backends._http import HttpVlmBackend, Temperature, make_usage
 from proto.edit import EditRequest, TokenUsage
 
 if TYPE_CHECKING:
@@ -190,9 +184,7 @@ class GeminiBackend(HttpVlmBackend):
         self.client = client
         self.base_url = base_url.rstrip("/")
         self.model = model.removeprefix("models/")
-        self.temperature = resolve_temperature(
-            temperature, None if is_gemini_3(self.model) else DEFAULT_TEMPERATURE
-        )
+        self.temperature = self.resolve_temperature(temperature, takes_any=not is_gemini_3(self.model))
         """Sent as ``generationConfig.temperature``; ``None``: left out (the model's default)."""
         self.thinking = thinking_config(self.model, thinking_budget, thinking_level)
         """Sent as ``generationConfig.thinkingConfig``; ``None``: left out."""

@@ -28,13 +28,7 @@ import httpx
 
 from editor_service.answer import answer_json_schema
 from editor_service.backends import BackendError, register_backend
-from editor_service.backends._http import (
-    DEFAULT_TEMPERATURE,
-    HttpVlmBackend,
-    Temperature,
-    make_usage,
-    resolve_temperature,
-)
+from editor_service.backends._http import HttpVlmBackend, Temperature, make_usage
 from proto.edit import EditRequest, TokenUsage
 
 if TYPE_CHECKING:
@@ -107,7 +101,7 @@ class OpenAIBackend(HttpVlmBackend):
         self.reasoning_effort = reasoning_effort
         """Sent as ``reasoning_effort`` when set."""
         reasoning = is_reasoning_model(model) and reasoning_effort != "none"
-        self.temperature = resolve_temperature(temperature, None if reasoning else DEFAULT_TEMPERATURE)
+        self.temperature = self.resolve_temperature(temperature, takes_any=not reasoning)
         """Sent as ``temperature``; ``None``: left out (the server's default)."""
         if reasoning and self.temperature not in (None, 1.0):
             raise ValueError(
