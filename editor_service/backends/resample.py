@@ -6,7 +6,8 @@ to collide with the ego. We keep the idea and replace the learnt predictor (Dens
 kinematic candidates:
 
 - CTRV variations from the agent's current state: a grid of yaw rates x accelerations (yaw rate
-  limited by a lateral-acceleration bound, speed kept in [0, max_speed]);
+  limited by a lateral-acceleration bound and by the tightest turn
+  :data:`editor_service.postprocess.MOTION_LIMITS` allows, speed kept in [0, max_speed]);
 - along each candidate lane (and along ``T_base``'s path in edit mode): constant speed, accelerating
   and braking profiles, some starting after a delay;
 - ``T_base`` itself (edit mode).
@@ -18,6 +19,12 @@ go to the earliest candidate in a fixed plausibility order (``T_base``, lanes, t
 |yaw rate| + |acceleration|), so the answer is deterministic. Note that this likelihood ranks
 candidates exactly as their closest approach does; sigma only sets the reported number.
 
+How the chosen candidate is driven (``configs/cat.yaml``): CAT replays its adversary's trajectory
+kinematically, which is sound for a learnt predictor's futures. Ours are not all a car's motion
+(lane polylines have corners, a CTRV candidate starts turning at once), so the config executes the
+pick with the LQR alone (no B-spline, no fusion: those are VILTA's editing stages): the same
+vehicle model and :class:`~editor_service.postprocess.MotionLimits` every ``T_final`` obeys.
+
 It picks among futures of the current scene and does not write a trajectory from scratch, so it
 cannot serve mode ``generate`` (the w/o-VLE ablation): ``can_generate`` is False and it raises
 :class:`BackendError` there.
@@ -25,6 +32,7 @@ cannot serve mode ``generate`` (the w/o-VLE ablation): ``can_generate`` is False
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +47,7 @@ from editor_service.backends.scripted import (
     frame_times,
     lane_path,
 )
+from editor_service.postprocess import MOTION_LIMITS
 from proto.edit import EditRequest
 
 
@@ -111,7 +120,12 @@ class ResampleBackend:
         om, ac = om[order], ac[order]
         v = np.clip(agent.speed + ac[:, None] * t[None, :], 0.0, spec.max_speed)  # (C, N)
         v_mid = 0.5 * (v[:, 1:] + v[:, :-1])
-        bound = self.max_lateral_accel / np.maximum(v_mid, 0.5)
+        # |yaw rate| = v kappa: bounded by the lateral acceleration and by the tightest turn the
+        # steering limit allows (so a slow candidate cannot pivot on the spot).
+        half = 0.5 * spec.wheelbase
+        kappa_max = math.sin(math.atan(0.5 * math.tan(MOTION_LIMITS.steering_limit(spec)))) / half
+        v_slow = np.minimum(v_mid, np.concatenate([v_mid[:, 1:], v_mid[:, -1:]], axis=1))  # braking
+        bound = np.minimum(self.max_lateral_accel / np.maximum(v_mid, 0.5), kappa_max * v_slow)
         yaw = np.clip(om[:, None], -bound, bound)
         heading = agent.heading + np.concatenate(
             [np.zeros((len(om), 1)), np.cumsum(yaw * dt, axis=1)], axis=1
