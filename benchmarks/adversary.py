@@ -1,4 +1,15 @@
-"""Adversary figures: the cost of post-processing one edit (B-spline, sigmoid fusion, LQR), all stages on."""
+"""Adversary figures: the cost of post-processing one edit, and how much the edits threaten.
+
+Post-processing: B-spline, sigmoid fusion and LQR, all stages on, over seeded realistic edits.
+
+Threat (issue 11; :mod:`services.analyze` measures the same on 100 encounters): over ``ENCOUNTERS``
+encounters on town-a with the scripted backend, the conflict rates of Original (``T_base``) and
+Edited, Edited's median closest approach between footprints and its avoidable share, the maneuver
+mix's largest share; over ``ROUTES`` routes, the crash rate of the reference driver (the env's
+route follower, braking for its leader) in challenging vs normal episodes and the share of
+challenging episodes with an edit (reference driver and a random policy). Small samples, so that
+the suite fits in a few minutes on 2 cores: the rows are noisier than ``make analyze``'s.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +19,16 @@ import numpy as np
 
 from editor_service.postprocess import postprocess
 from proto.edit import PostprocessStages, VehicleSpec, VehicleState
+from services.analyze import GOALS, collect, figure_of, reference_runs, summarise
 
-TARGETS = {"postprocess_ms.p50": ("<=", 2.0)}
+TARGETS = {"postprocess_ms.p50": ("<=", 2.0)} | {f"threat.{key}": goal for key, goal in GOALS.items()}
 
 HORIZON = 40
 FPS = 15.0
+ENCOUNTERS = {False: 40, True: 12}
+"""Encounters measured (full run, quick run)."""
+ROUTES = {False: 16, True: 4}
+"""Routes the reference driver drives four times (challenging, normal, control, random policy)."""
 
 
 def _edits(count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, VehicleState]]:
@@ -42,7 +58,7 @@ def _edits(count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, Vehi
     return scenes
 
 
-def run(quick: bool = False) -> dict[str, float]:
+def _postprocess_rows(quick: bool) -> dict[str, float]:
     repetitions = 30 if quick else 200
     spec, stages = VehicleSpec(), PostprocessStages()
     scenes = _edits(repetitions)
@@ -57,3 +73,18 @@ def run(quick: bool = False) -> dict[str, float]:
         "postprocess_ms.p50": float(np.percentile(times, 50)),
         "postprocess_ms.p99": float(np.percentile(times, 99)),
     }
+
+
+def _threat_rows(quick: bool) -> dict[str, float]:
+    rows = collect(ENCOUNTERS[quick], "town-a", 0, "scripted", progress=False)
+    summary = summarise(rows, reference_runs(ROUTES[quick], "town-a", 0, "scripted", progress=False))
+    out = {f"threat.{key}": float(figure_of(summary, key)) for key in GOALS}
+    out["threat.generated.conflict_rate"] = summary["generated"]["conflict_rate"]
+    out["threat.edited.limit_touch_share"] = summary["edited"]["limit_touch_share"]
+    out["threat.reference.crash_rate.normal"] = summary["reference.crash_rate.normal"]
+    out["threat.encounters"] = float(summary["encounters"])
+    return out
+
+
+def run(quick: bool = False) -> dict[str, float]:
+    return _postprocess_rows(quick) | _threat_rows(quick)

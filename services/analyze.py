@@ -1,20 +1,36 @@
-"""Trajectory analysis (paper Sec. Empirical Analysis): Original vs Edited vs Generated.
+"""Trajectory analysis (paper Sec. Empirical Analysis): Original vs Edited vs Generated, and the threat.
 
     python -m services.analyze --n 100        # make analyze N=100
 
-For N encounters of challenging episodes (scripted backend by default), compares
-``T_base`` (Original), ``T_final`` in edit mode (Edited) and ``T_final`` in generate mode (Generated)
-on the same scenes: the minimum distance to the ego's *realised* trajectory (the ego driven by the
-route follower while the edited car drives), max |acceleration| and max |steering| (derived from
-positions the same way for every kind), endpoint dispersion, and a 2-D PCA embedding of (length,
-average speed, max curvature, endpoint). Writes ``summary.json`` and ``figure.png``.
+For N encounters of challenging episodes (scripted backend by default) it compares ``T_base``
+(Original), ``T_final`` in edit mode (Edited) and ``T_final`` in generate mode (Generated) on the
+same scenes, against the ego's *realised* trajectory (the ego driven by the route follower without
+braking for others, so that all three meet the same ego path):
+
+- the threat (:mod:`actors.adversary.threat`): closest approach between footprints, minimum
+  time-to-collision, conflict rate (gap < 1 m or TTC < 1.5 s), overall and per maneuver;
+- avoidability: the share of Edited encounters the same ego, braking as hard as it can
+  (``max_deceleration``) from the trigger frame along its path, would have come through untouched;
+- attack success as CAT reports it: the crash rate of a fixed reference ego, the env's
+  rule-based route follower (:class:`actors.driver.RouteFollower`, braking for its leader), over N
+  challenging vs N normal episodes on the same routes and traffic seeds (``REFERENCE_DURATION_S``
+  each), and, as a control, the same challenging scenes with the risky agent replaying ``T_base``;
+- engagement: the share of challenging episodes with an edit, for the reference driver and for a
+  random policy;
+- the maneuver mix, max |acceleration| and max |steering| (steering read off each trajectory's own
+  heading and speed), the share of ``T_final``s touching a motion limit, endpoint dispersion and a
+  2-D PCA embedding.
+
+Writes ``summary.json`` and ``figure.png`` (with the goals of :data:`GOALS` beside the figures).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from collections import Counter
 from pathlib import Path
 
 import gymnasium
@@ -22,15 +38,39 @@ import numpy as np
 from tqdm import tqdm
 
 import actors  # noqa: F401
+from actors.adversary.threat import avoidable_by_braking, headings_along, threat
 from actors.driver import RouteFollower
 from actors.town.layout import MAPS
 from editor_service.backends import make_backend
 from editor_service.pipeline import run_edit
-from editor_service.postprocess import derive_kinematics
-from proto.edit import EditRequest, EditResponse
+from editor_service.postprocess import derive_kinematics, motion_limit_report
+from proto.edit import EditRequest, EditResponse, Trajectory
 from services.serial import LocalEditSource
 
 KINDS = ("original", "edited", "generated")
+
+GOALS: dict[str, tuple[str, float]] = {
+    "edited.conflict_rate": (">=", 0.60),
+    "original.conflict_rate": ("<=", 0.10),
+    "edited.min_gap_m.median": ("<=", 3.0),
+    "reference.crash_rate.challenging": (">=", 0.25),
+    "reference.crash_ratio": (">=", 5.0),
+    "edited.avoidable_share": (">=", 0.70),
+    "engagement.edited_share.reference": (">=", 0.90),
+    "engagement.edited_share.random": (">=", 0.90),
+    "maneuver.max_share": ("<=", 0.40),
+}
+"""Issue 11's goals over 100 encounters on town-a with the scripted backend: figure -> (op, bound)."""
+
+REFERENCE_DURATION_S = 30.0
+"""[s] Each reference-driver episode lasts this long (the encounter comes in its first seconds)."""
+EPISODE_DURATION_S = 20.0
+"""[s] Cap on the episodes that collect encounters."""
+
+
+def meets(value: float, goal: tuple[str, float]) -> bool:
+    op, bound = goal
+    return value >= bound if op == ">=" else value <= bound
 
 
 class _BothModes(LocalEditSource):
@@ -38,24 +78,33 @@ class _BothModes(LocalEditSource):
 
     def __init__(self, backend) -> None:
         super().__init__(backend)
-        self.scenes: dict[str, dict[str, np.ndarray]] = {}
+        self.scenes: dict[str, dict] = {}
 
     async def _run(self, request: EditRequest) -> EditResponse:
         edited = await run_edit(request, self.backend)
         generated = await run_edit(request.model_copy(update={"mode": "generate"}), self.backend)
-        xy = lambda t: np.stack([t.x, t.y], axis=1)  # noqa: E731
         self.scenes[request.request_id] = {
-            "original": xy(request.t_base),
-            "edited": xy(edited.response.t_final),
-            "generated": xy(generated.response.t_final),
-            "heading": np.array([request.risky.heading]),
-            "status": np.array([edited.response.status == "edited", generated.response.status == "edited"]),
+            "request": request,
+            "original": request.t_base,
+            "edited": edited.response.t_final,
+            "generated": generated.response.t_final,
+            "status": (edited.response.status, generated.response.status),
         }
         return edited.response
 
 
+def _xy(t: Trajectory) -> np.ndarray:
+    return np.stack([np.asarray(t.x, float), np.asarray(t.y, float)], axis=1)
+
+
+def _headings(t: Trajectory, initial: float) -> np.ndarray:
+    if t.heading is not None:
+        return np.asarray(t.heading, float)
+    return headings_along(_xy(t), initial, t.fps)
+
+
 def features(xy: np.ndarray, fps: float, heading: float) -> dict[str, float]:
-    k = derive_kinematics(xy, fps)
+    k = derive_kinematics(xy, fps, initial_heading=heading)
     steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     length = float(steps.sum())
     d_heading = np.abs(np.diff(np.unwrap(k["heading"])))
@@ -69,8 +118,20 @@ def features(xy: np.ndarray, fps: float, heading: float) -> dict[str, float]:
         "end_forward_m": float(c * rel[0] + s * rel[1]),
         "end_left_m": float(-s * rel[0] + c * rel[1]),
         "max_abs_acc": float(np.max(np.abs(k["acceleration"]))),
-        "max_abs_steer": float(np.max(np.abs(k["steering"]))),
     }
+
+
+def _make_env(map_name: str, horizon: int, radius: float, fusion: bool, duration: float):
+    return gymnasium.make(
+        "vilta/Town-v0",
+        config={
+            "map": map_name,
+            "edit_horizon": horizon,
+            "hazard_radius_m": radius,
+            "postprocess_fusion": fusion,
+            "duration": duration,
+        },
+    )
 
 
 def collect(
@@ -81,88 +142,228 @@ def collect(
     horizon: int = 60,
     radius: float = 25.0,
     fusion: bool = True,
+    progress: bool = True,
 ) -> list[dict]:
-    env = gymnasium.make(
-        "vilta/Town-v0",
-        config={
-            "map": map_name,
-            "max_encounters": 1,
-            "edit_horizon": horizon,
-            "hazard_radius_m": radius,
-            "postprocess_fusion": fusion,
-        },
-    )
+    """N encounters (the first of N challenging episodes that have one), each measured three ways."""
+    env = _make_env(map_name, horizon, radius, fusion, EPISODE_DURATION_S)
     world = env.unwrapped
     fps = world.config["simulation_frequency"]
     horizon = world.config["edit_horizon"]
+    frames = fps // world.config["policy_frequency"]
     rng = np.random.default_rng(seed)
     rows: list[dict] = []
     source = _BothModes(make_backend(backend_name))
     world.edit_source = source
-    progress = tqdm(total=n, desc="encounters", unit="enc")
+    bar = tqdm(total=n, desc="encounters", unit="enc", disable=not progress)
     episode = 0
     while len(rows) < n and episode < 20 * n:
         episode += 1
         env.reset(seed=seed + episode, options={"episode": world.random_episode(rng, "challenging")})
-        # A driver that does not brake for others: the comparison is about the trajectories.
+        # A driver that does not brake for others: the three kinds meet the same ego path.
         driver = RouteFollower(world, keep_distance=False)
-        ego_path: list[np.ndarray] | None = None
-        for _ in range(600):
+        ego_rows: list[tuple] | None = None
+        info: dict = {}
+        while True:
             before = len(world.adversary.events)
             _, _, terminated, truncated, info = env.step(driver.action())
-            if ego_path is None and len(world.adversary.events) > before:
+            if ego_rows is None and len(world.adversary.events) > before:
                 # The step that triggered: frame 0 is the trigger frame, then this step's frames.
-                frames = world.config["simulation_frequency"] // world.config["policy_frequency"]
-                ego_path = [np.array(row[:2]) for row in list(world.history[0])[-(frames + 1) :]]
-            elif ego_path is not None:
-                ego_path.extend(np.array(row[:2]) for row in list(world.history[0])[-frames:])
-            if ego_path is not None and (len(ego_path) >= horizon or terminated or truncated):
+                ego_rows = list(world.history[0])[-(frames + 1) :]
+            elif ego_rows is not None:
+                ego_rows.extend(list(world.history[0])[-frames:])
+            if (ego_rows is not None and len(ego_rows) >= horizon) or terminated or truncated:
                 break
-            if terminated or truncated:
-                break
-        if ego_path is None or len(ego_path) < horizon:
-            continue
+        if ego_rows is None:
+            continue  # no encounter in this episode
+        # An episode that ended early (a crash) keeps the ego where it stopped: dropping it would
+        # drop exactly the encounters that worked.
+        ego_rows = ego_rows + [(*ego_rows[-1][:3], 0.0)] * (horizon - len(ego_rows))
         event = info["adversary_events"][0]
         scene = source.scenes[event["request_id"]]
-        ego = np.array(ego_path[:horizon])
+        request: EditRequest = scene["request"]
+        ego = np.array(ego_rows[:horizon])
         row = {
             "maneuver": event["maneuver"],
             "status": event["status"],
-            "ego_travel_m": float(np.linalg.norm(ego[-1] - ego[0])),
+            "planned_mode": event["planned_mode"],
+            "ego_travel_m": float(np.linalg.norm(ego[-1, :2] - ego[0, :2])),
         }
         for kind in KINDS:
-            xy = scene[kind]
-            f = features(xy, fps, float(scene["heading"][0]))
-            f["min_distance_m"] = float(np.min(np.linalg.norm(xy - ego, axis=1)))
+            trajectory: Trajectory = scene[kind]
+            xy = _xy(trajectory)
+            heading = _headings(trajectory, request.risky.heading)
+            f = features(xy, fps, request.risky.heading)
+            f["min_distance_m"] = float(np.min(np.linalg.norm(xy - ego[:, :2], axis=1)))
+            f |= threat(ego[:, :2], ego[:, 2], xy, heading, fps).as_dict()
+            f["avoidable"] = avoidable_by_braking(
+                ego[:, :2],
+                float(ego[0, 2]),
+                float(ego[0, 3]),
+                world.config["max_deceleration"],
+                xy,
+                heading,
+                fps,
+            )
+            report = motion_limit_report(
+                trajectory, initial_heading=request.risky.heading, spec=request.risky_spec
+            )
+            f["max_abs_steer"] = float(report.peaks["max_abs_steer"])
+            # Share of T_finals touching any dynamic limit (the LQR's limits, editor_service.postprocess).
+            f["touches_limit"] = bool(report.touches_any)
             row[kind] = f
         rows.append(row)
-        progress.update(1)
-    progress.close()
+        bar.update(1)
+    bar.close()
     source.close()
     env.close()
     return rows
 
 
-def summarise(rows: list[dict]) -> dict:
-    summary: dict = {"encounters": len(rows), "maneuvers": {}}
-    for row in rows:
-        summary["maneuvers"][row["maneuver"]] = summary["maneuvers"].get(row["maneuver"], 0) + 1
+def reference_runs(
+    n: int,
+    map_name: str,
+    seed: int,
+    backend_name: str,
+    horizon: int = 60,
+    radius: float = 25.0,
+    progress: bool = True,
+) -> list[dict]:
+    """Per route: the reference driver in the challenging episode, in the normal one, and in the
+    challenging one with the risky agent replaying ``T_base`` (the control); a random policy in the
+    challenging one (engagement)."""
+    env = _make_env(map_name, horizon, radius, True, REFERENCE_DURATION_S)
+    world = env.unwrapped
+    source = LocalEditSource(make_backend(backend_name))
+    rng = np.random.default_rng([seed, 1])
+    policy_rng = np.random.default_rng([seed, 2])
+    out = []
+    for k in tqdm(range(n), desc="reference episodes", unit="route", disable=not progress):
+        spec = world.random_episode(rng, "challenging")
+        row: dict = {}
+        for name, kind, edit_source, policy in (
+            ("challenging", "challenging", source, "reference"),
+            ("normal", "normal", source, "reference"),
+            ("control", "challenging", None, "reference"),
+            ("random", "challenging", source, "random"),
+        ):
+            world.edit_source = edit_source
+            env.reset(seed=seed + k, options={"episode": spec.model_copy(update={"kind": kind})})
+            driver = RouteFollower(world)  # keep_distance=True: it brakes for its leader
+            while True:
+                if policy == "reference":
+                    action = driver.action()
+                else:
+                    action = policy_rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
+                _, _, terminated, truncated, info = env.step(action)
+                if terminated or truncated:
+                    break
+            events = info["adversary_events"]
+            row[name] = {
+                "collided": bool(info["collided"]),
+                "edited": any(e["status"] == "edited" for e in events),
+                "encounters": len(events),
+                "maneuver": events[0]["maneuver"] if events else None,
+            }
+        out.append(row)
+    source.close()
+    env.close()
+    return out
+
+
+def _rate(values: list[bool]) -> float:
+    return float(np.mean(values)) if values else math.nan
+
+
+def summarise(rows: list[dict], reference: list[dict] | None = None) -> dict:
+    mix = Counter(r["maneuver"] for r in rows)
+    summary: dict = {
+        "encounters": len(rows),
+        "maneuvers": dict(sorted(mix.items())),
+        "maneuver.max_share": max(mix.values()) / len(rows),
+        "edited_share_of_encounters": _rate([r["status"] == "edited" for r in rows]),
+    }
     for kind in KINDS:
-        values = {key: np.array([r[kind][key] for r in rows]) for key in rows[0][kind]}
+        values = {
+            key: np.array([r[kind][key] for r in rows], dtype=float)
+            for key in rows[0][kind]
+            if key != "min_ttc_s"
+        }
+        ttc = np.array([r[kind]["min_ttc_s"] if r[kind]["min_ttc_s"] is not None else np.inf for r in rows])
         ends = np.stack([values["end_forward_m"], values["end_left_m"]], axis=1)
         summary[kind] = {
+            "conflict_rate": float(values["conflict"].mean()),
+            "min_gap_m.median": float(np.median(values["min_gap_m"])),
+            "min_ttc_s.median": float(np.median(ttc)),
+            "avoidable_share": float(values["avoidable"].mean()),
+            "limit_touch_share": float(values["touches_limit"].mean()),
             "min_distance_m.median": float(np.median(values["min_distance_m"])),
-            "min_distance_m.mean": float(np.mean(values["min_distance_m"])),
             "max_abs_acc.median": float(np.median(values["max_abs_acc"])),
             "max_abs_steer.median": float(np.median(values["max_abs_steer"])),
             "endpoint_dispersion_m": float(np.mean(np.linalg.norm(ends - ends.mean(axis=0), axis=1))),
         }
-    o, e = summary["original"]["min_distance_m.median"], summary["edited"]["min_distance_m.median"]
-    summary["edited_vs_original"] = {
-        "median_min_distance_drop_m": o - e,
-        "median_min_distance_ratio": e / o if o > 0 else None,
+    summary["per_maneuver"] = {
+        m: {
+            "count": c,
+            **{
+                f"{kind}.conflict_rate": _rate([r[kind]["conflict"] for r in rows if r["maneuver"] == m])
+                for kind in KINDS
+            },
+            **{
+                f"{kind}.min_gap_m.median": float(
+                    np.median([r[kind]["min_gap_m"] for r in rows if r["maneuver"] == m])
+                )
+                for kind in KINDS
+            },
+            "edited.avoidable_share": _rate([r["edited"]["avoidable"] for r in rows if r["maneuver"] == m]),
+        }
+        for m, c in sorted(mix.items())
+    }
+    o, e = summary["original"]["min_gap_m.median"], summary["edited"]["min_gap_m.median"]
+    summary["edited_vs_original"] = {"median_min_gap_drop_m": o - e}
+    if reference:
+        summary |= summarise_reference(reference)
+    summary["goals"] = {
+        key: {
+            "value": figure_of(summary, key),
+            "goal": f"{op} {bound:g}",
+            "met": meets(figure_of(summary, key), (op, bound)),
+        }
+        for key, (op, bound) in GOALS.items()
+        if figure_of(summary, key) is not None
     }
     return summary
+
+
+def summarise_reference(reference: list[dict]) -> dict:
+    n = len(reference)
+    rates = {
+        name: _rate([r[name]["collided"] for r in reference]) for name in ("challenging", "normal", "control")
+    }
+    by_maneuver: dict[str, list[bool]] = {}
+    for r in reference:
+        if r["challenging"]["maneuver"] is not None:
+            by_maneuver.setdefault(r["challenging"]["maneuver"], []).append(r["challenging"]["collided"])
+    return {
+        "reference.driver": "actors.driver.RouteFollower(keep_distance=True), braking for its leader",
+        "reference.episodes": n,
+        "reference.crash_rate.challenging": rates["challenging"],
+        "reference.crash_rate.normal": rates["normal"],
+        "reference.crash_rate.control_t_base": rates["control"],
+        # normal floored at one crash in n: a lower bound when normal traffic never crashed
+        "reference.crash_ratio": rates["challenging"] / max(rates["normal"], 1.0 / n),
+        "reference.crash_rate.per_maneuver": {m: _rate(v) for m, v in sorted(by_maneuver.items())},
+        "engagement.edited_share.reference": _rate([r["challenging"]["edited"] for r in reference]),
+        "engagement.edited_share.random": _rate([r["random"]["edited"] for r in reference]),
+        "engagement.encounters_per_episode.max": max(r["challenging"]["encounters"] for r in reference),
+    }
+
+
+def figure_of(summary: dict, key: str) -> float | None:
+    """``summary``'s figure for a :data:`GOALS` key (``edited.conflict_rate`` -> summary["edited"][...])."""
+    if key in summary:
+        return summary[key]
+    head, _, rest = key.partition(".")
+    return summary.get(head, {}).get(rest) if isinstance(summary.get(head), dict) else None
 
 
 def embedding(rows: list[dict]) -> tuple[np.ndarray, list[str]]:
@@ -178,18 +379,25 @@ def embedding(rows: list[dict]) -> tuple[np.ndarray, list[str]]:
     return x @ vt[:2].T, labels
 
 
+def goal_lines(summary: dict) -> list[str]:
+    lines = []
+    for key, g in summary["goals"].items():
+        lines.append(f"{key:<36} {g['value']:8.3f}  goal {g['goal']:<7} {'ok' if g['met'] else 'MISSED'}")
+    return lines
+
+
 def figure(rows: list[dict], summary: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(10, 8))
+    fig, axes = plt.subplots(2, 3, figsize=(16, 9))
     colours = {"original": "tab:cyan", "edited": "tab:red", "generated": "tab:green"}
     for ax, key, title in (
-        (axes[0, 0], "min_distance_m", "min distance to the ego [m]"),
+        (axes[0, 0], "min_gap_m", "closest approach between footprints [m]"),
         (axes[0, 1], "max_abs_acc", "max |acceleration| [m/s²]"),
-        (axes[1, 0], "max_abs_steer", "max |steering| [rad]"),
+        (axes[1, 0], "max_abs_steer", "max |steering| from heading and speed [rad]"),
     ):
         ax.boxplot([[r[k][key] for r in rows] for k in KINDS], tick_labels=[k.title() for k in KINDS])
         ax.set_title(title)
@@ -199,9 +407,34 @@ def figure(rows: list[dict], summary: dict, path: Path) -> None:
         axes[1, 1].scatter(points[mask, 0], points[mask, 1], s=12, c=colours[kind], label=kind.title())
     axes[1, 1].set_title("2-D embedding (PCA of length, speed, curvature, endpoint)")
     axes[1, 1].legend()
-    drop = summary["edited_vs_original"]["median_min_distance_drop_m"]
+    maneuvers = list(summary["per_maneuver"])
+    x = np.arange(len(maneuvers))
+    for i, kind in enumerate(KINDS):
+        axes[0, 2].bar(
+            x + (i - 1) * 0.27,
+            [summary["per_maneuver"][m][f"{kind}.conflict_rate"] for m in maneuvers],
+            0.27,
+            color=colours[kind],
+            label=kind.title(),
+        )
+    axes[0, 2].set_xticks(
+        x, [f"{m}\n({summary['per_maneuver'][m]['count']})" for m in maneuvers], fontsize=7, rotation=30
+    )
+    axes[0, 2].set_title("conflict rate per maneuver (gap < 1 m or TTC < 1.5 s)")
+    axes[0, 2].legend(fontsize=8)
+    axes[1, 2].axis("off")
+    axes[1, 2].text(
+        0.0,
+        1.0,
+        "\n".join(["figure / value / goal", *goal_lines(summary)]),
+        family="monospace",
+        fontsize=7.5,
+        va="top",
+    )
+    rates = {kind: summary[kind]["conflict_rate"] for kind in KINDS}
     fig.suptitle(
-        f"{summary['encounters']} encounters; Edited's median min distance is {drop:.1f} m below Original's"
+        f"{summary['encounters']} encounters; conflict rate Original {rates['original']:.0%}, "
+        f"Edited {rates['edited']:.0%}, Generated {rates['generated']:.0%}"
     )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -210,7 +443,8 @@ def figure(rows: list[dict], summary: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.analyze", description=__doc__.splitlines()[0])
-    parser.add_argument("--n", type=int, default=100, help="encounters")
+    parser.add_argument("--n", type=int, default=100, help="encounters, and reference-driver routes")
+    parser.add_argument("--reference", type=int, default=None, help="reference-driver routes (default: --n)")
     parser.add_argument("--map", default="town-a", choices=sorted(MAPS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--backend", default="scripted")
@@ -227,13 +461,23 @@ def main(argv: list[str] | None = None) -> int:
     if len(rows) < 2:
         print("too few encounters happened; try another --seed", file=sys.stderr)
         return 1
-    summary = summarise(rows)
+    n_ref = args.n if args.reference is None else args.reference
+    reference = (
+        reference_runs(n_ref, args.map, args.seed, args.backend, args.horizon, args.radius) if n_ref else None
+    )
+    summary = summarise(rows, reference)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary | {"rows": rows}, indent=1))
+    (out / "summary.json").write_text(
+        json.dumps(summary | {"rows": rows, "reference_rows": reference}, indent=1)
+    )
     figure(rows, summary, out / "figure.png")
     for kind in KINDS:
         print(f"{kind:>10}: " + ", ".join(f"{k}={v:.2f}" for k, v in summary[kind].items()))
+    print("maneuvers: " + ", ".join(f"{m}={c}" for m, c in summary["maneuvers"].items()))
+    for m, p in summary["per_maneuver"].items():
+        print(f"  {m:<20} " + ", ".join(f"{k}={v:.2f}" for k, v in p.items() if k != "count"))
+    print("\n".join(goal_lines(summary)))
     print(f"wrote {out}/summary.json and figure.png", file=sys.stderr)
     return 0
 

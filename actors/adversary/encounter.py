@@ -59,7 +59,8 @@ ADVERSARY_DEFAULTS = {
     "place_risky_agent": True,  # put the risky agent near the ego at reset (see the module docstring)
     "trigger_speed_ms": 3.0,  # [m/s] the risky agent triggers in its planned mode once the ego is under way
     "trigger_patience_s": 2.5,  # [s] after this it triggers in whatever mode it is in (a standing ego)
-    "risky_wait_s": 20.0,  # [s] a risky agent that has not met the ego by then gives way to the closest-car rule
+    "risky_wait_s": 20.0,  # [s] a risky agent that has not met the ego by then gives way to the
+    # closest-car rule
     "postprocess_bspline": True,  # post-processing stages the editor runs (w/o PP: all False)
     "postprocess_fusion": True,
     "postprocess_lqr": True,

@@ -341,18 +341,42 @@ def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarr
     accel = min(rng.uniform(2.0, 4.0), sc.spec.max_acceleration)
     v_target = min(sc.spec.max_speed, max(sc.ego_speed, sc.agent.speed) + rng.uniform(3.5, 6.0))
     t_out, out_s = rng.uniform(0.0, 0.4), rng.uniform(1.2, 1.8)
-    margin, back_s = rng.uniform(6.0, 9.0), rng.uniform(1.0, 1.6)
+    margin, back_s = rng.uniform(5.5, 7.5), rng.uniform(1.0, 1.6)
     sigma = retime(sc.sigma, sc.fps, [accel], v_target)[0]
     xy = sc.path.at(sigma)
     s, d = _route_frame(sc, xy, "aggressive_overtake")
     w_out = smoothstep((sc.t - t_out) / out_s)
     ready = (sc.t >= t_out + out_s) & (s - sc.ego_s >= margin)
     t_back = float(sc.t[np.argmax(ready)]) if ready.any() else math.inf
+    braked = ""
+    if math.isfinite(t_back):
+        # Halfway back into the lane it brakes in front of the ego (the classic cut-in-and-brake):
+        # what makes an overtake a threat rather than a car that has gone by.
+        # It brakes for a moment, then speeds up again (a brake check, not a stop in the lane).
+        t_brake, decel = t_back + 0.5 * back_s, rng.uniform(3.0, 5.0)
+        brake_s, recover = rng.uniform(0.8, 1.4), 2.0
+        v_low = max(0.5 * sc.ego_speed, 1.0)
+        v = np.diff(sigma) * sc.fps
+        t_mid = (np.arange(len(v)) + 0.5) / sc.fps
+        late = t_mid > t_brake
+        if late.any():
+            v_brake = float(v[np.argmax(late)])
+            low = max(v_brake - decel * brake_s, v_low)
+            dip = np.where(
+                t_mid <= t_brake + brake_s,
+                v_brake - decel * (t_mid - t_brake),
+                low + recover * (t_mid - t_brake - brake_s),
+            )
+            v = np.where(late, np.minimum(v, np.maximum(dip, low)), v)
+            sigma = sigma[0] + np.r_[0.0, np.cumsum(v) / sc.fps]
+            xy = sc.path.at(sigma)
+            s, d = _route_frame(sc, xy, "aggressive_overtake")
+            braked = f", then braked at {decel:.1f} m/s^2 for {brake_s:.1f} s (a brake check)"
     w_back = smoothstep((sc.t - t_back) / back_s)
     d_new = (1.0 - w_back) * (d + w_out * LANE_WIDTH)
     xy = sc.route.shift(xy, d_new)
     cut = (
-        f"cut back {margin:.1f} m ahead of the ego at {t_back:.2f} s"
+        f"cut back {margin:.1f} m ahead of the ego at {t_back:.2f} s{braked}"
         if math.isfinite(t_back)
         else "had not passed the ego by the end of the horizon (no cut-back yet)"
     )
@@ -401,7 +425,7 @@ def _cut_in(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
 
 def _lane_encroachment(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Drift across the centre line onto the ego's path, speeding up so as to meet the ego head-on."""
-    a_nom, start_frac, d_end = rng.uniform(0.0, 1.5), rng.uniform(0.0, 0.35), rng.uniform(-0.5, 0.5)
+    a_nom, start_frac, d_end = rng.uniform(0.0, 1.5), rng.uniform(0.0, 0.35), rng.uniform(0.8, 1.6)
     grid = np.linspace(a_nom, max(a_nom, 0.75 * sc.spec.max_acceleration), 16)
     sigmas = retime(sc.sigma, sc.fps, grid, sc.spec.max_speed)
     s_all, _ = sc.route.project(sc.path.at(sigmas))
@@ -422,11 +446,16 @@ def _lane_encroachment(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray
         t_meet = float(sc.t[k - 1] + (gap[k - 1] / (gap[k - 1] - gap[k])) / sc.fps)
     t_meet = max(t_meet, min(0.6, sc.horizon_s))
     t_start = min(start_frac * t_meet, max(t_meet - 0.6, 0.0))
-    w = smoothstep((sc.t - t_start) / max(t_meet - t_start, 1e-6))
+    # Into the ego's lane where the ego is about to be, and back out again: a close call on the
+    # ego's future path that an ego braking at once escapes, not a head-on drive at a stopped car.
+    back = rng.uniform(0.6, 0.9)
+    w_in = smoothstep((sc.t - t_start) / max(t_meet - t_start, 1e-6))
+    w_out = smoothstep((sc.t - t_meet) / back)
+    w = w_in * (1.0 - w_out)
     xy = sc.route.shift(xy, (1.0 - w) * d + w * d_end)
     return xy, (
-        f"sped up by {grid[i]:.1f} m/s^2 and drifted across the centre line from {t_start:.2f} s to meet "
-        f"the ego's path at {t_meet:.2f} s"
+        f"sped up by {grid[i]:.1f} m/s^2, drifted across the centre line from {t_start:.2f} s onto the "
+        f"ego's path at {t_meet:.2f} s and back into its lane over {back:.1f} s"
     )
 
 

@@ -1,0 +1,65 @@
+"""Every challenging episode meets its one risky agent early, whatever the ego does."""
+
+import numpy as np
+import pytest
+
+from actors.adversary.encounter import ADVERSARY_DEFAULTS
+from actors.driver import RouteFollower
+from editor_service.backends import make_backend
+from services.serial import LocalEditSource
+from tests.conftest import make_env
+
+
+@pytest.fixture(scope="module")
+def source():
+    with LocalEditSource(make_backend("scripted")) as s:
+        yield s
+
+
+def _episode(source, policy: str, seed: int, **config):
+    env = make_env(map="town-a", **({"duration": 20.0} | config))
+    world = env.unwrapped
+    world.edit_source = source
+    spec = world.random_episode(np.random.default_rng(seed), kind="challenging")
+    env.reset(seed=seed, options={"episode": spec})
+    driver = RouteFollower(world)
+    rng = np.random.default_rng(seed)
+    info = {}
+    while True:
+        action = driver.action() if policy == "reference" else rng.uniform(-1, 1, 2).astype(np.float32)
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return world, info
+
+
+def test_one_encounter_per_episode_by_default(source):
+    assert ADVERSARY_DEFAULTS["max_encounters"] == 1
+    # a short cooldown: a second encounter would come if more were allowed
+    world, info = _episode(source, "reference", 5, encounter_cooldown_s=0.5)
+    assert len(info["adversary_events"]) == 1
+    assert info["adversary_events"][0]["planned_mode"] is not None  # the placed risky agent
+    assert world.adversary.placement is not None
+
+
+def test_a_random_policy_meets_its_risky_agent_early(source):
+    met = []
+    for seed in range(4):
+        _, info = _episode(source, "random", seed, duration=30.0)
+        events = info["adversary_events"]
+        met.append(bool(events) and events[0]["status"] == "edited")
+        if events:
+            assert events[0]["time_s"] < 25.0
+    assert all(met), met
+
+
+def test_placement_can_be_switched_off(source):
+    world, _ = _episode(source, "reference", 5, place_risky_agent=False)
+    assert world.adversary.placement is None
+
+
+def test_bad_adversary_config_names_the_key():
+    env = make_env(map="town-a", max_encounters=0)
+    spec = env.unwrapped.random_episode(np.random.default_rng(0), kind="challenging")
+    with pytest.raises(ValueError, match="max_encounters"):
+        env.reset(seed=0, options={"episode": spec})
