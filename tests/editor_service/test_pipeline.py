@@ -1,6 +1,7 @@
 """The edit pipeline turns every failure into a fallback with a reason, never an exception."""
 
 import asyncio
+import math
 
 import numpy as np
 import pytest
@@ -81,3 +82,29 @@ def test_failures_fall_back_to_t_base_with_a_reason(backend, reason):
 def test_generate_on_a_backend_that_cannot_is_a_fallback_naming_the_mode():
     response = _run(Canned(_answer([[0, 0]] * 12), can_generate=False), _request(mode="generate"))
     assert response.status == "fallback" and "cannot generate" in response.reason
+
+
+def test_the_lqr_starts_from_the_steering_the_past_shows():
+    """The risky car is turning now (its past's heading grows at 6 m/s): T_final starts with that
+    steering, not with the wheels snapped straight (which would be an impossible steering rate)."""
+    fps, speed, steering = 15.0, 6.0, 0.2
+    yaw_rate = speed * math.sin(math.atan(0.5 * math.tan(steering))) / 2.5  # highway-env's bicycle, 5 m
+    past = {
+        "fps": fps,
+        "x": [29.2, 29.6, 30.0],
+        "y": [-2.0, -2.0, -2.0],
+        "heading": [-2 * yaw_rate / fps, -yaw_rate / fps, 0.0],
+        "speed": [speed] * 3,
+    }
+    waypoints = [[0.4 * k, 0.0] for k in range(12)]
+    response = _run(Canned(_answer(waypoints)), _request(risky_past=past))
+    assert response.t_final.steering[0] == pytest.approx(steering, abs=1e-6)
+
+
+def test_generate_mode_is_b_spline_and_lqr_without_fusion():
+    waypoints = [[0.4 * k, 0.05 * k * k] for k in range(12)]  # away from T_base's straight line
+    outcome = asyncio.run(run_edit(_request(mode="generate"), Canned(_answer(waypoints))))
+    assert outcome.response.status == "edited"
+    assert np.array_equal(outcome.stages.t_curve, outcome.stages.t_b)
+    edit = asyncio.run(run_edit(_request(), Canned(_answer(waypoints))))
+    assert not np.allclose(edit.stages.t_curve, edit.stages.t_b)  # edit mode fuses with T_base

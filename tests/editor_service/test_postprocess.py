@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from editor_service.postprocess import (
+    MOTION_LIMITS,
     bicycle_step,
     bspline_smooth,
     derive_kinematics,
@@ -121,7 +122,8 @@ def test_t_final_is_feasible_for_any_edit(scene):
         assert np.all(np.isfinite(out[name])), name
     assert math.hypot(out["x"][0] - start.x, out["y"][0] - start.y) <= 0.1
     assert abs(out["heading"][0] - start.heading) <= 1e-9
-    assert np.all(np.abs(out["steering"]) <= spec.max_steering_rad + 1e-9)
+    # (the steering rate and lateral acceleration limits: test_motion_limits.py)
+    assert np.all(np.abs(out["steering"]) <= MOTION_LIMITS.steering_limit(spec) + 1e-9)
     assert np.all(out["acceleration"] >= -spec.max_deceleration - 1e-9)
     assert np.all(out["acceleration"] <= spec.max_acceleration + 1e-9)
     assert np.all(out["speed"] >= 0.0)
