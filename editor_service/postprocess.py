@@ -413,8 +413,10 @@ def lqr_track(
     its steering limited to the envelope below and faded out where the reference is near standstill;
     the bicycle is linearised along them; one backward Riccati sweep gives the gains; then the true
     nonlinear bicycle is rolled out from ``start`` (steering ``initial_steering``) with
-    ``u = u_ref - K (s - s_ref)`` (heading error wrapped to [-pi, pi], position error capped at
-    ``LQR_MAX_POSITION_ERROR_M``) and every step held inside the limits:
+    ``u = u_ref - K (s - s_ref)`` (heading error wrapped to [-pi, pi]; position error capped at
+    ``LQR_MAX_POSITION_ERROR_M`` across the reference's heading, and along it at
+    ``LQR_MAX_ALONG_ERROR_M`` when the car faces the reference's way, else at the lateral cap) and
+    every step held inside the limits:
 
     - ``|delta| <= limits.steering_limit(spec)`` and ``v^2 * 2 sin(beta) / wheelbase <=
       max_lateral_acceleration``, i.e. a steering bound that shrinks with speed;
@@ -484,7 +486,12 @@ def lqr_track(
         accel = ar[k] - (k1[0] * ex + k1[1] * ey + k1[2] * epsi + k1[3] * ev + k1[4] * ed)
         lo = max(-d_max, -speed * fps)
         hi = max(
-            lo, min(a_max, (v_max - speed) * fps, (envelope.speed_at(abs(delta) - rate_step) - speed) * fps)
+            lo,
+            min(
+                a_max,
+                (v_max - speed) * fps,
+                (envelope.speed_at(max(abs(delta) - rate_step, 0.0)) - speed) * fps,
+            ),
         )
         accel = min(max(accel, lo), hi)
         out[:, k] = (x, y, heading, speed, delta, accel)
