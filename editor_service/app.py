@@ -20,7 +20,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from editor_service.backends import build_backend
-from editor_service.deps import EditorState
+from editor_service.deps import EditorState, ErrorMessage
 from editor_service.metrics import EditorMetrics
 from editor_service.routers import edits, health
 from editor_service.service import BadRequest, parse_edit_payload, serve_edit, served_versions_note
@@ -148,6 +148,8 @@ def create_app(settings: EditorSettings | None = None, zenoh: ZenohSettings | No
         version=SCHEMA_VERSION,
         summary="Edits a risky car's future trajectory with a VLM (or a rule-based stand-in).",
         lifespan=lifespan,
+        # BodyLimit answers 413 on any route (a body is refused before routing).
+        responses={413: {"model": ErrorMessage, "description": "Body over VILTA_MAX_BODY_BYTES"}},
     )
     app.include_router(edits.router)
     app.include_router(health.router)

@@ -58,13 +58,7 @@ class EditRecord(BaseModel):
     response: EditResponse
 
 
-@router.post(
-    "/edit",
-    response_model=EditResponse,
-    responses={
-        413: {"model": ErrorMessage, "description": "Body over VILTA_MAX_BODY_BYTES"},
-    },
-)
+@router.post("/edit", response_model=EditResponse)
 async def edit(request: EditRequest, state: State, _: Authorized) -> Response:
     """Edit (or generate) the risky agent's trajectory; a VLM's failure is a ``fallback``, not an error.
 

@@ -115,6 +115,10 @@ def test_a_streamed_body_over_the_limit_is_413_not_400(service):
 
     response = client.post("/edit", content=chunks(), headers={"content-type": "application/json"})
     assert response.status_code == 413 and "VILTA_MAX_BODY_BYTES" in response.text
+    # Before routing, so on any route (and the OpenAPI document says so for each).
+    probe = client.request("GET", "/healthz", content=b" " * (600 * 1024))
+    assert probe.status_code == 413 and probe.headers["content-type"] == "application/json"
+    assert "413" in client.get("/openapi.json").json()["paths"]["/healthz"]["get"]["responses"]
 
 
 def test_missing_fields_are_named_and_counted(service):
