@@ -25,7 +25,7 @@ from pathlib import Path
 
 from tests.compose.harness import ACTORS, COMPOSE, PROD, REPO, CheckFailed, Project, free_port, say, wait_for
 
-STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "1500"))
+STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
 """Env steps of the run (small: the machine is shared)."""
 
 
@@ -56,6 +56,8 @@ def reachable(project: Project, host: str, port: int) -> bool:
     result = project.compose(
         "run", "--rm", "--no-deps", "-T", "--entrypoint", "python", "actor", "-c", probe, check=False
     )
+    if result.returncode not in (0, 1):  # the probe itself did not run
+        raise CheckFailed(f"the reachability probe failed (exit {result.returncode}): {result.stderr}")
     return result.returncode == 0
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from tests.compose.harness import COMPOSE, REPO, CheckFailed, Project, free_port, say, wait_for
 from tests.editor_service.test_backends import make_request
 
-STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "1500"))
+STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
 """Env steps of the run: small, the machine is shared; enough to kill the editor mid-run."""
 
 

@@ -290,6 +290,11 @@ def test_production_acl_lets_actors_do_their_job_and_nothing_more(tmp_path: Path
         )
         time.sleep(1.0)  # declarations travel through the router
         token = actor.liveliness().declare_token("vilta/alive/actor/1")
+        learner_token = service.liveliness().declare_token("vilta/alive/learner/run-1")
+        seen_alive: list[str] = []
+        watch = actor.liveliness().declare_subscriber(
+            "vilta/alive/**", lambda s: seen_alive.append(str(s.key_expr)), history=True
+        )
         actor.put("vilta/transitions/1", b"chunk")
         actor.put("vilta/policy", b"forged")
         actor.put("vilta/control", b"forged")
@@ -301,14 +306,18 @@ def test_production_acl_lets_actors_do_their_job_and_nothing_more(tmp_path: Path
         while time.monotonic() < deadline and not ("vilta/transitions/1=chunk" in at_service and at_actor):
             time.sleep(0.05)
         alive = [str(r.ok.key_expr) for r in service.liveliness().get("vilta/alive/**", timeout=3) if r.ok]
+        actor_sees = [str(r.ok.key_expr) for r in actor.liveliness().get("vilta/alive/**", timeout=3) if r.ok]
         assert "vilta/transitions/1=chunk" in at_service  # actors put transitions
         assert replies == [b"episode"]  # ... query the schedule
         assert "policy=weights" in at_actor  # ... receive the policy
-        assert alive == ["vilta/alive/actor/1"]  # ... declare liveliness
+        assert set(alive) == {"vilta/alive/actor/1", "vilta/alive/learner/run-1"}  # ... declare liveliness
+        # ... and see who lives: an actor sends its chunks only while a learner is alive
+        assert "vilta/alive/learner/run-1" in actor_sees
+        assert "vilta/alive/learner/run-1" in seen_alive
         assert "vilta/policy=forged" not in at_service and "vilta/control=forged" not in at_service
         assert stolen == []  # ... and nothing more
         assert "edit-put" not in at_actor
-        for entity in (token, sub_all, sub_policy, sub_edit, schedule, secret):
+        for entity in (token, learner_token, watch, sub_all, sub_policy, sub_edit, schedule, secret):
             entity.undeclare()
     finally:
         for session in (actor, service, router):
