@@ -174,7 +174,7 @@ def make_usage(
 
 Temperature = float | Literal["auto", "omit"]
 """A number to send, ``"omit"`` to leave it to the server, or ``"auto"``: the model family's default
-(what each backend's ``default_temperature`` says)."""
+(see :meth:`HttpVlmBackend.resolve_temperature`)."""
 DEFAULT_TEMPERATURE = 0.2
 """Sent where a model takes any temperature: low, for consistent geometry between requests."""
 
