@@ -139,15 +139,17 @@ class TownRaster:
         self,
         ego: Box,
         others: Sequence[Box],
-        risky: Box | None,
         route_static: np.ndarray,
         size: tuple[int, int],
         ego_row: int,
         scale: float,
     ) -> np.ndarray:
-        """The semantic raster ``(len(BEV_CHANNELS), H, W)`` uint8.
+        """The policy's semantic raster ``(len(BEV_CHANNELS), H, W)`` uint8.
 
         ``route_static`` is the 3-channel (drivable, markings, route) world image of the episode.
+        ``others`` are every car but the ego, the risky one among them: the policy is not told which
+        car is the adversary (the paper's policy sees VLM-RL's observation; the risky colour belongs
+        to the VLM's picture only).
         """
         h, w = size
         world_to_obs = self.ego_transform(ego.x, ego.y, ego.heading, size, ego_row, scale)
@@ -163,9 +165,6 @@ class TownRaster:
             world = np.stack(polys)  # (n, 4, 2)
             obs_px = world @ world_to_obs[:, :2].T + world_to_obs[:, 2]
             cv2.fillPoly(out[3], list(np.round(obs_px * 4).astype(np.int32)), 255, cv2.LINE_8, 2)
-        if risky is not None:
-            obs_px = risky.corners() @ world_to_obs[:, :2].T + world_to_obs[:, 2]
-            cv2.fillPoly(out[4], [np.round(obs_px * 4).astype(np.int32)], 255, cv2.LINE_8, 2)
         return out
 
     def episode_layers(self, route_points: np.ndarray) -> np.ndarray:

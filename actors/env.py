@@ -23,7 +23,7 @@ from highway_env.road.road import LaneIndex
 
 from actors.adversary.encounter import ADVERSARY_DEFAULTS, Adversary
 from actors.bev import Box, TownRaster, map_picture
-from actors.episodes import random_episode
+from actors.episodes import ROUTE_DEFAULTS, random_episode
 from actors.reward import REWARD_DEFAULTS, total_reward
 from actors.route import Route
 from actors.town.layout import MAPS
@@ -83,8 +83,7 @@ class TownEnv(AbstractEnv):
                 "max_acceleration": 3.0,  # throttle_brake = +1 [m/s^2]
                 "max_deceleration": 7.0,  # throttle_brake = -1 [m/s^2]
                 "ego_initial_speed_kmh": 0.0,  # ego speed at the start
-                "min_route_m": 120.0,  # random episodes: shortest route length
-                "max_route_m": 600.0,  # random episodes: longest route length
+                **ROUTE_DEFAULTS,  # random episodes' route lengths (the scheduler reads the same keys)
                 "route_waypoints": OBSERVATION_DEFAULTS["route_waypoints"],  # waypoints in the observation
                 "waypoint_spacing_m": 3.0,  # between observed waypoints
                 "neighbours_count": OBSERVATION_DEFAULTS["neighbours_count"],  # K nearest cars (vector obs)
@@ -443,8 +442,9 @@ class TownEnv(AbstractEnv):
         if layers is None:
             layers = self._episode_layers = self.raster.episode_layers(self.route.points)
         ego, others, risky = self.boxes()
+        cars = others if risky is None else [*others, risky]  # the policy cannot tell them apart
         return self.raster.observation(
-            ego, others, risky, layers, tuple(c["bev_size"]), c["bev_ego_row"], c["bev_scale_m"]
+            ego, cars, layers, tuple(c["bev_size"]), c["bev_ego_row"], c["bev_scale_m"]
         )
 
     def _observe(self) -> Any:

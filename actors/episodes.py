@@ -2,11 +2,27 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 
 from actors.route import Route
 from actors.town.world import network_of
 from proto.episode import EpisodeKind, EpisodeSpec
+
+ROUTE_DEFAULTS: dict[str, float] = {
+    "min_route_m": 120.0,  # random episodes: shortest route length [m]
+    "max_route_m": 600.0,  # random episodes: longest route length [m]
+}
+"""The env config keys that bound random routes. The scheduler draws the training episodes and the
+env draws its own when none is given: both read these keys of the same env config."""
+
+
+def route_bounds(env_config: Mapping[str, Any] | None = None) -> tuple[float, float]:
+    """``(min_route_m, max_route_m)`` of an env config (overrides of the env's defaults)."""
+    c = ROUTE_DEFAULTS | dict(env_config or {})
+    return float(c["min_route_m"]), float(c["max_route_m"])
 
 
 def random_episode(
@@ -15,8 +31,8 @@ def random_episode(
     kind: EpisodeKind = "normal",
     *,
     episode_id: str | None = None,
-    min_route_m: float = 120.0,
-    max_route_m: float = 600.0,
+    min_route_m: float = ROUTE_DEFAULTS["min_route_m"],
+    max_route_m: float = ROUTE_DEFAULTS["max_route_m"],
     implementation: str = "fast",
 ) -> EpisodeSpec:
     """A random (start, destination, traffic seed) whose shortest route length lies in the range.

@@ -22,6 +22,7 @@ from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
 from learner.replay import FrameReplay
 from proto.chunks import TransitionChunk
+from proto.observation import BEV_CHANNELS
 from proto.transport import TRANSITIONS_ALL, open_bus, open_session, transitions_key
 
 TARGETS = {
@@ -33,11 +34,11 @@ TARGETS = {
 
 
 def synthetic_chunk(obs: str, steps: int = 64, seq: int = 0, seed: int = 0) -> TransitionChunk:
-    """A chunk shaped like the town's (77-d vector; 5x120x80 0/255 BEV, ~15% set like a real raster)."""
+    """A chunk shaped like the town's (77-d vector; 4x120x80 0/255 BEV, ~15% set like a real raster)."""
     rng = np.random.default_rng(seed)
     frames = {"vector": rng.normal(size=(steps + 1, 77)).astype(np.float32)}
     if obs == "bev":
-        frames["bev"] = (rng.random((steps + 1, 5, 120, 80)) > 0.85).astype(np.uint8) * 255
+        frames["bev"] = (rng.random((steps + 1, len(BEV_CHANNELS), 120, 80)) > 0.85).astype(np.uint8) * 255
     return TransitionChunk(
         actor_id="bench", incarnation="bench", seq=seq, policy_version=0, obs=frames,
         action=rng.uniform(-1, 1, (steps, 2)).astype(np.float32),
@@ -64,7 +65,7 @@ def replay_bytes(obs: str) -> float:
     shapes: dict[str, tuple[int, ...]] = {"vector": (77,)}
     dtypes: dict[str, type] = {"vector": np.float32}
     if obs == "bev":
-        shapes["bev"], dtypes["bev"] = (5, 120, 80), np.uint8
+        shapes["bev"], dtypes["bev"] = (len(BEV_CHANNELS), 120, 80), np.uint8
     replay = FrameReplay(100_000, shapes, dtypes, ("bev",) if obs == "bev" else ())  # np.zeros: lazy pages
     return replay.bytes_per_transition
 

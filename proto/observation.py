@@ -13,7 +13,9 @@ from __future__ import annotations
 
 from typing import Any
 
-BEV_CHANNELS = ("drivable", "markings", "route", "vehicles", "risky")
+BEV_CHANNELS = ("drivable", "markings", "route", "vehicles")
+"""The policy raster's channels. No ``risky`` channel: the policy is not told which car is the
+adversary (the paper's policy sees VLM-RL's observation); only the VLM's picture marks it."""
 NEIGHBOUR_FEATURES = 7
 """presence, x, y, vx, vy, cos(dh), sin(dh)"""
 OBSERVATION_DEFAULTS: dict[str, Any] = {"route_waypoints": 15, "neighbours_count": 6, "bev_size": [120, 80]}

@@ -65,6 +65,12 @@ class PolicySpec(BaseModel):
             raise ValueError("bev_shape is required for obs_type 'bev' and forbidden for 'vector'")
         return self
 
+    @property
+    def interface(self) -> dict[str, object]:
+        """What the env fixes (observation and action shapes); the rest (``hidden``, ``features``)
+        is the learner's to choose, and an actor takes it from the weights header."""
+        return self.model_dump(include={"obs_type", "vector_dim", "bev_shape", "action_dim"})
+
     def to_json(self) -> str:
         return self.model_dump_json()
 
@@ -271,16 +277,16 @@ class _quiet_readonly:
 
 
 class PolicyRunner:
-    """Runs the policy on an actor: broadcast weights applied in place, batched numpy in and out."""
+    """Runs the policy on an actor: broadcast weights applied in place, batched numpy in and out.
+
+    ``spec`` is the env's side of the contract (observation and action shapes, see
+    :attr:`PolicySpec.interface`). The architecture is the learner's: weights whose header carries
+    another ``hidden`` or ``features`` rebuild the network from ``header.spec``; weights for another
+    observation are refused with the difference named."""
 
     def __init__(self, spec: PolicySpec, device: str | torch.device = "cpu", seed: int | None = None) -> None:
-        self.spec = spec
-        self.layout_hash = spec.layout_hash
         self.device = torch.device(device)
-        self.net = PolicyNet(spec).to(self.device).eval()
-        for p in self.net.parameters():
-            p.requires_grad_(False)
-        self._params = self.net.state_dict(keep_vars=False)
+        self._build(spec)
         self.header: WeightsHeader | None = None
         self._generator = torch.Generator(device=self.device)
         if seed is not None:
@@ -291,14 +297,30 @@ class PolicyRunner:
         """The version of the weights applied; -1 before the first :meth:`load`."""
         return -1 if self.header is None else self.header.version
 
+    def _build(self, spec: PolicySpec) -> None:
+        self.spec = spec
+        self.layout_hash = spec.layout_hash
+        self.net = PolicyNet(spec).to(self.device).eval()
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self._params = self.net.state_dict(keep_vars=False)
+
     def load(self, payload: bytes | memoryview) -> WeightsHeader:
-        """Apply broadcast weights in place; ``ValueError`` if they are for another architecture."""
+        """Apply broadcast weights in place (rebuilding the net for the header's architecture);
+        ``ValueError`` if they are for another observation or do not match their own header."""
         header, state = decode_weights(payload)
         if header.layout_hash != self.layout_hash:
-            raise ValueError(
-                f"weights layout {header.layout_hash} ({header.spec.obs_type}) does not match this "
-                f"runner's {self.layout_hash} ({self.spec.obs_type}): different architecture"
-            )
+            theirs, ours = header.spec.interface, self.spec.interface
+            if theirs != ours:
+                diff = {k: (theirs[k], ours[k]) for k in ours if theirs[k] != ours[k]}
+                raise ValueError(
+                    "weights are for another observation than this env's (learner, env): "
+                    + ", ".join(f"{k} {a} vs {b}" for k, (a, b) in diff.items())
+                    + "; the env config keys that shape the observation must be the same in both"
+                )
+            if header.spec.layout_hash != header.layout_hash:
+                raise ValueError("weights header's layout_hash does not match its own spec")
+            self._build(header.spec)
         if list(state) != list(self._params):
             raise ValueError("weights tensors do not match the policy's state dict")
         with torch.no_grad():

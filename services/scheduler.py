@@ -15,13 +15,13 @@ from __future__ import annotations
 import json
 import signal
 import threading
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from actors.episodes import random_episode
+from actors.episodes import random_episode, route_bounds
 from actors.town.layout import MAPS
 from proto.chunks import ControlMessage
 from proto.episode import EpisodeSpec
@@ -40,8 +40,6 @@ class SchedulerSettings(BaseSettings):
     """Seeds every episode: episode k is drawn from ``default_rng([seed, k])``."""
     maps: Annotated[list[str], NoDecode] = Field(default_factory=lambda: ["town-a"], validation_alias="MAPS")
     """Training maps, comma-separated, used in turn (the paper trains on one town)."""
-    min_route_m: float = Field(120.0, gt=0, validation_alias="MIN_ROUTE_M")
-    max_route_m: float = Field(600.0, gt=0, validation_alias="MAX_ROUTE_M")
     config: str = Field("", validation_alias="CONFIG")
     """A named run configuration (``configs/<name>.yaml``)."""
 
@@ -71,8 +69,13 @@ class SchedulerSettings(BaseSettings):
 class Schedule:
     """The episode sequence: ``next()`` hands out episode k = 0, 1, 2, ... (thread-safe)."""
 
-    def __init__(self, settings: SchedulerSettings) -> None:
+    def __init__(self, settings: SchedulerSettings, env_config: dict[str, Any] | None = None) -> None:
+        """``env_config``: the run's env overrides (default: the named config's ``env:`` section),
+        whose route bounds the episodes follow, as the actors' envs do."""
         self.settings = settings
+        if env_config is None:
+            env_config = load_run_config(settings.config).env
+        self.min_route_m, self.max_route_m = route_bounds(env_config)
         self.ratio = settings.ratio
         self.issued = 0
         self.challenging = 0
@@ -92,8 +95,8 @@ class Schedule:
             rng,
             self.kind_of(k),  # type: ignore[arg-type]
             episode_id=f"s{s.seed}-e{k}",
-            min_route_m=s.min_route_m,
-            max_route_m=s.max_route_m,
+            min_route_m=self.min_route_m,
+            max_route_m=self.max_route_m,
         )
 
     def next(self, actor_id: str = "?") -> EpisodeSpec:

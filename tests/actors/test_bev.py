@@ -23,8 +23,22 @@ def test_bev_observation_is_ego_centric():
     rows, cols = np.nonzero(bev[3])
     assert abs(rows.mean() - (row - 20)) < 1.5 and abs(cols.mean() - col) < 1.5
     world.risky_vehicle = world.road.vehicles[-1]
-    bev = world.bev()
-    assert bev[4].any() and not bev[3].any()
+    assert np.array_equal(world.bev(), bev)  # the risky car is drawn as any car
+
+
+def test_policy_bev_has_no_risky_channel():
+    """The policy is not told which car is the adversary: no channel, no other pixel value."""
+    assert "risky" not in BEV_CHANNELS and len(BEV_CHANNELS) == 4
+    spec = straight_episode(min_length=60.0)
+    env = make_env(map="town-a", obs="bev", vehicles_count=0)
+    obs, _ = env.reset(seed=0, options={"episode": spec})
+    assert env.observation_space["bev"].shape == (4, 120, 80) and obs["bev"].shape == (4, 120, 80)
+    world = env.unwrapped
+    world.add_parked_car(tuple(spec.start), spec.start_s + 10.0)
+    before = world.bev()
+    world.risky_vehicle = world.road.vehicles[-1]
+    after = world.bev()
+    assert before[3].any() and np.array_equal(before, after)
 
 
 def test_vlm_view_png_uses_paper_colours():

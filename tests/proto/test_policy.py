@@ -49,12 +49,25 @@ def test_spec_json_round_trip_and_hash() -> None:
         PolicySpec(obs_type="bev", vector_dim=77)
 
 
-def test_layout_mismatch_is_a_clear_error() -> None:
+def test_the_architecture_comes_from_the_weights_header() -> None:
+    """An actor's runner starts from the env's shapes; a learner with other hidden sizes wins."""
     runner = PolicyRunner(VECTOR)
     other = PolicySpec(obs_type="vector", vector_dim=77, hidden=(64, 64))
-    with pytest.raises(ValueError, match="does not match"):
+    net = PolicyNet(other)
+    runner.load(encode_weights(net, _header(other)))
+    assert runner.version == 3 and runner.spec == other
+    obs = {"vector": np.random.default_rng(0).normal(size=(5, 77)).astype(np.float32)}
+    with torch.no_grad():
+        expected = torch.tanh(net(torch.as_tensor(obs["vector"]))[0]).numpy()
+    np.testing.assert_allclose(runner.act(obs, deterministic=True), expected, rtol=1e-6)
+
+
+def test_weights_for_another_observation_are_a_clear_error() -> None:
+    runner = PolicyRunner(VECTOR)
+    other = PolicySpec(obs_type="vector", vector_dim=70)
+    with pytest.raises(ValueError, match="vector_dim 70 vs 77"):
         runner.load(encode_weights(PolicyNet(other), _header(other)))
-    assert runner.version == -1
+    assert runner.version == -1 and runner.spec == VECTOR
 
 
 @pytest.mark.parametrize(

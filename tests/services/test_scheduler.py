@@ -65,3 +65,18 @@ def test_service_answers_queries_follows_ratio_changes_and_refuses_bad_payloads(
     assert service.stopped.is_set()
     service.close()
     assert bus.query(SCHEDULE, ask, 5.0) == []
+
+
+def test_route_bounds_come_from_the_env_config_the_actors_use() -> None:
+    """One source of truth: the scheduler's episodes follow the run's env route bounds."""
+    from actors.route import Route
+    from actors.town.world import network_of
+
+    schedule = Schedule(
+        SchedulerSettings(RATIO=0, SEED=0), env_config={"min_route_m": 300.0, "max_route_m": 350.0}
+    )
+    network = network_of("town-a", "fast")
+    for _ in range(5):
+        spec = schedule.next("x")
+        length = Route(network, tuple(spec.start), spec.start_s, tuple(spec.destination)).length
+        assert 300.0 <= length <= 350.0

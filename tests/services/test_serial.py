@@ -32,3 +32,28 @@ def test_serial_training_runs_every_part_and_loses_nothing(tmp_path: Path) -> No
     assert rows and rows[-1]["env_steps"] == summary["env_steps"]
     schedule = summary["schedule"]
     assert schedule["ratio"] == 1 and schedule["challenging"] == schedule["issued"] // 2
+
+
+def test_actors_take_the_architecture_from_the_weights_header(tmp_path: Path) -> None:
+    """A learner with non-default hidden sizes: the actors rebuild their policy from the weights
+    header and act with it (before, they dropped every version and acted at random all run)."""
+    from proto.policy import decode_weights
+
+    summary = train_serial(
+        actors=1,
+        actor_overrides={"chunk_steps": 32},
+        learner_overrides={
+            "steps": 400,
+            "learning_starts": 150,
+            "hidden": (32, 16),
+            "runs_dir": str(tmp_path),
+            "run_id": "hidden",
+            "progress": False,
+            "torch_threads": 1,
+        },
+        scheduler_overrides={"ratio": 0},
+        backend="scripted",
+    )
+    header, _ = decode_weights((tmp_path / "hidden" / "policy.bin").read_bytes())
+    assert header.spec.hidden == (32, 16)
+    assert summary["updates"] >= 64 and summary["acted_version_max"] >= 1
