@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -90,16 +90,15 @@ class Project:
     name: str
     files: Sequence[Path]
     env: dict[str, str]
-    logs: list[str] = field(default_factory=list)
 
     def compose(
-        self, *args: str, check: bool = True, capture: bool = True
+        self, *args: str, check: bool = True, capture: bool = True, timeout_s: float = 600
     ) -> subprocess.CompletedProcess[str]:
         argv = ["docker", "compose", "-p", self.name]
         for path in self.files:
             argv += ["-f", str(path)]
         result = subprocess.run(
-            [*argv, *args], cwd=REPO, env=self.env, capture_output=capture, text=True, timeout=600
+            [*argv, *args], cwd=REPO, env=self.env, capture_output=capture, text=True, timeout=timeout_s
         )
         if check and result.returncode != 0:
             raise CheckFailed(f"docker compose {' '.join(args)} (exit {result.returncode}): {result.stderr}")

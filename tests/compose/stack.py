@@ -7,7 +7,8 @@ The check, on a real Docker engine (the image built first by ``tests.compose``):
     POST /edit on the published editor port  -> 200, status edited
     env steps moving -> SIGKILL the editor container -> env steps still moving without it
     editor started again -> healthy again
-    learner exits 0; runs/<id>/summary.json: the steps, no lost chunks
+    docker compose wait learner -> 0, the learner's exit code
+    runs/<id>/summary.json: the steps, no lost chunks
     checkpoints, policy, edit log, summary on the host, owned by the caller's uid
     down -> no container of the project left
 """
@@ -113,9 +114,10 @@ def run(env: dict[str, str]) -> dict:
         project.wait_healthy(["editor"])
         say("editor started again and healthy")
 
-        code = wait_for("the learner to exit", lambda: project.exit_code("learner"), 900, every_s=2)
-        if code != 0:
-            raise CheckFailed(f"the learner exited with {code}")
+        # What the README's finite run does: `docker compose wait` returns the learner's exit code.
+        code = project.compose("wait", "learner", check=False, timeout_s=1800).returncode
+        if code != 0 or project.exit_code("learner") != 0:
+            raise CheckFailed(f"the learner exited with {project.exit_code('learner')} (wait: {code})")
         figures["run_s"] = round(time.monotonic() - started, 1)
         say(f"learner exited 0 after {figures['run_s']} s")
 
