@@ -8,8 +8,9 @@
 #   ZENOH_SERVICE_PASSWORD   vilta-service's password (editor, scheduler, learner, the healthcheck)
 #   ZENOH_ACTOR_PASSWORD     vilta-actor's password (actors: transitions, edits, schedule, policy,
 #                            control and their liveliness token, nothing more)
-# Actors on other machines join with ZENOH_CONNECT=tcp/<router>:7447 ZENOH_USER=vilta-actor and
-# ZENOH_PASSWORD=<the actor password>. Local runs (services.up, plain docker compose up) go without.
+# The credentials file must be readable by the user the services run as (UID, see .env.example).
+# Actors on other machines: docker-compose.actors.yml (ZENOH_CONNECT=tcp/<this host>:7447 and the
+# actor password; README "Containers"). Local runs (services.up, plain docker compose up) go without.
 
 services:
   router:
