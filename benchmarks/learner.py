@@ -1,5 +1,7 @@
-"""Learner figures: standalone SAC updates/s, replay bytes per transition, actor->learner transport
-over a real Zenoh router on loopback, and the single-process torchrl SAC baseline (env steps/s).
+"""Learner figures: standalone SAC updates/s against the plain-torch anchor step
+(``benchmarks.sac_reference``), in fp32 and at the default precision; replay bytes per transition;
+actor->learner transport over a real Zenoh router on loopback; the single-process torchrl SAC
+baseline (env steps/s).
 
 Torch threads are set explicitly (``BENCH_TORCH_THREADS``, default: all cores) and reported.
 """
@@ -11,6 +13,7 @@ import queue
 import socket
 import threading
 import time
+from collections.abc import Callable
 
 import gymnasium
 import numpy as np
@@ -18,6 +21,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import actors  # noqa: F401  (registers vilta/Town-v0)
+from benchmarks.sac_reference import PlainSACStep
 from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
 from learner.replay import FrameReplay
@@ -28,6 +32,8 @@ from proto.transport import TRANSITIONS_ALL, open_bus, open_session, transitions
 TARGETS = {
     "replay_bytes_per_transition.bev": ("<=", 15_000.0),
     "learner_updates_per_s.vector": (">=", 30.0),
+    # issue 10: the goal is 3x the plain-torch fp32 step; 2x is the floor this target checks
+    "learner_vs_plain_fp32": (">=", 2.0),
     "transport_lost_chunks.vector": ("<=", 0.0),
     "transport_lost_chunks.bev": ("<=", 0.0),
 }
@@ -48,17 +54,51 @@ def synthetic_chunk(obs: str, steps: int = 64, seq: int = 0, seed: int = 0) -> T
     )  # fmt: skip
 
 
-def updates_per_s(obs: str, updates: int) -> float:
-    """Standalone learner at the paper's sizes (batch 256, MLP [500, 300], CNN for bev)."""
-    settings = LearnerSettings(obs=obs, device="cpu", learning_starts=0, buffer_size=20_000, progress=False)
+def standalone_learner(obs: str, precision: str = "auto") -> Learner:
+    """A learner at the paper's sizes (batch 256, MLP [500, 300], CNN for bev) over synthetic data."""
+    settings = LearnerSettings(
+        obs=obs, device="cpu", learning_starts=0, buffer_size=20_000, progress=False, precision=precision
+    )
     learner = Learner(settings, policy_spec(settings), device=torch.device("cpu"))
     for i in range(8):
         learner.ingest(synthetic_chunk(obs, seq=i, seed=i))
     learner.update()  # warm-up (allocations, first-call overheads)
+    return learner
+
+
+def _rate(step: Callable[[], object], n: int) -> float:
     start = time.perf_counter()
-    for _ in range(updates):
-        learner.update()
-    return updates / (time.perf_counter() - start)
+    for _ in range(n):
+        step()
+    return n / (time.perf_counter() - start)
+
+
+def updates_per_s(obs: str, updates: int, precision: str = "auto") -> float:
+    """Standalone learner updates/s."""
+    return _rate(standalone_learner(obs, precision).update, updates)
+
+
+def learner_vs_plain(obs: str, updates: int, rounds: int = 3) -> dict[str, float]:
+    """The learner (default precision and fp32) against the plain-torch fp32 SAC step of the same
+    sizes (``benchmarks.sac_reference``), interleaved in rounds; medians, so a busy moment of the
+    shared machine hits all three alike."""
+    learner, learner_fp32 = standalone_learner(obs), standalone_learner(obs, "fp32")
+    plain = PlainSACStep(obs=obs)
+    plain.step()
+    rates: dict[str, list[float]] = {"plain": [], "learner": [], "fp32": []}
+    for _ in range(rounds):
+        rates["plain"].append(_rate(plain.step, updates))
+        rates["learner"].append(_rate(learner.update, updates))
+        rates["fp32"].append(_rate(learner_fp32.update, updates))
+    med = {k: float(np.median(v)) for k, v in rates.items()}
+    suffix = "" if obs == "vector" else f".{obs}"
+    return {
+        f"learner_updates_per_s.{obs}": med["learner"],
+        f"learner_updates_per_s.{obs}.fp32": med["fp32"],
+        f"plain_sac_fp32_updates_per_s.{obs}": med["plain"],
+        f"learner_vs_plain_fp32{suffix}": med["learner"] / med["plain"],
+        f"learner_bf16_vs_fp32{suffix}": med["learner"] / med["fp32"],
+    }
 
 
 def replay_bytes(obs: str) -> float:
@@ -175,8 +215,9 @@ def run(quick: bool = False) -> dict[str, float]:
     figures: dict[str, float] = {"learner.torch_threads": float(torch.get_num_threads())}
     figures["replay_bytes_per_transition.bev"] = replay_bytes("bev")
     figures["replay_bytes_per_transition.vector"] = replay_bytes("vector")
-    figures["learner_updates_per_s.vector"] = updates_per_s("vector", 30 if quick else 200)
-    figures["learner_updates_per_s.bev"] = updates_per_s("bev", 2 if quick else 8)
+    figures["learner.precision"] = str(standalone_learner("vector").dtype).removeprefix("torch.")
+    figures.update(learner_vs_plain("vector", 20 if quick else 100))
+    figures.update(learner_vs_plain("bev", 1 if quick else 3, rounds=1 if quick else 3))
     figures.update(transport("vector", 200 if quick else 1_000))
     figures.update(transport("bev", 50 if quick else 300))
     figures["sac_single_process_env_steps_per_s"] = sac_single_process(

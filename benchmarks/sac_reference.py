@@ -1,12 +1,15 @@
 """The anchor of the learner's speed: one SAC gradient step in plain torch, the way CleanRL writes it.
 
 No torchrl, no tensordict, no replay: a fixed batch of random tensors at the learner's sizes (vector
-obs 77, action 2, MLP 500-300, batch 256), twin Q networks, a tanh-normal actor, auto entropy, one
-Adam per part, Polyak targets. ``learner_vs_plain_fp32`` in ``make bench`` divides the learner's
-updates/s by this step's, timed in the same run, so the ratio survives a noisy shared machine::
+obs 77, action 2, MLP 500-300, batch 256; for ``bev`` the paper's CNN on a 4x120x80 raster, one for
+the actor and one shared by both Q heads, as the learner does), twin Q networks, a tanh-normal
+actor, auto entropy, one Adam per part, Polyak targets. ``learner_vs_plain_fp32`` in ``make bench``
+divides the learner's updates/s by this step's, timed in the same run, so the ratio survives a noisy
+shared machine::
 
     step = PlainSACStep(obs_dim=77)            # fp32 reference
     rate = step.updates_per_s(200)
+    PlainSACStep(obs="bev").updates_per_s(5)   # the same with the CNN
 """
 
 from __future__ import annotations
@@ -16,6 +19,9 @@ import time
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from proto.observation import BEV_CHANNELS
+from proto.policy import BevEncoder
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -29,14 +35,30 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class Actor(nn.Module):
-    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
-        super().__init__()
-        self.net = _mlp([obs_dim, *hidden, 2 * action_dim])
+class Features(nn.Module):
+    """The observation as the MLPs see it: the vector, or the CNN's features and the vector."""
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def __init__(self, obs_dim: int, bev_shape: tuple[int, int, int] | None) -> None:
+        super().__init__()
+        self.cnn = None if bev_shape is None else BevEncoder(bev_shape, obs_dim)
+        self.out_dim = obs_dim if self.cnn is None else self.cnn.out_dim
+
+    def forward(self, obs: tuple[torch.Tensor, torch.Tensor | None]) -> torch.Tensor:
+        vector, bev = obs
+        return vector if self.cnn is None else self.cnn(vector, bev)
+
+
+class Actor(nn.Module):
+    def __init__(
+        self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], bev_shape: tuple[int, int, int] | None
+    ) -> None:
+        super().__init__()
+        self.features = Features(obs_dim, bev_shape)
+        self.net = _mlp([self.features.out_dim, *hidden, 2 * action_dim])
+
+    def forward(self, obs: tuple[torch.Tensor, torch.Tensor | None]) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparameterised tanh-normal sample and its log-probability."""
-        loc, raw = self.net(obs).chunk(2, dim=-1)
+        loc, raw = self.net(self.features(obs)).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1.0)
         std = log_std.exp()
         u = loc + std * torch.randn_like(loc)
@@ -46,12 +68,30 @@ class Actor(nn.Module):
         return action, log_prob
 
 
+class TwinQ(nn.Module):
+    """Two Q MLPs over one shared feature extractor (the identity for vector observations)."""
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], bev_shape: tuple[int, int, int] | None
+    ) -> None:
+        super().__init__()
+        self.features = Features(obs_dim, bev_shape)
+        self.q1, self.q2 = (_mlp([self.features.out_dim + action_dim, *hidden, 1]) for _ in range(2))
+
+    def forward(
+        self, obs: tuple[torch.Tensor, torch.Tensor | None], action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        xa = torch.cat([self.features(obs), action], -1)
+        return self.q1(xa), self.q2(xa)
+
+
 class PlainSACStep:
     """One CleanRL-style SAC update on a fixed random batch; ``precision`` ``fp32`` or ``bf16``
     (autocast on the forward passes, fp32 master weights and optimizer state)."""
 
     def __init__(
         self,
+        obs: str = "vector",
         obs_dim: int = 77,
         action_dim: int = 2,
         hidden: tuple[int, ...] = (500, 300),
@@ -62,19 +102,25 @@ class PlainSACStep:
         lr: float = 1e-4,
     ) -> None:
         self.gamma, self.tau, self.precision = gamma, tau, precision
-        self.actor = Actor(obs_dim, action_dim, hidden)
-        self.q1, self.q2 = (_mlp([obs_dim + action_dim, *hidden, 1]) for _ in range(2))
-        self.q1_target, self.q2_target = (_mlp([obs_dim + action_dim, *hidden, 1]) for _ in range(2))
-        self.q1_target.load_state_dict(self.q1.state_dict())
-        self.q2_target.load_state_dict(self.q2.state_dict())
+        bev_shape = (len(BEV_CHANNELS), 120, 80) if obs == "bev" else None
+        self.actor = Actor(obs_dim, action_dim, hidden, bev_shape)
+        self.critic = TwinQ(obs_dim, action_dim, hidden, bev_shape)
+        self.critic_target = TwinQ(obs_dim, action_dim, hidden, bev_shape)
+        self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = torch.zeros(1, requires_grad=True)
         self.target_entropy = -float(action_dim)
-        self.q_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=lr)
+        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=lr)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr)
         g = torch.Generator().manual_seed(0)
-        self.obs = torch.randn(batch, obs_dim, generator=g)
-        self.next_obs = torch.randn(batch, obs_dim, generator=g)
+
+        def observation() -> tuple[torch.Tensor, torch.Tensor | None]:
+            vector = torch.randn(batch, obs_dim, generator=g)
+            if bev_shape is None:
+                return vector, None
+            return vector, (torch.rand(batch, *bev_shape, generator=g) > 0.85).to(torch.uint8) * 255
+
+        self.obs, self.next_obs = observation(), observation()
         self.action = torch.rand(batch, action_dim, generator=g) * 2 - 1
         self.reward = torch.randn(batch, 1, generator=g)
         self.done = torch.zeros(batch, 1)
@@ -87,20 +133,18 @@ class PlainSACStep:
         with self._autocast():
             with torch.no_grad():
                 next_action, next_log_prob = self.actor(self.next_obs)
-                xa = torch.cat([self.next_obs, next_action], -1)
-                q_next = torch.min(self.q1_target(xa), self.q2_target(xa)).float()
+                q_next = torch.min(*self.critic_target(self.next_obs, next_action)).float()
                 target = self.reward + self.gamma * (1 - self.done) * (
                     q_next - alpha * next_log_prob[:, None]
                 )
-            xa = torch.cat([self.obs, self.action], -1)
-            q_loss = F.mse_loss(self.q1(xa).float(), target) + F.mse_loss(self.q2(xa).float(), target)
+            q1, q2 = self.critic(self.obs, self.action)
+            q_loss = F.mse_loss(q1.float(), target) + F.mse_loss(q2.float(), target)
         self.q_opt.zero_grad(set_to_none=True)
         q_loss.backward()
         self.q_opt.step()
         with self._autocast():
             action, log_prob = self.actor(self.obs)
-            xa = torch.cat([self.obs, action], -1)
-            q = torch.min(self.q1(xa), self.q2(xa)).float()
+            q = torch.min(*self.critic(self.obs, action)).float()
             actor_loss = (alpha * log_prob[:, None] - q).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -110,9 +154,8 @@ class PlainSACStep:
         alpha_loss.backward()
         self.alpha_opt.step()
         with torch.no_grad():
-            for net, target_net in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
-                for p, tp in zip(net.parameters(), target_net.parameters(), strict=True):
-                    tp.lerp_(p, self.tau)
+            for p, tp in zip(self.critic.parameters(), self.critic_target.parameters(), strict=True):
+                tp.lerp_(p, self.tau)
 
     def updates_per_s(self, updates: int) -> float:
         self.step()  # warm-up
