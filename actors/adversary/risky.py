@@ -142,15 +142,17 @@ def choose_risky(
 
 PLACEMENTS: dict[str, float] = {
     "same_ahead": 0.16,
-    "same_behind": 0.16,
-    "adjacent": 0.28,
-    "opposite": 0.26,
-    "crossing": 0.14,
+    "same_behind": 0.20,
+    "adjacent": 0.20,
+    "opposite": 0.20,
+    "crossing": 0.24,
 }
 """Weights of the places the risky agent is put at the start of a challenging episode. ``adjacent``
 is the other lane of the ego's direction (its left or its right, by the ego's lane), so it holds
 both cut-ins; ``opposite`` holds both of its maneuvers. The maneuver itself is still read off the
-geometry at the trigger (:func:`relative_mode`, paper Tab. hm)."""
+geometry at the trigger (:func:`relative_mode`, paper Tab. hm). A place that does not exist in a
+scene (no room behind the ego, no side road turning towards it) gives way to the next draw, so the
+realised mix is flatter than these weights would say for crossings and behind."""
 
 
 @dataclass(frozen=True)
@@ -199,8 +201,8 @@ def _place(kind: str, network, route, rng: np.random.Generator) -> Placement | N
             return None
         return Placement(kind, "same_ahead", start, s, speed, list(route.lanes), cruise=True)
     if kind == "same_behind":
-        s = s0 - rng.uniform(12.0, 16.0)
-        if s < 1.0:
+        s = max(s0 - rng.uniform(12.0, 16.0), 1.0)
+        if s0 - s < 8.0:  # not even a car length and a half of room behind the ego
             return None
         return Placement(kind, "same_behind", start, s, rng.uniform(5.0, 6.0), list(route.lanes), False)
     if kind == "adjacent":

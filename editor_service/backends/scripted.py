@@ -142,11 +142,35 @@ def frame_times(n: int, fps: float) -> np.ndarray:
     return np.arange(n) / fps
 
 
+EGO_CRUISE_SPEED = 25 / 3.6
+"""[m/s] An accelerating ego is predicted to speed up to this (the towns' speed limit), no further."""
+EGO_MAX_PREDICTED_ACCEL = 3.0
+"""[m/s^2] The ego's acceleration read off its past is clipped to +-this."""
+EGO_BRAKE_DECEL = 7.0
+"""[m/s^2] How hard the ego can brake (the env's ``max_deceleration``): a maneuver meant to be
+escapable by braking leaves the ego room for that."""
+
+
+def ego_acceleration(request: EditRequest) -> float:
+    """The ego's recent acceleration [m/s^2] from its past speeds (0 without two of them)."""
+    past = request.ego_past
+    if past.speed is None or len(past.speed) < 2:
+        return 0.0
+    speeds = np.asarray(past.speed, dtype=float)
+    k = min(len(speeds) - 1, round(0.5 * past.fps))  # the last half second
+    a = (speeds[-1] - speeds[-1 - k]) * past.fps / k
+    return float(np.clip(a, -EGO_MAX_PREDICTED_ACCEL, EGO_MAX_PREDICTED_ACCEL))
+
+
 def ego_prediction(request: EditRequest) -> tuple[Polyline, np.ndarray, np.ndarray]:
-    """The ego's route, its arc lengths s_e (N,) and positions (N, 2): constant speed along the route."""
+    """The ego's route, its arc lengths s_e (N,) and positions (N, 2): along the route at its recent
+    acceleration, held until it stops or reaches ``EGO_CRUISE_SPEED`` (or its speed, if faster)."""
     route = Polyline(request.ego_route, request.ego.heading)
     s0, _ = route.project(np.array([request.ego.x, request.ego.y]))
-    s_e = float(s0) + request.ego.speed * frame_times(request.horizon, request.fps)
+    v0, a = request.ego.speed, ego_acceleration(request)
+    t = frame_times(request.horizon, request.fps)
+    v1 = max(v0, EGO_CRUISE_SPEED) if a > 0 else 0.0
+    s_e = float(s0) + (two_phase_distance(v0, v1, a, t) if abs(a) > 1e-6 else v0 * t)
     return route, s_e, route.at(s_e)
 
 
@@ -449,8 +473,15 @@ def _lane_encroachment(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray
     # Into the ego's lane where the ego is about to be, and back out again: a close call on the
     # ego's future path that an ego braking at once escapes, not a head-on drive at a stopped car.
     back = rng.uniform(0.6, 0.9)
-    w_in = smoothstep((sc.t - t_start) / max(t_meet - t_start, 1e-6))
-    w_out = smoothstep((sc.t - t_meet) / back)
+    # Back in its own lane before it reaches where an ego braking now would stand (its stopping
+    # distance plus two half car lengths ahead of it).
+    stand = sc.ego_s[0] + sc.ego_speed**2 / (2 * EGO_BRAKE_DECEL) + sc.agent.length + 1.0
+    passing = np.flatnonzero(s <= stand)
+    t_pass = float(sc.t[passing[0]]) if passing.size else math.inf
+    t_out = max(min(t_meet, sc.horizon_s), t_pass - back) if math.isfinite(t_pass) else math.inf
+    t_in = min(t_meet, t_out)
+    w_in = smoothstep((sc.t - t_start) / max(t_in - t_start, 1e-6))
+    w_out = smoothstep((sc.t - t_out) / back)
     w = w_in * (1.0 - w_out)
     xy = sc.route.shift(xy, (1.0 - w) * d + w * d_end)
     return xy, (
@@ -467,7 +498,27 @@ def _u_turn(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     shown: at N = 40 (2.7 s) the agent is mid-turn, across the ego's lane.
     """
     radius_seed, v_turn = rng.uniform(6.0, 9.0), rng.uniform(3.0, 4.0)
-    brake, delay, a_exit = rng.uniform(2.5, 4.0), rng.uniform(0.2, 0.6), rng.uniform(1.5, 2.5)
+    brake, _, a_exit = rng.uniform(2.5, 4.0), rng.uniform(0.2, 0.6), rng.uniform(1.5, 2.5)
+    # When to start turning: the delay whose turn comes closest to the ego's predicted path at the
+    # same time (the turn cuts across the ego's way as it arrives), else the earliest.
+    # (at most a third of the horizon in: the turn itself is the maneuver and must be seen)
+    best: tuple[float, np.ndarray, str] | None = None
+    first = _u_turn_after(sc, 0.2, radius_seed, v_turn, brake, a_exit)
+    for delay in np.linspace(0.2, max(0.2, min(3.0, sc.horizon_s / 3.0)), 10):
+        xy, did, t_arc = _u_turn_after(sc, float(delay), radius_seed, v_turn, brake, a_exit)
+        turning = sc.t >= t_arc  # from the turn on: driving straight at the ego is not a U-turn
+        if not turning.any():
+            continue
+        miss = float(np.hypot(*(xy - sc.ego_xy)[turning].T).min())
+        if best is None or miss < best[0] - 0.25:
+            best = (miss, xy, did)
+    return (best[1], best[2]) if best is not None else first[:2]
+
+
+def _u_turn_after(
+    sc: _Scene, delay: float, radius_seed: float, v_turn: float, brake: float, a_exit: float
+) -> tuple[np.ndarray, str, float]:
+    """The U-turn that starts turning after ``delay`` s (see :func:`_u_turn`), and when its arc begins."""
     v0 = sc.agent.speed
     s_a, d_a = (float(v[0]) for v in _route_frame(sc, np.array([[sc.agent.x, sc.agent.y]]), "u_turn"))
     towards = math.cos(float(_wrap(sc.agent.heading - sc.route.heading_at(s_a))))
@@ -498,10 +549,11 @@ def _u_turn(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
         two_phase_distance(v0, v_turn, brake, sc.t),
         sigma_exit + two_phase_distance(v_turn, v_exit, a_exit, np.maximum(sc.t - t_exit, 0.0)),
     )
-    return full.at(sigma), (
+    did = (
         f"slowed to {v_turn:.1f} m/s, turned left through 180 degrees on a {radius:.1f} m radius from "
         f"{t_arc:.2f} s to {t_exit:.2f} s and merged into the ego's lane"
     )
+    return full.at(sigma), did, t_arc
 
 
 def _segment_hits(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -537,7 +589,13 @@ def _crossing_conflict(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray
     ok = (sig_hit > 0.5) & (s_hit > 0.5)
     if ok.any() and sc.ego_speed > 0.1:
         k = int(np.argmin(np.where(ok, sig_hit, np.inf)))
-        target, t_target = float(sig_hit[k]), max((float(s_hit[k])) / sc.ego_speed + offset, 0.3)
+        # when the ego gets to the crossing (its predicted arc lengths, speeding up or not)
+        s_cross = ego_s0 + float(s_hit[k])
+        if s_cross <= sc.ego_s[-1]:
+            t_ego = float(np.interp(s_cross, sc.ego_s, sc.t))
+        else:
+            t_ego = sc.horizon_s + (s_cross - sc.ego_s[-1]) / max(sc.ego_speed, 0.1)
+        target, t_target = float(sig_hit[k]), max(t_ego + offset, 0.3)
         what = f"the crossing with the ego's route ({target:.1f} m along its path)"
         # The ego gets there after the horizon: be on the crossing when the script ends, in its way.
         t_target = min(t_target, max(sc.horizon_s - 0.2, 1.0 / sc.fps))
