@@ -223,7 +223,9 @@ def collect(work: Path, art: Path, run: PlannedRun, train_maps: str) -> None:
         "seed": run.seed,
         "hardware": hardware(),
         "device": json.loads((work / "summary.json").read_text()).get("device"),
-        "editor_backend": os.environ.get("VILTA_EDITOR_BACKEND")
+        "editor_backend": "none (ratio 0)"
+        if (json.loads((work / "summary.json").read_text()).get("schedule") or {}).get("ratio") == 0
+        else os.environ.get("VILTA_EDITOR_BACKEND")
         or (run_config.get("editor") or {}).get("backend")
         or EditorSettings().backend,
         "train_maps": train_maps,
@@ -548,7 +550,8 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
         f"{PAPER_STEPS:,} steps would cost about {at_paper:.2f} USD. How: prompt tokens are the prompt "
         f"the editor builds for each recorded request (`build_prompt`) at {CHARS_PER_TOKEN:g} characters "
         f"per token, plus {GEMINI_IMAGE_TOKENS} per BEV image (<= 384 px a side); completion tokens are "
-        f"the recorded answer's JSON at the same rate, no thinking (the Gemini backend's budget is 0); "
+        f"the recorded answer's JSON at the same rate, no thinking tokens (the editor's default model, "
+        f"gemini-2.5-flash, runs with thinking off: budget 0); "
         f"repair prompts are not counted. Prices: {price['input_per_mtok']:g} / "
         f"{price['output_per_mtok']:g} USD per million input / output tokens ({price_source}).",
     ]

@@ -43,7 +43,7 @@ def _make_experiment(
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1500)  # four ~80 s trainings on 2 cores, more when the machine is shared
+@pytest.mark.timeout(3600)  # four ~80 s trainings on 2 cores; 5-6 min each when the machine is shared
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def test_make_experiment_trains_evaluates_reports_and_resumes(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k not in {"CONFIG", "RUN_ID", "RESUME", "RATIO", "NAME"}}
@@ -57,7 +57,7 @@ def test_make_experiment_trains_evaluates_reports_and_resumes(tmp_path: Path) ->
         "EVAL_DURATION": "20",
         "PROGRESS": "0",
     }
-    first = _make_experiment(env, timeout_s=1200)
+    first = _make_experiment(env, timeout_s=3000)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     for name in RUNS:
         run = tmp_path / "runs" / name
