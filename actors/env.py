@@ -264,6 +264,7 @@ class TownEnv(AbstractEnv):
         obs = self._observe()
         collided = bool(self.vehicle.crashed)
         offroad = not self.raster.is_drivable(*self.vehicle.position)
+        offroute = 0 < c["offroute_max_m"] < abs(self.lateral)  # VLM-RL's off-track end
         arrived = self.route.progress >= self.route.length - 2.0
         reward, terms = total_reward(
             speed_ms=self.vehicle.speed,
@@ -273,14 +274,22 @@ class TownEnv(AbstractEnv):
             leader_gap_m=self.leader_gap(),
             nearest_gap_m=self.nearest_gap(),
             collided=collided,
-            offroad=offroad and not collided,
+            offroad=(offroad or offroute) and not collided,
             c=c,
         )
-        terminated = collided or offroad or arrived
+        terminated = collided or offroad or offroute or arrived
         truncated = not terminated and self.time >= c["duration"] - 1e-9
         if terminated or truncated:
             self.end_reason = (
-                "collision" if collided else "off_road" if offroad else "arrived" if arrived else "time_limit"
+                "collision"
+                if collided
+                else "off_road"
+                if offroad
+                else "off_route"
+                if offroute
+                else "arrived"
+                if arrived
+                else "time_limit"
             )
         info = self._info(obs, action)
         info["reward_terms"] = terms

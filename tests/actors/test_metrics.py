@@ -47,11 +47,17 @@ def test_driving_into_a_parked_car_records_partner_and_speed():
     assert info["distance_m"] == pytest.approx(35.0, abs=1.5)
 
 
-def test_leaving_the_road_ends_the_episode():
-    env = make_env(map="town-a", vehicles_count=0)
+@pytest.mark.parametrize(("offroute_max_m", "reason"), [(0.0, "off_road"), (3.0, "off_route")])
+def test_leaving_the_road_or_the_route_ends_the_episode(offroute_max_m: float, reason: str) -> None:
+    """Steering hard left: 3 m off the route lane's centre ends it first (VLM-RL's off-track
+    rule, the default); with that rule off, leaving the drivable area does."""
+    env = make_env(map="town-a", vehicles_count=0, offroute_max_m=offroute_max_m)
     env.reset(seed=0, options={"episode": straight_episode()})
     for _ in range(200):
-        _, _, terminated, truncated, info = env.step(np.array([1.0, 0.5], dtype=np.float32))
+        _, reward, terminated, truncated, info = env.step(np.array([1.0, 0.5], dtype=np.float32))
         if terminated or truncated:
             break
-    assert terminated and info["end_reason"] == "off_road"
+    assert terminated and info["end_reason"] == reason
+    assert reward < -5.0  # the terminal penalty
+    if reason == "off_route":
+        assert abs(env.unwrapped.lateral) > 3.0

@@ -9,17 +9,18 @@ from actors.reward import d_opt, p_safety, r_angle, r_center, r_follow, r_speed,
 
 
 def test_r_speed_band():
-    assert r_speed(7.5, C) == pytest.approx(0.5)  # half of the 15 km/h lower edge
-    assert r_speed(20.0, C) == 1.0
+    """VLM-RL's band: up to 1 at 20 km/h, 1 to 25 km/h, through 0 at 35 km/h and negative past it."""
+    assert r_speed(10.0, C) == pytest.approx(0.5)  # half of the 20 km/h lower edge
+    assert r_speed(22.0, C) == 1.0
     assert r_speed(30.0, C) == pytest.approx(0.5)  # halfway from 25 to 35 km/h
-    assert r_speed(50.0, C) == 0.0
+    assert r_speed(45.0, C) == pytest.approx(-1.0)  # unclipped, as VLM-RL
 
 
 def test_r_center_angle_stable():
-    assert r_center(0.5, C) == pytest.approx(0.75)
+    assert r_center(0.75, C) == pytest.approx(0.75)  # of a 3 m allowance
     assert r_center(-3.0, C) == 0.0
-    assert r_angle(math.radians(15), C) == pytest.approx(2 / 3)
-    assert r_stable([0.0, 1.0], C) == pytest.approx(0.5)  # std 0.5 m of a 1 m allowance
+    assert r_angle(math.radians(30), C) == pytest.approx(2 / 3)  # of 90 degrees
+    assert r_stable([0.0, 0.4], C) == pytest.approx(0.5)  # std 0.2 m of a 0.4 m allowance
     assert r_stable([0.2], C) == 1.0
 
 
