@@ -132,6 +132,8 @@ def run(env: dict[str, str]) -> dict:
         "env_steps": summary["env_steps"],
         "chunks": summary.get("chunks"),
         "lost_chunks": summary["lost_chunks"],
+        # Chunks the actors' `drained` reports announced (None: no report reached the learner).
+        "announced": {s["actor_id"]: s.get("announced") for s in summary.get("per_stream", [])},
         "actors": sorted(streams),
     }
     say(
