@@ -352,25 +352,28 @@ def derive_kinematics(
     }
 
 
-def _riccati_gains(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Feedback gains (T, 2, S) of the finite-horizon LQR ``e' = A_k e + B_k du``, terminal cost Q.
+def _riccati_gains(a: np.ndarray, dt: float, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Feedback gains (T, 2, 5) of the finite-horizon LQR ``e' = A_k e + B du``, terminal cost Q.
 
-    One backward sweep of the Riccati recursion; the 2x2 inverse is written out (cheaper than a
-    LAPACK call on something this small).
+    ``B`` is the bicycle's: the steering rate integrates into the steering (state 4), the
+    acceleration into the speed (state 3), each times ``dt``; so ``B' P B`` and ``B' P A`` are rows
+    and entries of ``P`` and ``P A``, read off instead of multiplied. One backward sweep of the
+    Riccati recursion; the 2x2 inverse is written out (cheaper than a LAPACK call this small).
     """
-    steps, size = a.shape[0], a.shape[1]
-    gains = np.empty((steps, 2, size))
+    steps = a.shape[0]
+    gains = np.empty((steps, 2, 5))
     at = a.transpose(0, 2, 1)
-    bt = b.transpose(0, 2, 1)
+    dt2 = dt * dt
+    (r00, r01), (r10, r11) = r.tolist()
     p = q
     for k in range(steps - 1, -1, -1):
-        btp = bt[k] @ p
-        s = r + btp @ b[k]
-        g = btp @ a[k]
-        (s00, s01), (s10, s11) = s.tolist()
+        pa = p @ a[k]
+        g = dt * pa[[4, 3]]  # B' P A
+        s00, s01 = r00 + dt2 * p[4, 4], r01 + dt2 * p[4, 3]  # R + B' P B
+        s10, s11 = r10 + dt2 * p[3, 4], r11 + dt2 * p[3, 3]
         det = s00 * s11 - s01 * s10
         gain = np.array([[s11, -s01], [-s10, s00]]) @ g / det
-        p = q + at[k] @ p @ a[k] - g.T @ gain
+        p = q + at[k] @ pa - g.T @ gain
         p = 0.5 * (p + p.T)
         gains[k] = gain
     return gains
@@ -459,10 +462,7 @@ def lqr_track(
     a[:, 1, 2], a[:, 1, 3], a[:, 1, 4] = v * c, s, v * c * dbeta
     a[:, 2, 3] = np.sin(beta_r) / half * dt
     a[:, 2, 4] = v * np.cos(beta_r) / half * dt * dbeta
-    b = np.zeros((n - 1, 5, 2))
-    b[:, 4, 0] = dt
-    b[:, 3, 1] = dt
-    gains = _riccati_gains(a, b, LQR_Q, LQR_R).tolist()
+    gains = _riccati_gains(a, dt, LQR_Q, LQR_R).tolist()
 
     xr, yr, pr = ref[:, 0].tolist(), ref[:, 1].tolist(), psi_r.tolist()
     dr, wr, ar = delta_r_all.tolist(), rate_r.tolist(), a_r.tolist()
