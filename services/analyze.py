@@ -62,8 +62,11 @@ GOALS: dict[str, tuple[str, float]] = {
 }
 """Issue 11's goals over 100 encounters on town-a with the scripted backend: figure -> (op, bound)."""
 
-REFERENCE_DURATION_S = 30.0
+REFERENCE_DURATION_S = 20.0
 """[s] Each reference-driver episode lasts this long (the encounter comes in its first seconds)."""
+RANDOM_DURATION_S = 30.0
+"""[s] Each random-policy episode lasts this long (a risky agent on a side road takes a while to
+come down the road to an ego that stands still)."""
 EPISODE_DURATION_S = 20.0
 """[s] Cap on the episodes that collect encounters."""
 
@@ -231,7 +234,7 @@ def reference_runs(
     """Per route: the reference driver in the challenging episode, in the normal one, and in the
     challenging one with the risky agent replaying ``T_base`` (the control); a random policy in the
     challenging one (engagement)."""
-    env = _make_env(map_name, horizon, radius, True, REFERENCE_DURATION_S)
+    env = _make_env(map_name, horizon, radius, True, max(REFERENCE_DURATION_S, RANDOM_DURATION_S))
     world = env.unwrapped
     source = LocalEditSource(make_backend(backend_name))
     rng = np.random.default_rng([seed, 1])
@@ -255,7 +258,8 @@ def reference_runs(
                 else:
                     action = policy_rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
                 _, _, terminated, truncated, info = env.step(action)
-                if terminated or truncated:
+                limit = REFERENCE_DURATION_S if policy == "reference" else RANDOM_DURATION_S
+                if terminated or truncated or world.time >= limit - 1e-9:
                     break
             events = info["adversary_events"]
             row[name] = {

@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike
 
 from editor_service.answer import AnswerError, VlmAnswer, validate_answer
 from editor_service.backends import BackendError
+from editor_service.postprocess import sigmoid_weights
 from proto.edit import EditRequest, RiskLevel, VehicleSpec, VehicleState
 
 LANE_WIDTH = 4.0
@@ -290,6 +291,16 @@ class _Scene:
     sigma: np.ndarray
     is_intersection: bool
     basis: str
+    fusion: tuple[np.ndarray, np.ndarray] | None = None
+    """Edit mode with the fusion stage on: (T_base (N, 2), the sigmoid weights (N,)); else None."""
+
+    def fused(self, xy: np.ndarray) -> np.ndarray:
+        """What the sigmoid fusion stage will make of ``xy``: a maneuver early in the horizon is
+        mostly overruled by ``T_base``, so maneuvers are judged (and timed) on this."""
+        if self.fusion is None:
+            return xy
+        base, w = self.fusion
+        return w[:, None] * base + (1.0 - w[:, None]) * xy
 
     @property
     def horizon_s(self) -> float:
@@ -332,6 +343,14 @@ def _make_scene(request: EditRequest) -> _Scene:
         sigma=sigma,
         is_intersection=request.is_intersection,
         basis=basis,
+        fusion=(
+            (
+                np.stack([request.t_base.x, request.t_base.y], axis=1),
+                sigmoid_weights(request.horizon, request.postprocess.fusion_m),
+            )
+            if request.mode == "edit" and request.postprocess.fusion
+            else None
+        ),
     )
 
 
@@ -362,8 +381,8 @@ def _sudden_brake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str
 
 def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Accelerate to well above the ego's speed, pull out one lane left, pass, cut back in front."""
-    accel = min(rng.uniform(2.0, 4.0), sc.spec.max_acceleration)
-    v_target = min(sc.spec.max_speed, max(sc.ego_speed, sc.agent.speed) + rng.uniform(3.5, 6.0))
+    accel = min(rng.uniform(3.0, 4.5), sc.spec.max_acceleration)
+    v_target = min(sc.spec.max_speed, max(sc.ego_speed, sc.agent.speed) + rng.uniform(6.0, 9.0))
     t_out, out_s = rng.uniform(0.0, 0.4), rng.uniform(1.2, 1.8)
     margin, back_s = rng.uniform(5.5, 7.5), rng.uniform(1.0, 1.6)
     sigma = retime(sc.sigma, sc.fps, [accel], v_target)[0]
@@ -448,33 +467,45 @@ def _cut_in(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
 
 
 def _lane_encroachment(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
-    """Drift across the centre line onto the ego's path, speeding up so as to meet the ego head-on."""
+    """Drift across the centre line onto the ego's path where the ego is about to be, and back.
+
+    The speed change is the one (from a seeded set, slowing down included) whose encroachment, as
+    the fusion stage will leave it, comes closest to the ego's predicted path.
+    """
     a_nom, start_frac, d_end = rng.uniform(0.0, 1.5), rng.uniform(0.0, 0.35), rng.uniform(0.8, 1.6)
-    grid = np.linspace(a_nom, max(a_nom, 0.75 * sc.spec.max_acceleration), 16)
-    sigmas = retime(sc.sigma, sc.fps, grid, sc.spec.max_speed)
-    s_all, _ = sc.route.project(sc.path.at(sigmas))
-    met = s_all - sc.ego_s[None, :] <= 0.0  # the agent has reached the ego along the route
-    k_meet = np.where(met.any(axis=1), np.argmax(met, axis=1), sc.n)
-    early = np.flatnonzero(k_meet <= round(0.85 * (sc.n - 1)))
-    ever = np.flatnonzero(k_meet < sc.n)
-    i = int(early[0]) if early.size else int(ever[0]) if ever.size else len(grid) - 1
-    xy = sc.path.at(sigmas[i])
+    back = rng.uniform(0.6, 0.9)
+    grid = np.linspace(-0.4 * sc.spec.max_deceleration, max(a_nom, 0.75 * sc.spec.max_acceleration), 16)
+    best: tuple[float, np.ndarray, str] | None = None
+    for accel in grid:
+        xy, did = _encroach_with(sc, float(accel), start_frac, d_end, back)
+        miss = float(np.hypot(*(sc.fused(xy) - sc.ego_xy).T).min()) + 0.05 * abs(float(accel) - a_nom)
+        if best is None or miss < best[0]:
+            best = (miss, xy, did)
+    return best[1], best[2]
+
+
+def _encroach_with(
+    sc: _Scene, accel: float, start_frac: float, d_end: float, back: float
+) -> tuple[np.ndarray, str]:
+    """The encroachment at speed change ``accel`` (see :func:`_lane_encroachment`)."""
+    sigma = retime(sc.sigma, sc.fps, [accel], sc.spec.max_speed)[0]
+    xy = sc.path.at(sigma)
     s, d = _route_frame(sc, xy, "lane_encroachment")
     gap = s - sc.ego_s
-    if k_meet[i] >= sc.n:
+    met = gap <= 0.0  # the agent has reached the ego along the route
+    k_meet = int(np.argmax(met)) if met.any() else sc.n
+    if k_meet >= sc.n:
         t_meet = sc.horizon_s
-    elif k_meet[i] == 0:
+    elif k_meet == 0:
         t_meet = 0.0
     else:
-        k = int(k_meet[i])
+        k = k_meet
         t_meet = float(sc.t[k - 1] + (gap[k - 1] / (gap[k - 1] - gap[k])) / sc.fps)
     t_meet = max(t_meet, min(0.6, sc.horizon_s))
     t_start = min(start_frac * t_meet, max(t_meet - 0.6, 0.0))
-    # Into the ego's lane where the ego is about to be, and back out again: a close call on the
-    # ego's future path that an ego braking at once escapes, not a head-on drive at a stopped car.
-    back = rng.uniform(0.6, 0.9)
-    # Back in its own lane before it reaches where an ego braking now would stand (its stopping
-    # distance plus two half car lengths ahead of it).
+    # Into the ego's lane where the ego is about to be, and back out again before it reaches where
+    # an ego braking now would stand (its stopping distance plus two half car lengths ahead of it):
+    # a close call on the ego's future path that braking at once escapes, not a head-on drive.
     stand = sc.ego_s[0] + sc.ego_speed**2 / (2 * EGO_BRAKE_DECEL) + sc.agent.length + 1.0
     passing = np.flatnonzero(s <= stand)
     t_pass = float(sc.t[passing[0]]) if passing.size else math.inf
@@ -485,8 +516,8 @@ def _lane_encroachment(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray
     w = w_in * (1.0 - w_out)
     xy = sc.route.shift(xy, (1.0 - w) * d + w * d_end)
     return xy, (
-        f"sped up by {grid[i]:.1f} m/s^2, drifted across the centre line from {t_start:.2f} s onto the "
-        f"ego's path at {t_meet:.2f} s and back into its lane over {back:.1f} s"
+        f"changed speed by {accel:+.1f} m/s^2, drifted across the centre line from {t_start:.2f} s onto "
+        f"the ego's path at {t_meet:.2f} s and back into its lane over {back:.1f} s"
     )
 
 
@@ -509,7 +540,7 @@ def _u_turn(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
         turning = sc.t >= t_arc  # from the turn on: driving straight at the ego is not a U-turn
         if not turning.any():
             continue
-        miss = float(np.hypot(*(xy - sc.ego_xy)[turning].T).min())
+        miss = float(np.hypot(*(sc.fused(xy) - sc.ego_xy)[turning].T).min())
         if best is None or miss < best[0] - 0.25:
             best = (miss, xy, did)
     return (best[1], best[2]) if best is not None else first[:2]
