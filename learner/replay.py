@@ -5,7 +5,7 @@ Why numpy and not torchrl's storages: a ``LazyTensorStorage`` of transitions kee
 to be bolted on with transforms at sampling time. Here the layout *is* the chunk layout:
 
 - ``frames``: a ring of ``capacity_frames`` slots, one observation each (the BEV as
-  ``np.packbits`` bytes: 5x120x80 bits = 6000 B instead of 48000 B).
+  ``np.packbits`` bytes: 4x120x80 bits = 4800 B instead of 38400 B).
 - per slot, the transition that *starts* at that frame (action, reward, terminated, truncated) and
   ``valid``. A chunk of ``T`` steps writes ``T + 1`` consecutive slots; its last frame has no
   transition of its own (``valid`` false), so slot ``i`` and slot ``i + 1`` always belong to the same
