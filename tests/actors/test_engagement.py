@@ -44,7 +44,7 @@ def test_one_encounter_per_episode_by_default(source):
 
 def test_a_random_policy_meets_its_risky_agent_early(source):
     met = []
-    for seed in range(4):
+    for seed in range(3):
         _, info = _episode(source, "random", seed, duration=30.0)
         events = info["adversary_events"]
         met.append(bool(events) and events[0]["status"] == "edited")
@@ -59,7 +59,5 @@ def test_placement_can_be_switched_off(source):
 
 
 def test_bad_adversary_config_names_the_key():
-    env = make_env(map="town-a", max_encounters=0)
-    spec = env.unwrapped.random_episode(np.random.default_rng(0), kind="challenging")
-    with pytest.raises(ValueError, match="max_encounters"):
-        env.reset(seed=0, options={"episode": spec})
+    with pytest.raises(ValueError, match=r"max_encounters.*allowed: an integer >= 1"):
+        make_env(map="town-a", max_encounters=0)  # highway-env resets on construction

@@ -25,13 +25,25 @@ def test_inspect_writes_request_response_and_overlay(tmp_path):
 
 
 def test_analyze_compares_the_three_kinds_on_the_same_scenes(tmp_path):
-    assert analyze_main(["--n", "8", "--seed", "1", "--out", str(tmp_path)]) == 0
+    assert analyze_main(["--n", "8", "--reference", "2", "--seed", "1", "--out", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["encounters"] == 8 and len(summary["rows"]) == 8
     for row in summary["rows"]:  # all three start where the risky car was
         assert row["original"]["min_distance_m"] > 0
-    # The edits are maneuvers, not T_base: harder braking or steering than the rule-based future.
+        for kind in ("original", "edited", "generated"):
+            assert row[kind]["min_gap_m"] <= row[kind]["min_distance_m"]  # bodies, not centres
+    # The edits are maneuvers, not T_base: harder braking or steering than the rule-based future,
+    # and closer to the ego.
     assert summary["edited"]["max_abs_acc.median"] > summary["original"]["max_abs_acc.median"]
-    drop = summary["edited_vs_original"]["median_min_distance_drop_m"]
-    assert drop == summary["original"]["min_distance_m.median"] - summary["edited"]["min_distance_m.median"]
+    assert summary["edited"]["conflict_rate"] > summary["original"]["conflict_rate"]
+    drop = summary["edited_vs_original"]["median_min_gap_drop_m"]
+    assert drop == summary["original"]["min_gap_m.median"] - summary["edited"]["min_gap_m.median"]
+    assert sum(summary["maneuvers"].values()) == 8 and set(summary["per_maneuver"]) == set(
+        summary["maneuvers"]
+    )
+    # every goal is reported beside its figure, the reference driver's included
+    assert {"edited.conflict_rate", "reference.crash_ratio", "engagement.edited_share.random"} <= set(
+        summary["goals"]
+    )
+    assert len(summary["reference_rows"]) == 2
     assert cv2.imread(str(tmp_path / "figure.png")) is not None
