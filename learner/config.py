@@ -45,9 +45,6 @@ class LearnerSettings(BaseSettings):
     fp32. ``auto`` = bf16 where the hardware has fast bf16 matmuls (a CPU with AMX, a CUDA device
     with bf16 support), else fp32; measured by ``make bench`` (``learner_updates_per_s.*``) and by
     the fp32-vs-bf16 learning comparison in ``reports/``."""
-    compile: bool = Field(False, validation_alias=_alias("COMPILE"))
-    """``torch.compile`` the SAC loss (inductor; needs a C++ compiler on CPU). Off by default: the
-    first steps pay minutes of compilation on 2 cores."""
     seed: int = Field(0, validation_alias=_alias("SEED"))
     """Seeds torch, numpy (replay sampling) and the network init."""
     run_id: str = Field("", validation_alias=_alias("RUN_ID"))

@@ -87,7 +87,6 @@ class Learner:
         self.target_update = SoftUpdate(self.loss, tau=settings.tau)
         self.dtype = settings.torch_precision(self.device)
         """``torch.bfloat16``: forward passes under autocast; ``torch.float32``: plain fp32."""
-        self._loss_fn = torch.compile(self.loss) if settings.compile else self.loss
         # One Adam per loss part, as torchrl's SAC recipe and SB3 do; fused: one kernel per step.
         groups = {
             "actor": self.loss.actor_network_params.flatten_keys().values(),
@@ -206,7 +205,7 @@ class Learner:
         """One SAC gradient step (critic, actor, entropy coefficient) and a soft target update."""
         batch = self.replay.sample(self.settings.batch_size, self.device)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
-            out = self._loss_fn(batch)
+            out = self.loss(batch)
         total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
