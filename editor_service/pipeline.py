@@ -10,7 +10,8 @@ Post-processing by mode: ``edit`` (VILTA) runs the request's stages, B-spline ->
 ``T_base`` -> LQR; ``generate`` (w/o VLE) runs B-spline -> LQR: the fusion is skipped, because fusing
 with ``T_base`` would hand the ablation the very trajectory it must not see (the LQR, starting from the
 car's present state with rate limits, keeps the continuity the fusion is for). A fallback's ``T_final``
-is ``T_base`` as given (the car keeps its rule-based future), in both modes.
+is ``T_base`` driven by the LQR (:func:`fallback_final`): the car keeps its rule-based future, in
+both modes.
 
 >>> response = await run_edit(request, backend)
 >>> response.status, response.reason
@@ -30,6 +31,7 @@ from editor_service.backends import BackendError, EditorBackend
 from editor_service.postprocess import (
     PostprocessResult,
     derive_kinematics,
+    lqr_track,
     postprocess,
     steering_now,
     to_trajectory,
@@ -70,7 +72,24 @@ def _why(err: Exception) -> str:
 
 
 def fallback_final(request: EditRequest) -> Trajectory:
-    """``T_final`` when there is no usable edit: ``T_base`` with kinematics from its positions."""
+    """``T_final`` when there is no usable edit: the car drives ``T_base``.
+
+    With the LQR stage on, ``T_base`` is driven by it like any edit (a rule-based future has kinks
+    too, and a ``T_final`` must be a car's motion whatever happened); should that fail, and with the
+    stage off (w/o PP), ``T_base`` is replayed with kinematics read off its positions.
+    """
+    if request.postprocess.lqr:
+        try:
+            arrays = lqr_track(
+                _xy(request.t_base),
+                request.risky,
+                request.risky_spec,
+                request.fps,
+                initial_steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
+            )
+            return to_trajectory(arrays, request.fps)
+        except _NUMERIC_ERRORS:
+            pass  # replay it as it is, below
     try:
         arrays = derive_kinematics(
             _xy(request.t_base),

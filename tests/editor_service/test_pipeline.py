@@ -9,6 +9,7 @@ import pytest
 from editor_service.answer import VlmAnswer
 from editor_service.backends import BackendError
 from editor_service.pipeline import run_edit
+from editor_service.postprocess import motion_limit_report
 from proto.edit import EditRequest
 
 
@@ -108,3 +109,18 @@ def test_generate_mode_is_b_spline_and_lqr_without_fusion():
     assert np.array_equal(outcome.stages.t_curve, outcome.stages.t_b)
     edit = asyncio.run(run_edit(_request(), Canned(_answer(waypoints))))
     assert not np.allclose(edit.stages.t_curve, edit.stages.t_b)  # edit mode fuses with T_base
+
+
+def test_a_fallback_drives_t_base_within_the_motion_limits():
+    """A kinked T_base (it zig-zags 1 m from frame to frame) is driven by the LQR on a fallback; with
+    the LQR off (w/o PP) it is replayed as it is."""
+    n = 12
+    kinked = {"fps": 15.0, "x": [30.0 + 0.4 * k for k in range(n)], "y": [-2.0 + (k % 2) for k in range(n)]}
+    backend = Canned(BackendError("down"))
+    response = _run(backend, _request(t_base=kinked))
+    assert response.status == "fallback"
+    report = motion_limit_report(response.t_final, initial_steering=0.0)
+    assert not report.exceeds_any, report.peaks
+    replayed = _run(backend, _request(t_base=kinked, postprocess={"lqr": False}))
+    assert replayed.t_final.y == pytest.approx(kinked["y"])
+    assert motion_limit_report(replayed.t_final, initial_steering=0.0).exceeds_any
