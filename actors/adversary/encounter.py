@@ -140,18 +140,21 @@ class Adversary:
         """Move the car nearest the planned place there (a car of the traffic becomes the risky
         agent; the traffic count does not change). No place fits: the closest-car rule only."""
         env = self.env
-        placement = plan_placement(env.road.network, env.route, self.rng)
-        cars = [v for v in env.others() if hasattr(v, "drive_script")]
-        if placement is None or not cars:
-            return
         network = env.road.network
-        lane = network.get_lane(placement.lane)
-        target = lane.position(placement.s, 0)
-        distances = [float(np.linalg.norm(v.position - target)) for v in cars]
-        order = np.argsort(distances, kind="stable")
-        car = cars[int(order[0])]
-        if len(cars) > 1 and distances[int(order[1])] < PLACEMENT_CLEARANCE:
-            return  # another car is right there: keep the traffic as spawned
+        cars = [v for v in env.others() if hasattr(v, "drive_script")]
+        for _ in range(self.PLACEMENT_TRIES):
+            placement = plan_placement(network, env.route, self.rng)
+            if placement is None or not cars:
+                return
+            lane = network.get_lane(placement.lane)
+            target = lane.position(placement.s, 0)
+            distances = [float(np.linalg.norm(v.position - target)) for v in cars]
+            order = np.argsort(distances, kind="stable")
+            car = cars[int(order[0])]
+            if len(cars) == 1 or distances[int(order[1])] >= PLACEMENT_CLEARANCE:
+                break
+        else:
+            return  # every draw had another car right there: the traffic stays as spawned
         car.position = np.array(target, dtype=float)
         car.heading = float(lane.heading_at(placement.s))
         car.speed = float(placement.speed)
@@ -178,7 +181,11 @@ class Adversary:
         if self.active is not None:
             return
         now = env.steps / env.config["simulation_frequency"]
-        if now < self.cooldown_until or len(self.events) >= self.config["max_encounters"]:
+        edited = sum(e.status == "edited" for e in self.events)
+        # an encounter the editor could not edit does not use up the episode's dose (a few tries)
+        if now < self.cooldown_until or edited >= self.config["max_encounters"]:
+            return
+        if len(self.events) >= self.config["max_encounters"] + self.MAX_RETRIES:
             return
         if self.designated is not None and now >= self.config["risky_wait_s"]:
             self.designated = None  # it never met the ego: the paper's rule from now on
@@ -297,6 +304,13 @@ class Adversary:
     """[m] A crossing agent's lane path must come this close to the ego's route ahead."""
     ROUTE_OFFSET = 10.0
     """[m] An oncoming or adjacent agent's lane path must stay this close to the ego's route."""
+    MAX_RETRIES = 2
+    """Encounters without an edit allowed on top of ``max_encounters``."""
+    PLACEMENT_TRIES = 5
+    """Draws of a place for the risky agent before giving up (a place may be taken by traffic)."""
+    RETRY_COOLDOWN_S = 1.0
+    """[s] After an encounter without an edit (the editor failed or was late), the same risky agent
+    tries again this much later, within the ``max_encounters`` edits."""
     ROUTE_BEHIND = 30.0
     """[m] The route the fit is measured against starts this far behind the ego."""
 
@@ -347,11 +361,21 @@ class Adversary:
         if env.vehicle.crashed and env.vehicle.crashed_with == agent.vehicle_id:
             self.active.ego_crashed_into_risky = True
         if agent.scripted is None or agent.crashed:
+            now = env.steps / env.config["simulation_frequency"]
+            retry = (
+                self.active.status != "edited"
+                and self.active.reason != "no_editor"  # nobody to ask next time either
+                and self.active.planned_mode is not None
+                and not agent.crashed
+            )
+            if retry:
+                self.designated = agent  # the risky agent tries again soon
+                self.cooldown_until = now + self.RETRY_COOLDOWN_S
+            else:
+                self.cooldown_until = now + self.config["encounter_cooldown_s"]
             self.active = None
             self.risky = None
             env.risky_vehicle = None
-            now = env.steps / env.config["simulation_frequency"]
-            self.cooldown_until = now + self.config["encounter_cooldown_s"]
 
     def report(self) -> list[dict]:
         return [

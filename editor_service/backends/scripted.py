@@ -431,7 +431,7 @@ def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarr
 
 def _cut_in(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Move onto the ego's lane centre, ending a seeded gap ahead of the ego, timed to its arrival."""
-    delay, duration, gap = rng.uniform(0.0, 0.5), rng.uniform(1.0, 2.0), rng.uniform(4.0, 10.0)
+    delay, duration, gap = rng.uniform(0.0, 0.5), rng.uniform(1.0, 2.0), rng.uniform(4.0, 7.0)
     # a horizon too short for the whole move starts it at once and shows its beginning only
     delay = max(0.0, min(delay, sc.horizon_s - duration))
     comfortable = rng.uniform(2.0, 3.5)
