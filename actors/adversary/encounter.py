@@ -123,6 +123,8 @@ class Adversary:
         self.placement: Placement | None = None
         self.designated = None
         """The episode's risky agent until its encounter triggers (or it gives way)."""
+        self.retries = 0
+        """Encounters without an edit that the risky agent is trying again (at most MAX_RETRIES)."""
         if env.episode.kind == "challenging" and self.config["place_risky_agent"]:
             self._place_risky_agent()
 
@@ -181,11 +183,8 @@ class Adversary:
         if self.active is not None:
             return
         now = env.steps / env.config["simulation_frequency"]
-        edited = sum(e.status == "edited" for e in self.events)
-        # an encounter the editor could not edit does not use up the episode's dose (a few tries)
-        if now < self.cooldown_until or edited >= self.config["max_encounters"]:
-            return
-        if len(self.events) >= self.config["max_encounters"] + self.MAX_RETRIES:
+        # an encounter the editor could not edit, retried, does not use up the episode's dose
+        if now < self.cooldown_until or len(self.events) - self.retries >= self.config["max_encounters"]:
             return
         if self.designated is not None and now >= self.config["risky_wait_s"]:
             self.designated = None  # it never met the ego: the paper's rule from now on
@@ -363,12 +362,14 @@ class Adversary:
         if agent.scripted is None or agent.crashed:
             now = env.steps / env.config["simulation_frequency"]
             retry = (
-                self.active.status != "edited"
+                self.retries < self.MAX_RETRIES
+                and self.active.status != "edited"
                 and self.active.reason != "no_editor"  # nobody to ask next time either
                 and self.active.planned_mode is not None
                 and not agent.crashed
             )
             if retry:
+                self.retries += 1
                 self.designated = agent  # the risky agent tries again soon
                 self.cooldown_until = now + self.RETRY_COOLDOWN_S
             else:

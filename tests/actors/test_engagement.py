@@ -61,3 +61,8 @@ def test_placement_can_be_switched_off(source):
 def test_bad_adversary_config_names_the_key():
     with pytest.raises(ValueError, match=r"max_encounters.*allowed: an integer >= 1"):
         make_env(map="town-a", max_encounters=0)  # highway-env resets on construction
+
+
+def test_without_an_editor_the_dose_is_still_one_encounter():
+    _, info = _episode(None, "reference", 5, encounter_cooldown_s=0.5)
+    assert [e["reason"] for e in info["adversary_events"]] == ["no_editor"]
