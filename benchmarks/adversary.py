@@ -27,8 +27,10 @@ HORIZON = 40
 FPS = 15.0
 ENCOUNTERS = {False: 40, True: 12}
 """Encounters measured (full run, quick run)."""
-ROUTES = {False: 16, True: 4}
-"""Routes the reference driver drives four times (challenging, normal, control, random policy)."""
+ROUTES = {False: 24, True: 4}
+"""Routes the reference driver drives four times (challenging, normal, control, random policy).
+With no crash in normal traffic the crash ratio counts one (a lower bound): 24 routes let a 25 %
+challenging crash rate show a ratio of 6."""
 
 
 def _edits(count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, VehicleState]]:

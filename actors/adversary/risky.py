@@ -195,8 +195,8 @@ def _place(kind: str, network, route, rng: np.random.Generator) -> Placement | N
     s0 = float(lane.local_coordinates(route.points[0])[0])
     k = start[2]
     if kind == "same_ahead":
-        s = s0 + rng.uniform(10.0, 14.0)
-        speed = rng.uniform(3.0, 4.5)
+        s = s0 + rng.uniform(12.0, 16.0)
+        speed = rng.uniform(4.0, 5.0)  # slower than town traffic, not so slow that following is a threat
         if s > lane.length - 2.0:
             return None
         return Placement(kind, "same_ahead", start, s, speed, list(route.lanes), cruise=True)
