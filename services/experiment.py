@@ -355,9 +355,10 @@ def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: 
         note = f"{_direction(d)}, {_verdict(d)}" + (
             f"; paper (x2 vs {baseline}): {paper:+.1%}" if paper is not None else ""
         )
+        relative = "n/a" if math.isnan(d["relative"]) else f"{d['relative']:+.1%}"  # a zero baseline
         lines.append(
             f"| {d['traffic']} | {d['metric']} | {d['candidate']:.3f} | {d['baseline']:.3f} | "
-            f"{d['delta']:+.3f} | {d['relative']:+.1%} | {d['spread']:.3f} | {d['ratio']:.2f} | {note} |"
+            f"{d['delta']:+.3f} | {relative} | {d['spread']:.3f} | {d['ratio']:.2f} | {note} |"
         )
     beyond = [d for d in diffs if d["runs"] >= 2 and d["ratio"] >= 1]
     worse = [f"{d['traffic']} {d['metric']}" for d in diffs if _direction(d) == "worse"]
