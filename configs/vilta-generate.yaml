@@ -5,4 +5,4 @@ description: >-
 env:
   edit_mode: generate
 scheduler:
-  ratio: 8
+  ratio: 2
