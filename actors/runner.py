@@ -48,6 +48,7 @@ from proto.transport import (
     POLICY,
     SCHEDULE,
     Bus,
+    drained_key,
     edit_key,
     stats_key,
     transitions_key,
@@ -449,6 +450,9 @@ class Actor:
             self.bus.put(key, payload)
             self.counters.chunks_sent += 1
 
+    DRAINED_REPEAT_S = 10.0
+    """How long a drained actor keeps repeating its report while the learner is still alive."""
+
     def _drain(self) -> None:
         """Finish the steps in flight, flush every chunk, tell the learner what was sent."""
         for slot in self.slots:
@@ -465,13 +469,23 @@ class Actor:
         while self.outbox and time.monotonic() < deadline:
             self._send()
             time.sleep(0.05)
-        message = ControlMessage(
-            command="drained",
-            actor_id=self.settings.actor_id,
-            sent={self.incarnation: self.seq},
-            dropped=self.counters.chunks_dropped + len(self.outbox),
+        report = (
+            ControlMessage(
+                command="drained",
+                actor_id=self.settings.actor_id,
+                sent={self.incarnation: self.seq},
+                dropped=self.counters.chunks_dropped + len(self.outbox),
+            )
+            .model_dump_json()
+            .encode()
         )
-        self.bus.put(CONTROL, message.model_dump_json().encode())
+        # Repeated until the learner has gone (it leaves once every actor has reported), at most
+        # DRAINED_REPEAT_S: a single put just before this process closes its session can be lost.
+        until = time.monotonic() + self.DRAINED_REPEAT_S
+        while True:
+            self.bus.put(drained_key(self.settings.actor_id), report)
+            if time.monotonic() >= until or not self.bus.alive("learner") or self.stop.wait(0.5):
+                break
 
     def _publish_stats(self) -> None:
         c = self.counters

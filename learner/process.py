@@ -3,7 +3,8 @@
 Components (Sample Factory style)::
 
     Bus thread   vilta/transitions/*  --> inbox (raw bytes only: the callback must stay quick)
-    Bus thread   vilta/control        --> control inbox (drained / stop)
+    Bus thread   vilta/control        --> control inbox (stop)
+    Bus thread   vilta/drained/*      --> control inbox (each actor's end-of-run report)
     main loop    decode + ingest  ->  train phases (UTD held)  ->  put vilta/policy (version += 1)
                  re-broadcast every BROADCAST_EVERY_S, metrics rows, checkpoints, progress bar
     finite run   env steps >= STEPS: put ControlMessage(drain); wait for every alive actor's
@@ -38,7 +39,7 @@ from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
 from proto.chunks import ControlMessage, TransitionChunk
 from proto.runconfig import RunConfig
-from proto.transport import CONTROL, POLICY, TRANSITIONS_ALL, Bus, stats_key
+from proto.transport import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, Bus, stats_key
 
 CHECKPOINT = "checkpoints/latest.pt"
 POLICY_FILE = "policy.bin"
@@ -161,6 +162,7 @@ class LearnerProcess:
             self.bus.declare_alive("learner", s.run_id),
             self.bus.subscribe(TRANSITIONS_ALL, lambda _key, payload: self.inbox.put(payload)),
             self.bus.subscribe(CONTROL, lambda _key, payload: self.control.put(payload)),
+            self.bus.subscribe(DRAINED_ALL, lambda _key, payload: self.control.put(payload)),
             self.bus.subscribe(stats_key("scheduler", "0"), self._on_schedule_stats),
         ]
         self._install_signals()

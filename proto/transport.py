@@ -50,6 +50,10 @@ SCHEDULE = f"{ROOT}/schedule"
 ALIVE = f"{ROOT}/alive"
 STATS = f"{ROOT}/stats"
 CONTROL = f"{ROOT}/control"
+DRAINED = f"{ROOT}/drained"
+"""``vilta/drained/{actor_id}``: an actor's end-of-run report (a ``ControlMessage`` ``drained``) on a
+key of its own, so the production ACL lets actors put there and nowhere on ``vilta/control``."""
+DRAINED_ALL = f"{DRAINED}/*"
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -62,6 +66,10 @@ def edit_key(actor_id: str | int) -> str:
 
 def transitions_key(actor_id: str | int) -> str:
     return f"{TRANSITIONS}/{actor_id}"
+
+
+def drained_key(actor_id: str | int) -> str:
+    return f"{DRAINED}/{actor_id}"
 
 
 def alive_key(role: Role, ident: str | int) -> str:

@@ -13,7 +13,7 @@ from actors.runner import Actor, ActorSettings
 from editor_service.backends import make_backend
 from proto.chunks import ControlMessage, TransitionChunk
 from proto.policy import PolicyNet, WeightsHeader, encode_weights
-from proto.transport import CONTROL, POLICY, TRANSITIONS_ALL, MemoryBus
+from proto.transport import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, MemoryBus, drained_key
 from services.scheduler import Schedule, SchedulerService, SchedulerSettings
 from services.serial import LocalEditSource, serve_edits
 
@@ -26,7 +26,8 @@ def short_config(tmp_path: Path) -> str:
 
 
 class FakeLearner:
-    """Just enough learner: alive, collects chunks and the drained report."""
+    """Just enough learner: alive, collects chunks and the drained report (on its own key), and
+    leaves at the first report, as the real one does once every actor has reported."""
 
     def __init__(self, bus: MemoryBus) -> None:
         self.bus = bus
@@ -36,12 +37,13 @@ class FakeLearner:
         bus.subscribe(
             TRANSITIONS_ALL, lambda key, payload: self.chunks.append(TransitionChunk.decode(payload))
         )
-        bus.subscribe(CONTROL, self._control)
+        bus.subscribe(DRAINED_ALL, self._drained)
 
-    def _control(self, key: str, payload: bytes) -> None:
+    def _drained(self, key: str, payload: bytes) -> None:
         message = ControlMessage.model_validate_json(payload)
-        if message.command == "drained":
-            self.drained.append(message)
+        assert key == drained_key(message.actor_id) and message.command == "drained"
+        self.drained.append(message)
+        self.token.close()
 
     def broadcast(self, spec, version: int, learning: bool) -> None:
         header = WeightsHeader(version=version, learning=learning, layout_hash=spec.layout_hash, spec=spec)
@@ -78,7 +80,8 @@ def test_actor_streams_contiguous_chunks_with_versions_and_drains(short_config: 
         thread.join(120)
     assert not thread.is_alive()
     scheduler.close()
-    [drained] = learner.drained
+    drained = learner.drained[0]
+    assert all(d == drained for d in learner.drained)  # repeated until the learner left, never changed
     assert drained.sent == {actor.incarnation: len(learner.chunks)}  # every chunk made was delivered
     assert [c.seq for c in learner.chunks] == list(range(len(learner.chunks)))
     for chunk in learner.chunks:

@@ -11,7 +11,7 @@ from learner.process import LearnerProcess
 from proto.chunks import ControlMessage, TransitionChunk
 from proto.policy import decode_weights
 from proto.runconfig import RunConfig
-from proto.transport import CONTROL, POLICY, MemoryBus, transitions_key
+from proto.transport import CONTROL, POLICY, MemoryBus, drained_key, transitions_key
 from tests.learner.conftest import small_settings
 
 
@@ -65,7 +65,7 @@ class FakeActor:
             self.steps_since_version += chunk.steps
             i += 1
         message = ControlMessage(command="drained", actor_id="0", sent={self.incarnation: self.sent})
-        self.bus.put(CONTROL, message.model_dump_json().encode())
+        self.bus.put(drained_key("0"), message.model_dump_json().encode())
         self.token.close()
         for sub in self.subs:
             sub.close()
