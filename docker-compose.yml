@@ -1,4 +1,4 @@
-# VILTA: the whole training topology, one image for every service (DESIGN.md section 7).
+# VILTA: the whole training topology, one image for every service (docs/architecture.md "How a run starts and ends").
 #
 #   docker compose up --build --exit-code-from learner   # a finite run (STEPS), ends as `make train` does
 #   docker compose up --scale actor=4                    # more actors

@@ -8,10 +8,10 @@ The loop, per actor::
     edits in challenging episodes                 ->  queries on vilta/edit/{actor_id}
 
 An env that waits for an edit blocks only its own worker thread (its simulation frozen at the
-trigger frame, DESIGN.md section 3); the actor keeps stepping its other envs, so VLM latency costs
-throughput only when all M wait. Without a learner the actor keeps its last weights and holds up to
-``MAX_BUFFERED_CHUNKS`` chunks, then drops the oldest and counts them (the learner sees the gap in
-the sequence numbers as lost chunks). When the learner falls behind by more than
+trigger frame; docs/architecture.md, "The flow of one edit"); the actor keeps stepping its other
+envs, so VLM latency costs throughput only when all M wait. Without a learner the actor keeps its
+last weights and holds up to ``MAX_BUFFERED_CHUNKS`` chunks, then drops the oldest and counts them
+(the learner sees the gap in the sequence numbers as lost chunks). When the learner falls behind by more than
 ``max_policy_lag`` versions' worth of steps, the actor pauses. A ``drain`` on ``vilta/control``
 ends the run: finish the steps in flight, flush, report ``drained`` with what was sent, exit.
 """

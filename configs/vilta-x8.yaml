@@ -1,5 +1,5 @@
 description: >-
-  VILTA with one challenging episode per 8 normal ones (the paper's x8, its best ratio in Tab. ablation;
+  VILTA with one challenging episode per 8 normal ones (the paper's x8, its best ratio in the "Ablation study results" table;
   the same run as `vilta`, named for the ablation rows).
 scheduler:
   ratio: 8

@@ -1,4 +1,5 @@
-"""The overlay picture of an edit (paper Fig. 4 style), drawn on the request's own BEV image.
+"""The overlay picture of an edit, in the style of the paper's figure "Trajectory visualization and
+empirical analysis", drawn on the request's own BEV image.
 
 ``T_base`` cyan, ``T_edit`` red, ``T_B`` green, ``T_curve`` yellow, ``T_final`` pink.
 """

@@ -1,4 +1,4 @@
-"""The text a VLM backend sends beside the BEV picture, written from the paper's description (DESIGN.md 4).
+"""The text a VLM backend sends beside the BEV picture, written from the paper's description.
 
 All positions in the prompt are metres in world axes (x east, y north) RELATIVE to the risky agent's
 current position, the same frame the answer's waypoints use, so that the model never converts frames.

@@ -25,7 +25,7 @@ def _alias(name: str) -> AliasChoices:
 
 
 class LearnerSettings(BaseSettings):
-    """SAC learner settings (DESIGN.md section 4, paper Tab. hyper)."""
+    """SAC learner settings (the paper's "Hyperparameters" table; docs/learning.md)."""
 
     model_config = SettingsConfigDict(
         extra="ignore", populate_by_name=True, frozen=True, env_ignore_empty=True
@@ -57,7 +57,7 @@ class LearnerSettings(BaseSettings):
     """A named configuration ``configs/<name>.yaml`` (its ``env:`` and ``learner:`` sections); empty
     = defaults."""
 
-    # -- SAC (paper Tab. hyper) ------------------------------------------------------------------
+    # -- SAC (the paper's "Hyperparameters" table) ---------------------------------------------
     learning_starts: int = Field(10_000, ge=0, validation_alias=_alias("LEARNING_STARTS"))
     """Env steps of uniform-random actions before the first gradient step."""
     lr: float = Field(1e-4, gt=0, validation_alias=_alias("LR"))

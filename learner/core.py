@@ -19,7 +19,8 @@ most ``utd * (env_steps - learning_starts)`` updates, and a phase starts only wh
 ``gradient_steps`` fits the budget (64 updates per 64 new env steps). The other side (actors pausing
 when the learner falls ``max_policy_lag`` versions behind) uses the ``WeightsHeader`` it broadcasts.
 
-Lost chunks (DESIGN.md section 3): per ``(actor_id, incarnation)`` stream, sequence numbers start at 0;
+Lost chunks (docs/architecture.md, "The flow of one transition chunk"): per ``(actor_id,
+incarnation)`` stream, sequence numbers start at 0;
 ``lost = (highest seq seen + 1) - chunks received``, plus, once an actor announces how many it sent
 (its ``drained`` message), whatever of those never came.
 """
@@ -96,7 +97,7 @@ class Learner:
         self.optimizers = {
             name: torch.optim.Adam(params, lr=settings.lr, fused=True) for name, params in groups.items()
         }
-        # Linear decay lr -> lr_end over the planned updates (SB3's linear schedule; paper Tab. hyper).
+        # Linear decay lr -> lr_end over the planned updates (the paper's "Hyperparameters" table).
         end = settings.lr_end / settings.lr
         self.schedulers = {
             name: torch.optim.lr_scheduler.LinearLR(

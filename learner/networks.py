@@ -4,7 +4,7 @@ Critic design (why :class:`TwinSACLoss`). torchrl's ``SACLoss(num_qvalue_nets=2)
 module into a *stack* of two parameter sets and ``vmap``s the module over them: every parameter,
 an encoder's included, is duplicated, so two Q heads can never share a CNN that way (and it
 re-samples the copies' init uniformly between each tensor's min and max). For ``bev`` the critic
-passes dominate a CNN learner (DESIGN.md section 4), so we share one encoder between both heads, as
+passes dominate a CNN learner (docs/learning.md), so we share one encoder between both heads, as
 SB3's ``ContinuousCritic`` does:
 
 - :class:`TwinQNet` is *one* module: ``(obs, action) -> (..., 2)``, both Q values; for ``bev`` one

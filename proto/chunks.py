@@ -6,7 +6,8 @@ steps or when its episode ends (then ``terminated`` or ``truncated`` is true at 
 
 Wire format: ``uint32`` little-endian header length, the JSON header, then the raw arrays in the
 header's order. Observation keys named in ``binary`` hold only 0 and 255 and travel bit-packed
-(8x fewer bytes for the BEV raster). Loss accounting (DESIGN.md section 3): ``actor_id``,
+(8x fewer bytes for the BEV raster). Loss accounting (docs/architecture.md, "The flow of one
+transition chunk"): ``actor_id``,
 ``incarnation`` (new at every actor start) and ``seq`` (0, 1, 2, ... per incarnation); a gap in
 ``seq`` within one incarnation is a lost chunk::
 
@@ -29,7 +30,8 @@ CHUNK_FORMAT = 1
 
 
 class EpisodeSummary(BaseModel):
-    """One finished episode, as its actor saw it (the metrics of DESIGN.md section 4)."""
+    """One finished episode, as its actor saw it (the paper's metrics, defined in
+    ``services/metrics_table.py``)."""
 
     model_config = ConfigDict(extra="forbid")
 

@@ -33,11 +33,11 @@ Maneuver = Literal[
     "u_turn",
     "crossing_conflict",
 ]
-"""The risky behaviours (paper Tab. hm, plus ``crossing_conflict`` for crossing traffic at an
-intersection, which the paper's table has no row for)."""
+"""The risky behaviours (the paper's maneuver table, "Agent's hazardous maneuver selection rule",
+plus ``crossing_conflict`` for crossing traffic at an intersection, which that table has no row for)."""
 
 RelativeMode = Literal["same_ahead", "same_behind", "adjacent_left", "adjacent_right", "opposite", "crossing"]
-"""Where the risky agent is relative to the ego (paper Tab. hm's `risk_category` input)."""
+"""Where the risky agent is relative to the ego (the maneuver table's `risk_category` input)."""
 
 EditMode = Literal["edit", "generate"]
 """``edit``: the VLM edits ``T_base`` (VILTA); ``generate``: it writes a trajectory without seeing

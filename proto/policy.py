@@ -14,7 +14,7 @@ Wire format (like ``proto.chunks``): ``uint32`` little-endian header length, the
 (:class:`WeightsHeader` plus the tensor names and shapes), then every tensor of
 ``net.state_dict()`` as raw little-endian fp32, in state-dict order (fixed by the architecture).
 
-Architecture (paper Tab. hyper, SB3 ``MultiInputPolicy`` conventions):
+Architecture (the paper's "Hyperparameters" table, SB3 ``MultiInputPolicy`` conventions):
 
 - ``vector`` observations go straight into the MLP (SB3's ``FlattenExtractor``: no feature layer).
 - ``bev`` observations: :class:`BevEncoder`, the paper's 5-layer CNN (C16 k5 s2, C32 k3 s2, C64 k3 s2,

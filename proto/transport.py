@@ -1,6 +1,6 @@
 """The one Zenoh helper every room uses: a session from the environment, key expressions, asyncio bridge.
 
-Key expressions (DESIGN.md section 3)::
+Key expressions (docs/architecture.md "The Zenoh keys")::
 
     actor   --get-->     vilta/edit/{actor_id}          EditRequest JSON -> EditResponse JSON, or an error
     actor   --put-->     vilta/transitions/{actor_id}   binary chunk (proto.chunks)

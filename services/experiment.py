@@ -49,7 +49,8 @@ from services.metrics_table import (
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_STEPS = 1_000_000
-"""The paper's budget (Tab. hyper: total timesteps); a report states its own as a fraction of it."""
+"""The paper's budget (its "Hyperparameters" table: total timesteps); a report states its own as a
+fraction of it."""
 TRAIN_MAP = "town-a"
 """The paper trains in one town (Town 02) and evaluates in three; ours trains in town-a."""
 ARTEFACTS = ("config.json", "summary.json", "metrics.jsonl", "policy.bin")
@@ -70,7 +71,8 @@ PAPER_CLAIMS = {
     ("sac", "RC"): 0.133,
     ("cat", "RC"): 0.253,
 }
-"""Tab. main, Total Challenging, VILTA (x2) against VLM-RL (our ``sac`` stands there) and CAT."""
+"""The paper's comparison table ("Performance comparison with several baselines"), Total
+Challenging: VILTA (x2) against VLM-RL (our ``sac`` stands there) and CAT."""
 
 
 @dataclass(frozen=True)
@@ -323,7 +325,7 @@ def differences(
 
 
 HIGHER_IS_BETTER = {"RC": True, "TD": True, "CR": False, "CPM": False, "CS": False, "AS": True}
-"""The arrows of Tab. main."""
+"""The arrows of the "Performance comparison with several baselines" table."""
 
 
 def _direction(d: dict[str, Any]) -> str:
@@ -405,7 +407,7 @@ def statement_skeleton(rows: list[TableRow], configs: list[str], train_map: str)
             if other != reference and other.startswith("vilta"):
                 diffs = differences(rows, other, reference, train_map, ABLATION_METRICS)
                 if diffs:
-                    lines += [f"Ablation on {train_map} (Tab. ablation's shape):", ""]
+                    lines += [f"Ablation on {train_map} (the shape of the paper's ablation table):", ""]
                     lines += differences_markdown(diffs, other, reference)
     return lines
 
@@ -472,7 +474,7 @@ def build_report(
         by_config = {c: [out / "runs" / r.name for r in done if r.config == c] for c in configs}
         curves = learning_curves({c: p for c, p in by_config.items() if p}, out / "learning_curves.png")
         lines += [
-            "## Results (Tab. main's shape)",
+            "## Results (the shape of the paper's 'Performance comparison with several baselines' table)",
             "",
             table_md,
             f"## Ablation shape: {train_map} (the training map)",

@@ -1,5 +1,5 @@
 """Look at edits: run challenging episodes and write, per edit, the request, the response and an
-overlay picture in the paper's Fig. 4 style.
+overlay picture in the paper's figure "Trajectory visualization and empirical analysis" style.
 
     python -m services.inspect --map town-a --seed 3 --out edits/
 

@@ -1,15 +1,16 @@
-"""The paper's evaluation metrics, per episode and aggregated into its tables (DESIGN.md section 4).
+"""The paper's evaluation metrics, per episode and aggregated into its tables.
 
 Per episode: RC route completion in [0, 1]; TD distance driven [m]; collided (0/1); CS speed at the
 collision [km/h] (0 for clean episodes, as VLM-RL averages it); AS mean speed [km/h]; the encounters
 of a challenging episode (edited or fallen back to ``T_base``).
 
 >>> rows = table(results)            # map x traffic x model, then the Total rows (sums of the maps)
->>> print(markdown(rows))            # Tab. main's shape, the definitions under it
->>> print(ablation_markdown(rows, "town-a"))  # Tab. ablation's shape: the training map, RC CR CPM
+>>> print(markdown(rows))            # the comparison table's shape, the definitions under it
+>>> print(ablation_markdown(rows, "town-a"))  # the ablation table's shape: training map, RC CR CPM
 
 A cell is (model, training run, map, traffic). Its metrics are computed per run, then mean +- std
-over the model's runs (training seeds). How the paper forms each number, checked against Tab. main:
+over the model's runs (training seeds). How the paper forms each number, checked against its
+comparison table ("Performance comparison with several baselines"):
 
 - TD is the *sum* of the distances of the cell's episodes (VLM-RL's "total distance"), not a mean.
 - The Total rows sum the maps' cells, every column of them: RC 2.38 = .93 + .77 + .68, CR 1.03 =
@@ -34,13 +35,14 @@ MIN_KM = 0.01
 
 TOTAL = "Total"
 PAPER_METRICS = ("RC", "TD", "CR", "CPM", "CS", "AS")
-"""Tab. main's columns, in its order, formed as the paper forms them (Total rows: sums of maps)."""
+"""The comparison table's columns, in its order, formed as the paper forms them (Total rows: sums
+of maps)."""
 POOLED_METRICS = ("RC_pooled", "CR_pooled", "TD_per_episode", "CPM_pooled")
 """Extra columns, not the paper's: means over every episode of the row (all maps in a Total row)."""
 METRICS = PAPER_METRICS + POOLED_METRICS
 ABLATION_METRICS = ("RC", "CR", "CPM")
-"""Tab. ablation's columns; its rows are the training town alone (its x2 row is Tab. main's
-VILTA Town 02 row, the training town, to the digit)."""
+"""The paper's ablation table's ("Ablation study results") columns; its rows are the training town
+alone (its x2 row is the comparison table's VILTA Town 02 row, the training town, to the digit)."""
 DEFINITIONS = {
     "RC": "route completion, mean over the cell's episodes, in [0, 1]",
     "TD": "total distance: the sum of the distances driven in the cell's episodes [m] (as VLM-RL)",
@@ -229,7 +231,7 @@ DIGITS = {
     "TD_per_episode": 1,
     "CPM_pooled": 2,
 }
-"""Decimals as in Tab. main (TD one more than its two, our distances are shorter)."""
+"""Decimals as in the comparison table (TD one more than its two, our distances are shorter)."""
 
 
 def _fmt(mean: float, std: float, runs: int, digits: int) -> str:
@@ -271,7 +273,7 @@ def definitions_markdown(metrics: Sequence[str] = METRICS) -> str:
 
 
 def ablation_markdown(rows: Sequence[TableRow], map_name: str) -> str:
-    """Tab. ablation's shape: Env (C, N) x model on one map (the paper's is its training town)."""
+    """The ablation table's shape: Env (C, N) x model on one map (the paper's is its training town)."""
     lines = ["| Env. | Model | Runs | " + " | ".join(ABLATION_METRICS) + " |"]
     lines.append("|" + "---|" * (3 + len(ABLATION_METRICS)))
     for traffic, short in (("challenging", "C"), ("normal", "N")):

@@ -1,6 +1,7 @@
 """``python -m services.router``: a Zenoh router in a Python process, so no ``zenohd`` is needed.
 
-Every service meets at this router (DESIGN.md section 3). It is our own image's Python session rather
+Every service meets at this router (docs/architecture.md, "The Zenoh keys"). It is our own image's
+Python session rather
 than the upstream ``zenohd`` container so that ``services.up`` can run the very same command as a local
 process, and so that compose and the launcher share one healthcheck (``python -m services.health
 zenoh``).

@@ -1,6 +1,7 @@
 """``python -m services.up``: run ``docker-compose.yml`` as local processes, no Docker needed.
 
-Why: the compose file is the one description of the topology (DESIGN.md section 7). Containers run it
+Why: the compose file is the one description of the topology (docs/architecture.md, "How a run
+starts and ends"). Containers run it
 with ``docker compose up``; laptops, CI and ``make train`` run the *same file* with this launcher, so the
 two cannot drift apart. It implements the part of the compose semantics a process runner can honour:
 

@@ -6,7 +6,7 @@ agent"). At reset it is put where it will meet the ego early, whatever the ego d
 of its direction, oncoming, or on a side road of the next intersection). The encounter triggers when
 it is inside the hazard circle and either stands where its planned mode says with the ego under way
 (``trigger_speed_ms``), or ``trigger_patience_s`` have passed (an ego that stands still meets it
-too). Its maneuver is read off the geometry at that moment (paper Tab. hm). With
+too). Its maneuver is read off the geometry at that moment (the paper's maneuver table). With
 ``max_encounters`` > 1 (off by default), later encounters follow the paper's rule: the closest car
 inside the hazard circle whose maneuver fits.
 

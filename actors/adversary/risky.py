@@ -1,4 +1,5 @@
-"""Choosing the risky agent and its maneuver (paper Tab. hm).
+"""Choosing the risky agent and its maneuver (the paper's table "Agent's hazardous maneuver
+selection rule").
 
 | relative mode (agent vs ego)            | maneuver                              |
 |-----------------------------------------|---------------------------------------|
@@ -150,7 +151,7 @@ PLACEMENTS: dict[str, float] = {
 """Weights of the places the risky agent is put at the start of a challenging episode. ``adjacent``
 is the other lane of the ego's direction (its left or its right, by the ego's lane), so it holds
 both cut-ins; ``opposite`` holds both of its maneuvers. The maneuver itself is still read off the
-geometry at the trigger (:func:`relative_mode`, paper Tab. hm). A place that does not exist in a
+geometry at the trigger (:func:`relative_mode`, the maneuver table). A place that does not exist in a
 scene (no room behind the ego, no side road turning towards it) gives way to the next draw, so the
 realised mix is flatter than these weights would say for crossings and behind."""
 

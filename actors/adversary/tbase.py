@@ -1,4 +1,5 @@
-"""``T_base``: the risky agent's rule-based future (paper Alg. 1).
+"""``T_base``: the risky agent's rule-based future (the paper's algorithm "Trajectory Fusion via
+Linear Weighting").
 
 A CTRV (constant turn rate and velocity) prediction from its recent states, linearly fused with
 the waypoints of the lane path it is on: ``p_i = (1 - i/N) * T_model[i] + (i/N) * T_map[i]``, so
@@ -129,6 +130,7 @@ def t_base(
     n: int,
     fps: float,
 ) -> np.ndarray:
-    """Paper Alg. 1: CTRV from the recent headings, fused with the map path; (n, 2), frame 0 = now."""
+    """The paper's fusion algorithm: CTRV from the recent headings, fused with the map path; (n, 2),
+    frame 0 = now."""
     model = ctrv(x, y, heading, speed, estimate_yaw_rate(past_headings, fps), n, fps)
     return fuse(model, along(map_polyline, speed, n, fps))

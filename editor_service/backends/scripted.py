@@ -14,7 +14,7 @@ its own seeded stream (a writer that never saw ``T_base`` does not share the edi
 Geometry: world frame x east, y north. The *route frame* is (s, d): arc length along the ego's route
 and lateral offset to its LEFT. The ego's future is its constant-speed prediction along
 ``ego_route`` (from its projection onto it). Right-hand traffic, 4 m lanes, so a U-turn is a left
-(counter-clockwise) turn. Cut-in naming follows the paper's Tab. hm (the agent's horizontal position):
+(counter-clockwise) turn. Cut-in naming follows the paper's maneuver table (the agent's horizontal position):
 ``cut_in_left`` = the agent is on the ego's LEFT and cuts in rightward into the ego's lane;
 ``cut_in_right`` = it is on the ego's right and cuts in leftward. Both end on the ego's lane centre.
 

@@ -88,7 +88,8 @@ def two_runs_two_maps() -> list[EpisodeResult]:
 
 
 def test_total_rows_sum_the_maps_as_the_paper_does() -> None:
-    """Tab. main's Total is the sum of the towns (2.38 = .93 + .77 + .68), per run, then mean +- std."""
+    """The comparison table's Total is the sum of the towns (2.38 = .93 + .77 + .68), per run, then
+    mean +- std."""
     rows = table(two_runs_two_maps())
     assert [(r.map, r.traffic) for r in rows] == [
         ("town-a", "normal"),
