@@ -21,7 +21,9 @@ from editor_service.postprocess import postprocess
 from proto.edit import PostprocessStages, VehicleSpec, VehicleState
 from services.analyze import GOALS, collect, figure_of, reference_runs, summarise
 
-TARGETS = {"postprocess_ms.p50": ("<=", 2.0)} | {f"threat.{key}": goal for key, goal in GOALS.items()}
+TARGETS = {"postprocess_ms.p50": ("<=", 2.0), "resample_ms.p50": ("<=", 10.0)} | {
+    f"threat.{key}": goal for key, goal in GOALS.items()
+}
 
 HORIZON = 40
 FPS = 15.0
@@ -77,6 +79,21 @@ def _postprocess_rows(quick: bool) -> dict[str, float]:
     }
 
 
+def _resample_rows(quick: bool) -> dict[str, float]:
+    """The CAT-style backend's candidate generation and pick, per request."""
+    from editor_service.backends.resample import ResampleBackend
+    from tests.editor_service.test_backends import make_request  # the tests' synthetic scene
+
+    resample, request = ResampleBackend(), make_request("adjacent_left")
+    resample.resample(request)  # warm-up
+    times = []
+    for _ in range(10 if quick else 50):
+        begin = time.perf_counter()
+        resample.resample(request)
+        times.append((time.perf_counter() - begin) * 1e3)
+    return {"resample_ms.p50": float(np.percentile(times, 50))}
+
+
 def _threat_rows(quick: bool) -> dict[str, float]:
     rows = collect(ENCOUNTERS[quick], "town-a", 0, "scripted", progress=False)
     summary = summarise(rows, reference_runs(ROUTES[quick], "town-a", 0, "scripted", progress=False))
@@ -89,4 +106,4 @@ def _threat_rows(quick: bool) -> dict[str, float]:
 
 
 def run(quick: bool = False) -> dict[str, float]:
-    return _postprocess_rows(quick) | _threat_rows(quick)
+    return _postprocess_rows(quick) | _resample_rows(quick) | _threat_rows(quick)

@@ -148,12 +148,7 @@ def backend_table() -> str:
 
 
 # The backends register themselves on import (after the names above exist: they import them).
-from editor_service.backends import gemini, openai_compat, replay  # noqa: E402, F401
-from editor_service.backends.resample import ResampleBackend  # noqa: E402
-from editor_service.backends.scripted import ScriptedBackend  # noqa: E402
-
-register_backend()(ScriptedBackend)
-register_backend()(ResampleBackend)
+from editor_service.backends import gemini, openai_compat, replay, resample, scripted  # noqa: E402, F401
 
 BACKEND_NAMES: tuple[str, ...] = tuple(sorted(_REGISTRY))
 BackendName = Literal[BACKEND_NAMES]  # type: ignore[valid-type]

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from editor_service.answer import VlmAnswer
-from editor_service.backends import BackendError
+from editor_service.backends import BackendError, register_backend
 from editor_service.backends.scripted import (
     LANE_WIDTH,
     Polyline,
@@ -57,6 +57,7 @@ class _Candidates:
     labels: list[str]
 
 
+@register_backend()
 class ResampleBackend:
     """CAT-style resampling of kinematic candidate futures by collision likelihood (not a VLM)."""
 

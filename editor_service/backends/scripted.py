@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from editor_service.answer import AnswerError, VlmAnswer, validate_answer
-from editor_service.backends import BackendError
+from editor_service.backends import BackendError, register_backend
 from editor_service.postprocess import sigmoid_weights
 from proto.edit import EditRequest, RiskLevel, VehicleSpec, VehicleState
 
@@ -668,6 +668,7 @@ _MANEUVERS: dict[str, Callable[[_Scene, np.random.Generator], tuple[np.ndarray, 
 }
 
 
+@register_backend()
 class ScriptedBackend:
     """The rule-based scripted adversary (not a VLM): deterministic given the request and its seed."""
 

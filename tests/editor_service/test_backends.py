@@ -13,7 +13,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -440,15 +439,10 @@ def test_resample_cannot_generate() -> None:
         run(resample, make_request("same_ahead", mode="generate"))
 
 
-def test_resample_is_fast() -> None:
+def test_resample_offers_many_candidates() -> None:
+    """CAT samples many futures; its speed is a bench row (``resample_ms.p50``), not a test."""
     request = make_request("adjacent_left")
     assert len(resample.candidates(request).labels) >= 150
-    times = []
-    for _ in range(30):
-        start = time.perf_counter()
-        resample.resample(request)
-        times.append(time.perf_counter() - start)
-    assert np.median(times) < 0.010
 
 
 # ---------------------------------------------------------------------------------------------
