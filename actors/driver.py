@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from proto.geometry import wrap_angle
+
 
 class RouteFollower:
     """Steers to a look-ahead point on the route; holds ``speed_kmh``, slower in bends.
@@ -40,7 +42,7 @@ class RouteFollower:
         # Slow down where the route bends within the next 15 m.
         ahead = route.waypoints_ahead(5, 3.0)
         headings = np.arctan2(np.diff(ahead[:, 1]), np.diff(ahead[:, 0]))
-        bend = float(np.max(np.abs((headings - ego.heading + np.pi) % (2 * np.pi) - np.pi)))
+        bend = float(np.max(np.abs(wrap_angle(headings - ego.heading))))
         target_speed = self.speed * (0.6 if bend > 0.5 else 1.0)
         if self.keep_distance:
             gap = env.leader_gap()

@@ -32,6 +32,7 @@ from actors.town.vehicles import EgoVehicle, ParkedCar
 from actors.town.world import CLASS_SETS, layout_of, network_of, spawn_traffic
 from proto.edit import EditSource
 from proto.episode import EpisodeSpec
+from proto.geometry import wrap_angle
 from proto.observation import BEV_CHANNELS, NEIGHBOUR_FEATURES, OBSERVATION_DEFAULTS, vector_size
 
 OBS_TYPES = ("vector", "bev")
@@ -330,7 +331,7 @@ class TownEnv(AbstractEnv):
     def _update_route_state(self) -> None:
         _, lateral, heading = self.route.update(self.vehicle.position)
         self.lateral = lateral
-        self.heading_error = float((self.vehicle.heading - heading + math.pi) % (2 * math.pi) - math.pi)
+        self.heading_error = float(wrap_angle(self.vehicle.heading - heading))
         self.recent_lateral.append(lateral)
 
     def add_parked_car(self, lane_index: LaneIndex, longitudinal: float) -> int:

@@ -25,6 +25,7 @@ import numpy as np
 
 from actors.town.layout import HALF_BOX, LANE_WIDTH, TownLayout
 from proto.edit import Maneuver, RelativeMode
+from proto.geometry import wrap_angle
 
 SAME_LANE_HALF_WIDTH = LANE_WIDTH / 2
 """[m] Lateral offset under which a same-direction car counts as in the ego's lane."""
@@ -52,10 +53,6 @@ class RiskyChoice:
     distance: float
 
 
-def wrap(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
 def is_at_intersection(layout: TownLayout, x: float, y: float, margin: float = INTERSECTION_MARGIN) -> bool:
     reach = HALF_BOX + margin
     return any(abs(x - c[0]) <= reach and abs(y - c[1]) <= reach for c in layout.centres.values())
@@ -68,7 +65,7 @@ def relative_mode(
     c, s = math.cos(ego_heading), math.sin(ego_heading)
     dx, dy = agent_xy[0] - ego_xy[0], agent_xy[1] - ego_xy[1]
     ahead, left = c * dx + s * dy, -s * dx + c * dy
-    dh = abs(wrap(agent_heading - ego_heading))
+    dh = abs(wrap_angle(agent_heading - ego_heading))
     if dh > 3 * math.pi / 4:
         return "opposite"
     if dh > math.pi / 4:
@@ -248,7 +245,7 @@ def _place_crossing(network, route, s0: float, rng: np.random.Generator) -> Plac
             continue
         feeder = feeders[0]
         heading = float(network.get_lane(feeder).heading_at(network.get_lane(feeder).length))
-        if not math.pi / 4 < abs(wrap(heading - ego_heading)) < 3 * math.pi / 4:
+        if not math.pi / 4 < abs(wrap_angle(heading - ego_heading)) < 3 * math.pi / 4:
             continue  # oncoming or same-direction traffic: not a crossing
         towards_ego = connector[1].rsplit(".", 1)[0] == approach_arm
         options.append((not towards_ego, connector, feeder))

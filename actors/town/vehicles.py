@@ -17,6 +17,8 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
+from proto.geometry import wrap_angle
+
 
 class CrashRecordMixin:
     """Remembers the first object a vehicle collided with, and its own speed at that moment."""
@@ -180,7 +182,7 @@ class FastTownCar(TownCar):
         heading_command = math.asin(max(-1.0, min(1.0, lateral_speed / speed)))
         quarter = math.pi / 4
         heading_ref = future_heading + max(-quarter, min(quarter, heading_command))
-        error = ((heading_ref - self.heading + math.pi) % (2 * math.pi)) - math.pi
+        error = wrap_angle(heading_ref - self.heading)
         heading_rate = self.KP_HEADING * error
         slip = math.asin(max(-1.0, min(1.0, self.LENGTH / 2 / speed * heading_rate)))
         steering = math.atan(2 * math.tan(slip))

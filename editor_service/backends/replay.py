@@ -46,6 +46,7 @@ from pydantic import ValidationError
 from editor_service.answer import VlmAnswer
 from editor_service.backends import BackendError, register_backend
 from proto.edit import EditRequest
+from proto.geometry import wrap_angle
 
 if TYPE_CHECKING:
     import httpx
@@ -81,10 +82,6 @@ class Scene:
     """[rad] the agent's world heading (to turn a recorded answer into another scene)."""
 
 
-def _wrap(angle: np.ndarray | float) -> np.ndarray:
-    return (np.asarray(angle, dtype=float) + math.pi) % (2 * math.pi) - math.pi
-
-
 def _rotation(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s], [s, c]])
@@ -103,7 +100,7 @@ def scene_of(
         t_base=base @ to_agent.T,
         ego=to_agent @ ego_xy,
         ego_speed=float(ego["speed"]),
-        ego_heading=float(_wrap(float(ego["heading"]) - heading)),
+        ego_heading=wrap_angle(float(ego["heading"]) - heading),
         agent_heading=heading,
     )
     if not (np.isfinite(scene.t_base).all() and np.isfinite(scene.ego).all()):
@@ -122,7 +119,7 @@ def scene_distance(a: Scene, b: Scene) -> float:
         rms
         + float(np.hypot(*(a.ego - b.ego)))
         + SPEED_WEIGHT_S * abs(a.ego_speed - b.ego_speed)
-        + HEADING_WEIGHT_M * abs(float(_wrap(a.ego_heading - b.ego_heading)))
+        + HEADING_WEIGHT_M * abs(wrap_angle(a.ego_heading - b.ego_heading))
     )
 
 

@@ -39,13 +39,13 @@ import numpy as np
 
 from editor_service.answer import VlmAnswer
 from editor_service.backends import BackendError, register_backend
-from editor_service.backends.scripted import (
+from editor_service.geometry import (
     LANE_WIDTH,
     Polyline,
     build_answer,
     ego_prediction,
     frame_times,
-    lane_path,
+    joining_path,
 )
 from editor_service.postprocess import MOTION_LIMITS
 from proto.edit import EditRequest
@@ -148,7 +148,7 @@ class ResampleBackend:
         sigma, profile_labels = self._profiles(agent.speed, request)
         paths: list[tuple[str, Polyline]] = [("T_base's path", Polyline(t_base, agent.heading))]
         for i, lane in enumerate(request.candidate_lanes):
-            path = lane_path(agent, lane, max_offset=2.5 * LANE_WIDTH)
+            path = joining_path(agent, lane, max_offset=2.5 * LANE_WIDTH)
             if path is not None:
                 paths.append((f"lane {i}", path))
         for name, path in paths:
