@@ -169,3 +169,22 @@ def test_twin_heads_are_two_independent_mlps() -> None:
     assert not torch.equal(first.weight[0], first.weight[1])
     # leading batch dims of any rank (torchrl expands them for sampled actions)
     assert net(obs.expand(3, 4, 5), action.expand(3, 4, 2)).shape == (3, 4, 2)
+
+
+def test_torchrl_still_has_the_hooks_twin_sac_loss_overrides() -> None:
+    """TwinSACLoss replaces SACLoss's private Q evaluator (``_make_vmap`` sets
+    ``_vmap_qnetworkN0``, which every v2 loss term calls). This fails loudly the day torchrl
+    renames or stops using them, instead of training silently on the stock vmapped critic."""
+    import inspect
+
+    from torchrl.objectives import SACLoss
+
+    from learner.networks import TwinSACLoss
+
+    assert "_make_vmap" in vars(SACLoss), "torchrl's SACLoss lost _make_vmap: update TwinSACLoss"
+    source = inspect.getsource(SACLoss)
+    for term in ("_compute_target_v2", "actor_loss", "qvalue_v2_loss"):
+        assert term in source and "_vmap_qnetworkN0" in inspect.getsource(getattr(SACLoss, term)), term
+    learner = _learner(learning_starts=0, batch_size=8)
+    assert isinstance(learner.loss, TwinSACLoss)
+    assert learner.loss._vmap_qnetworkN0 == learner.loss._twin_q
