@@ -51,8 +51,11 @@ def edits_after(stack: Stack, since: float, status: str = "edited") -> list[dict
     ]
 
 
-def check_accounting(summary: dict) -> None:
-    """The chunk counts add up: per stream, and streams to totals; lost/dropped are integers."""
+def check_accounting(summary: dict, lost_in_transit: int = 0) -> None:
+    """The chunk counts add up: per stream, and streams to totals; lost/dropped are integers.
+
+    ``lost_in_transit``: chunks a drained stream may have lost on the wire (a router that dies takes
+    the puts of the moment before its clients notice with it); they must be counted as lost."""
     streams = summary["per_stream"]
     for key in (
         "chunks",
@@ -67,7 +70,7 @@ def check_accounting(summary: dict) -> None:
     assert summary["announced_chunks"] == sum(s["announced"] or 0 for s in streams)
     for s in streams:
         if s["announced"] is not None:  # drained: the learner waited for every announced chunk
-            assert s["received"] == s["announced"] and s["lost"] == 0, s
+            assert s["received"] + s["lost"] == s["announced"] and s["lost"] <= lost_in_transit, s
 
 
 UNAVAILABLE = re.compile(r"fell back to T_base: (editor unavailable|no_editor)")
@@ -241,7 +244,7 @@ def test_router_restarted_every_service_reconnects(stacks, tmp_path) -> None:
     summary = stack.summary()
     assert summary["stop_reason"] == "finished" and summary["env_steps"] >= steps
     assert summary["acted_version_max"] > at_kill["version"], "no policy broadcast reached the actors"
-    check_accounting(summary)
+    check_accounting(summary, lost_in_transit=1)  # a put racing the router's death is lost, and counted
     assert all(s["announced"] is not None for s in summary["per_stream"]), summary["per_stream"]
     assert stack.replica("router")["restarts"] == 1
     for label in ("editor", "scheduler", "actor.1", "actor.2"):
