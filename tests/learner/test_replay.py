@@ -6,6 +6,7 @@ import numpy as np
 
 from learner.replay import FrameReplay
 from proto.chunks import TransitionChunk
+from proto.observation import BEV_CHANNELS
 
 
 def _replay(chunks: list[TransitionChunk], capacity: int = 1_000, **kw: object) -> FrameReplay:
@@ -51,7 +52,7 @@ def test_vector_round_trip(vector_chunks: list[TransitionChunk]) -> None:
 
 def test_bev_round_trip_bits_exact(bev_chunks: list[TransitionChunk]) -> None:
     replay = _replay(bev_chunks)
-    assert replay.frames["bev"].shape[1] == 5 * 120 * 80 // 8  # bit-packed
+    assert replay.frames["bev"].shape[1] == len(BEV_CHANNELS) * 120 * 80 // 8  # bit-packed
     _check(replay, bev_chunks, _where(bev_chunks))
     batch = replay.sample(8)
     assert batch["observation", "bev"].dtype.is_floating_point is False
@@ -75,7 +76,10 @@ def test_ring_overwrites_oldest_without_mixing_chunks(vector_chunks: list[Transi
 
 def test_bytes_per_bev_transition() -> None:
     replay = FrameReplay(
-        10_000, {"bev": (5, 120, 80), "vector": (77,)}, {"bev": np.uint8, "vector": np.float32}, ("bev",)
+        10_000,
+        {"bev": (len(BEV_CHANNELS), 120, 80), "vector": (77,)},
+        {"bev": np.uint8, "vector": np.float32},
+        ("bev",),
     )
     assert replay.bytes_per_transition <= 15_000, replay.bytes_per_transition
 
