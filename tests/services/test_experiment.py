@@ -1,6 +1,6 @@
 """``make experiment`` end to end (issue 6, "Proving the commands"), at a test-sized budget.
 
-``make experiment CONFIGS=sac,vilta SEEDS=2 STEPS=3000 LEARNING_STARTS=500`` trains four runs through
+``make experiment CONFIGS=sac,vilta SEEDS=2 STEPS=2000 LEARNING_STARTS=500`` trains four runs through
 the real launcher (``services.train`` -> ``services.up`` on ``docker-compose.yml``), keeps each run's
 small artefacts under ``<REPORTS_DIR>/sac-vilta/runs/``, evaluates them on the same fixed routes and
 writes the report. A second call retrains and re-evaluates nothing and writes the same report; so does
@@ -36,7 +36,7 @@ def _make_experiment(
     env: dict[str, str], timeout_s: float, *extra: str, seeds: int = 2
 ) -> subprocess.CompletedProcess[str]:
     command = ["make", "--no-print-directory", "experiment"]
-    command += ["CONFIGS=sac,vilta", f"SEEDS={seeds}", "STEPS=3000", "LEARNING_STARTS=500", *extra]
+    command += ["CONFIGS=sac,vilta", f"SEEDS={seeds}", "STEPS=2000", "LEARNING_STARTS=500", *extra]
     return subprocess.run(
         command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s, check=False
     )
