@@ -124,6 +124,7 @@ services:
       SEED: ${SEED:-0}
       CONFIG: ${CONFIG:-}
       # Unset unless given (the learner's own defaults apply): a bare key passes the variable through.
+      PRECISION:
       LEARNING_STARTS:
       RESUME:
       RUN_ID:
