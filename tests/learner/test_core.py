@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -103,10 +104,12 @@ def test_lost_chunks_across_a_gap_and_a_new_incarnation(vector_chunks: list[Tran
     assert learner.lost_chunks == 2
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_checkpoint_restore_gives_the_identical_next_update(
-    vector_chunks: list[TransitionChunk], tmp_path: Path
+    vector_chunks: list[TransitionChunk], tmp_path: Path, precision: str
 ) -> None:
-    a = _learner(learning_starts=0)
+    a = _learner(learning_starts=0, precision=precision)
+    assert a.dtype == (torch.bfloat16 if precision == "bf16" else torch.float32)
     for chunk in vector_chunks:
         a.ingest(chunk)
     a.train_phase()
@@ -114,7 +117,7 @@ def test_checkpoint_restore_gives_the_identical_next_update(
     saved_rng = torch.get_rng_state()
     assert not list(tmp_path.glob(".*tmp*"))  # atomic: no temp file left
     torch.manual_seed(123)  # disturb the RNG: restore must bring it back
-    b = _learner(learning_starts=0, seed=7)
+    b = _learner(learning_starts=0, seed=7, precision=precision)
     b.restore(path)
     assert torch.equal(torch.get_rng_state(), saved_rng)
     assert (b.env_steps, b.updates, b.version) == (a.env_steps, a.updates, a.version)
@@ -188,3 +191,28 @@ def test_torchrl_still_has_the_hooks_twin_sac_loss_overrides() -> None:
     learner = _learner(learning_starts=0, batch_size=8)
     assert isinstance(learner.loss, TwinSACLoss)
     assert learner.loss._vmap_qnetworkN0 == learner.loss._twin_q
+
+
+def test_precision_switches_the_arithmetic_not_the_weights(vector_chunks: list[TransitionChunk]) -> None:
+    """bf16 runs the forward passes in bf16 (autocast) and keeps fp32 weights, Adam state and output
+    layers; fp32 is fp32 throughout; both train. A bad value names the allowed ones."""
+    for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        learner = _learner(learning_starts=0, precision=precision)
+        for chunk in vector_chunks:
+            learner.ingest(chunk)
+        seen: list[torch.dtype] = []
+        hook = (
+            learner.loss.actor_network.module[0]
+            .module.mlp[0]
+            .register_forward_hook(lambda _m, _i, out, seen=seen: seen.append(out.dtype))
+        )
+        stats = learner.update()
+        hook.remove()
+        assert seen and set(seen) == {dtype}, (precision, seen)
+        assert np.isfinite(stats["loss_qvalue"]) and np.isfinite(stats["loss_actor"])
+        params = _flat(learner.loss.actor_network_params)
+        assert all(p.dtype == torch.float32 for p in params.values())
+        loc, _ = learner.policy(torch.zeros(1, learner.spec.vector_dim))
+        assert loc.dtype == torch.float32
+    with pytest.raises(ValueError, match="fp32"):
+        _learner(precision="fp16")
