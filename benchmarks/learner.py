@@ -54,10 +54,12 @@ def synthetic_chunk(obs: str, steps: int = 64, seq: int = 0, seed: int = 0) -> T
     )  # fmt: skip
 
 
-def standalone_learner(obs: str, precision: str = "auto") -> Learner:
-    """A learner at the paper's sizes (batch 256, MLP [500, 300], CNN for bev) over synthetic data."""
+def standalone_learner(obs: str, precision: str | None = None) -> Learner:
+    """A learner at the paper's sizes (batch 256, MLP [500, 300], CNN for bev) over synthetic data;
+    ``precision`` None = the learner's default (what a training run uses)."""
+    chosen = {} if precision is None else {"precision": precision}
     settings = LearnerSettings(
-        obs=obs, device="cpu", learning_starts=0, buffer_size=20_000, progress=False, precision=precision
+        obs=obs, device="cpu", learning_starts=0, buffer_size=20_000, progress=False, **chosen
     )
     learner = Learner(settings, policy_spec(settings), device=torch.device("cpu"))
     for i in range(8):
@@ -73,7 +75,7 @@ def _rate(step: Callable[[], object], n: int) -> float:
     return n / (time.perf_counter() - start)
 
 
-def updates_per_s(obs: str, updates: int, precision: str = "auto") -> float:
+def updates_per_s(obs: str, updates: int, precision: str | None = None) -> float:
     """Standalone learner updates/s."""
     return _rate(standalone_learner(obs, precision).update, updates)
 
@@ -82,22 +84,26 @@ def learner_vs_plain(obs: str, updates: int, rounds: int = 3) -> dict[str, float
     """The learner (default precision and fp32) against the plain-torch fp32 SAC step of the same
     sizes (``benchmarks.sac_reference``), interleaved in rounds; medians, so a busy moment of the
     shared machine hits all three alike."""
-    learner, learner_fp32 = standalone_learner(obs), standalone_learner(obs, "fp32")
+    learners = {p: standalone_learner(obs, p) for p in ("fp32", "bf16")}
+    default_bf16 = standalone_learner(obs).dtype == torch.bfloat16  # what a run's settings choose
     plain = PlainSACStep(obs=obs)
     plain.step()
-    rates: dict[str, list[float]] = {"plain": [], "learner": [], "fp32": []}
+    rates: dict[str, list[float]] = {"plain": [], "fp32": [], "bf16": []}
     for _ in range(rounds):
         rates["plain"].append(_rate(plain.step, updates))
-        rates["learner"].append(_rate(learner.update, updates))
-        rates["fp32"].append(_rate(learner_fp32.update, updates))
+        for precision, learner in learners.items():
+            rates[precision].append(_rate(learner.update, updates))
     med = {k: float(np.median(v)) for k, v in rates.items()}
+    best = max(med["fp32"], med["bf16"])
     suffix = "" if obs == "vector" else f".{obs}"
     return {
-        f"learner_updates_per_s.{obs}": med["learner"],
+        # the learner as a run uses it (its default precision), and each precision
+        f"learner_updates_per_s.{obs}": med["bf16"] if default_bf16 else med["fp32"],
         f"learner_updates_per_s.{obs}.fp32": med["fp32"],
+        f"learner_updates_per_s.{obs}.bf16": med["bf16"],
         f"plain_sac_fp32_updates_per_s.{obs}": med["plain"],
-        f"learner_vs_plain_fp32{suffix}": med["learner"] / med["plain"],
-        f"learner_bf16_vs_fp32{suffix}": med["learner"] / med["fp32"],
+        f"learner_vs_plain_fp32{suffix}": best / med["plain"],  # the learner at its faster precision
+        f"learner_bf16_vs_fp32{suffix}": med["bf16"] / med["fp32"],
     }
 
 
@@ -215,7 +221,7 @@ def run(quick: bool = False) -> dict[str, float]:
     figures: dict[str, float] = {"learner.torch_threads": float(torch.get_num_threads())}
     figures["replay_bytes_per_transition.bev"] = replay_bytes("bev")
     figures["replay_bytes_per_transition.vector"] = replay_bytes("vector")
-    figures["learner.precision"] = str(standalone_learner("vector").dtype).removeprefix("torch.")
+    figures["learner.precision"] = str(standalone_learner("vector").dtype).removeprefix("torch.")  # default
     figures.update(learner_vs_plain("vector", 20 if quick else 100))
     figures.update(learner_vs_plain("bev", 1 if quick else 3, rounds=1 if quick else 3))
     figures.update(transport("vector", 200 if quick else 1_000))
