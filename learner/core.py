@@ -47,7 +47,7 @@ from proto.chunks import EpisodeSummary, TransitionChunk
 from proto.policy import PolicySpec, WeightsHeader, encode_weights
 
 CHECKPOINT_FORMAT = 1
-EPISODE_WINDOW = 100  # episodes behind the windowed means of metrics rows
+EPISODE_WINDOW = 20  # episodes behind the windowed means of metrics rows (~6k steps: a curve, not a blur)
 
 
 class Stream:

@@ -27,7 +27,7 @@ def test_r_center_angle_stable():
 def test_r_follow_piecewise():
     v = 5.0  # m/s -> d_opt = 6 + 1.5 * 5 = 13.5 m
     assert d_opt(v, C) == pytest.approx(13.5)
-    assert r_follow(None, v, C) == 1.0
+    assert r_follow(None, v, C) == 0.0  # no leader: the limit of opt / gap, nothing for idling
     assert r_follow(2.0, v, C) == 0.0  # below d_danger = 3 m
     assert r_follow(8.25, v, C) == pytest.approx((8.25 - 3) / (13.5 - 3))
     assert r_follow(27.0, v, C) == pytest.approx(0.5)
@@ -65,4 +65,13 @@ def test_total_reward_combines_terms():
         offroad=False,
         c=C,
     )
-    assert crash == pytest.approx(0.5 * 1.0 - C["collision_penalty"])
+    assert crash == pytest.approx(-C["collision_penalty"])
+
+
+def test_standing_still_on_a_free_road_earns_nothing():
+    """The idling optimum a 38k-step SAC run found: every term but the speed paid on a free road."""
+    common = dict(lateral_m=0.0, heading_error_rad=0.0, recent_lateral_m=[0.0] * 10, nearest_gap_m=None)
+    idle, _ = total_reward(speed_ms=0.0, leader_gap_m=None, collided=False, offroad=False, c=C, **common)
+    drive, _ = total_reward(speed_ms=6.0, leader_gap_m=None, collided=False, offroad=False, c=C, **common)
+    assert idle == 0.0
+    assert drive == pytest.approx(1.0)  # 21.6 km/h: inside the speed band
