@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test lint format bench train up eval experiment render inspect analyze clean compose-test
+.PHONY: setup test lint format bench train up eval experiment learning render inspect analyze clean compose-test
 
 setup: $(STAMP)
 
@@ -64,6 +64,11 @@ experiment: setup
 		$(if $(STEPS),--steps $(STEPS)) $(if $(LEARNING_STARTS),--learning-starts $(LEARNING_STARTS)) \
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(MAPS),--maps $(MAPS)) $(if $(NAME),--name $(NAME)) \
 		$(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only)
+
+# Does a trained run drive? Its checkpoints and final policy on town-a's evaluation routes, written
+# under reports/learning/<run>/ ready to commit (services/learning.py).
+learning: setup
+	$(PY) -m services.learning --run $(RUN) $(if $(EVERY),--every $(EVERY)) $(if $(EPISODES),--episodes $(EPISODES))
 
 # The compose files in real containers (needs a Docker engine; not part of `make test`): builds the
 # image, runs the stack on one host, then remote actors from a second project (tests/compose/).

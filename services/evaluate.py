@@ -199,11 +199,12 @@ def tasks_for(
     episodes: int,
     video_dir: Path | None,
     env: dict[str, Any] | None = None,
+    traffic_kinds: tuple[str, ...] = TRAFFIC,
 ) -> list[EpisodeTask]:
     tasks = []
     for map_name in maps:
         for i, spec in enumerate(eval_episodes(map_name, episodes)):
-            for traffic in TRAFFIC:
+            for traffic in traffic_kinds:
                 episode = spec.model_copy(
                     update={"kind": traffic, "episode_id": f"{spec.episode_id}-{traffic}"}
                 )
@@ -224,15 +225,42 @@ def evaluate(
     video_dir: Path | None = None,
     progress: bool = True,
     env: dict[str, Any] | None = None,
+    traffic_kinds: tuple[str, ...] = TRAFFIC,
 ) -> list[EpisodeResult]:
     """Evaluate every run on the same episodes; every input is checked before any episode runs."""
+    return evaluate_models(
+        [load_model(run) for run in runs],
+        maps,
+        episodes,
+        workers=workers,
+        video_dir=video_dir,
+        progress=progress,
+        env=env,
+        traffic_kinds=traffic_kinds,
+    )
+
+
+def evaluate_models(
+    models: list[Model],
+    maps: list[str],
+    episodes: int,
+    *,
+    workers: int = 2,
+    video_dir: Path | None = None,
+    progress: bool = True,
+    env: dict[str, Any] | None = None,
+    traffic_kinds: tuple[str, ...] = TRAFFIC,
+) -> list[EpisodeResult]:
+    """:func:`evaluate` for loaded models (e.g. a run's intermediate checkpoints)."""
     if episodes < 1:
         raise ValueError(f"EPISODES must be >= 1, not {episodes}")
     unknown = [m for m in maps if m not in MAPS]
     if unknown or not maps:
         raise ValueError(f"unknown map(s) {unknown or maps}; known: {', '.join(MAPS)}")
-    models = [load_model(run) for run in runs]
-    tasks = tasks_for(models, maps, episodes, video_dir, env)
+    bad = [t for t in traffic_kinds if t not in TRAFFIC]
+    if bad or not traffic_kinds:
+        raise ValueError(f"unknown traffic kind(s) {bad or list(traffic_kinds)}; known: {', '.join(TRAFFIC)}")
+    tasks = tasks_for(models, maps, episodes, video_dir, env, traffic_kinds)
     from tqdm import tqdm
 
     if workers <= 1:

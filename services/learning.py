@@ -1,0 +1,269 @@
+"""``make learning RUN=runs/<id>``: does a trained policy drive? The run's learning check, ready to commit.
+
+It evaluates the run's intermediate policies (``checkpoints/policy-<updates>.bin``, about every
+``--every`` updates) and its final one on the fixed evaluation routes of the training town in normal
+traffic, and keeps what a reader needs to see when the policy learnt to drive::
+
+    reports/learning/<id>/config.json summary.json metrics.jsonl policy.bin   (the run's small files)
+    reports/learning/<id>/provenance.json usage.json                         (as ``make experiment``)
+    reports/learning/<id>/eval/results.{md,csv,json}   the final policy, normal and challenging traffic
+                                                      (``make eval RUN=reports/learning/<id>`` redoes it)
+    reports/learning/<id>/checkpoints.json             RC, CR, AS per evaluated checkpoint
+    reports/learning/<id>/learning_curve.png           training curves with the checkpoints' evaluations
+    reports/learning/<id>/README.md                    the table, and the first budget that meets the goal
+
+The goal is the learning issue's: route completion >= ``RC_GOAL`` and crash rate <= ``CR_GOAL`` over
+20 evaluation episodes of town-a in normal traffic. A checkpoint evaluated before with the same
+settings is not evaluated again, so the command can be rerun as a run grows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from services.evaluate import eval_settings, evaluate_models, load_model
+from services.experiment import PlannedRun, collect, evaluate_run, evaluated, finished, hardware
+from services.metrics_table import cell_metrics
+
+RC_GOAL = 0.8
+"""Route completion a driving policy reaches (the learning issue's goal)."""
+CR_GOAL = 0.2
+"""Crash rate a driving policy stays under."""
+CURVE_METRICS = ("RC", "CR", "AS")
+CHECKPOINT = re.compile(r"policy-(\d+)\.bin$")
+
+
+def checkpoint_files(run: Path, every: int) -> list[tuple[int, Path]]:
+    """``(updates, file)`` of the first checkpoint at or past each multiple of ``every`` updates."""
+    found = sorted(
+        (int(m.group(1)), p)
+        for p in (run / "checkpoints").glob("policy-*.bin")
+        if (m := CHECKPOINT.search(p.name))
+    )
+    chosen: list[tuple[int, Path]] = []
+    target = every
+    for updates, path in found:
+        if updates >= target:
+            chosen.append((updates, path))
+            target = (updates // every + 1) * every
+    return chosen
+
+
+def env_steps_at(metrics: list[dict[str, Any]], updates: int) -> int:
+    """The env steps the learner had ingested when it reached ``updates`` (first metrics row past it)."""
+    for row in metrics:
+        if row.get("updates", 0) >= updates:
+            return int(row["env_steps"])
+    return int(metrics[-1]["env_steps"]) if metrics else 0
+
+
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def evaluate_checkpoints(
+    run: Path, art: Path, map_name: str, episodes: int, every: int, workers: int
+) -> list[dict[str, Any]]:
+    """Each chosen checkpoint's normal-traffic figures, reusing ``checkpoints.json`` where it applies."""
+    settings = eval_settings([map_name], episodes, None) | {"traffic": ["normal"]}
+    cache_path = art / "checkpoints.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    points = {p["updates"]: p for p in cache.get("points", [])} if cache.get("eval") == settings else {}
+    metrics = read_metrics(art / "metrics.jsonl")
+    base = load_model(art)
+    todo = [(u, p) for u, p in checkpoint_files(run, every) if u not in points]
+    for updates, path in todo:
+        start = time.monotonic()
+        model = replace(base, name=f"{base.name}@{updates}", weights=path.read_bytes())
+        results = evaluate_models([model], [map_name], episodes, workers=workers, traffic_kinds=("normal",))
+        figures = cell_metrics(results)
+        points[updates] = {
+            "updates": updates,
+            "env_steps": env_steps_at(metrics, updates),
+            **{m: figures[m] for m in CURVE_METRICS},
+            "end_reasons": _count(r.end_reason for r in results),
+            "wall_s": round(time.monotonic() - start, 1),
+        }
+        print(
+            f"learning: checkpoint {updates} updates ({points[updates]['env_steps']} env steps): "
+            f"RC {figures['RC']:.2f} CR {figures['CR']:.2f}",
+            flush=True,
+        )
+        _write_json(
+            cache_path, {"eval": settings, "points": sorted(points.values(), key=lambda p: p["updates"])}
+        )
+    return sorted(points.values(), key=lambda p: p["updates"])
+
+
+def _count(values) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        out[str(v)] = out.get(str(v), 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _write_json(path: Path, data: Any) -> None:
+    path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def drives(point: dict[str, Any]) -> bool:
+    return point["RC"] >= RC_GOAL and point["CR"] <= CR_GOAL
+
+
+def learning_curve(
+    metrics: list[dict[str, Any]], points: list[dict[str, Any]], out: Path, title: str
+) -> Path:
+    """Training return, route completion and crash rate against env steps, with the evaluations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    panels = (
+        ("episode.return", None, "episode return"),
+        ("episode.route_completion", "RC", "route completion"),
+        ("crash_rate.normal", "CR", "crash rate (normal traffic)"),
+    )
+    for ax, (train_key, eval_key, label) in zip(axes, panels, strict=True):
+        rows = [r for r in metrics if train_key in r]
+        ax.plot(
+            [r["env_steps"] for r in rows],
+            [r[train_key] for r in rows],
+            color="C0",
+            alpha=0.7,
+            label="training",
+        )
+        if eval_key:
+            ax.plot(
+                [p["env_steps"] for p in points],
+                [p[eval_key] for p in points],
+                "o-",
+                color="C3",
+                label="evaluation (fixed routes, deterministic)",
+            )
+            goal = RC_GOAL if eval_key == "RC" else CR_GOAL
+            ax.axhline(goal, color="grey", linestyle="--", linewidth=1, label=f"goal {goal}")
+            ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def report(
+    art: Path, points: list[dict[str, Any]], final: dict[str, Any], episodes: int, wall_s: float | None
+) -> str:
+    config = json.loads((art / "config.json").read_text())
+    settings = config.get("settings") or {}
+    first = next((p for p in points if drives(p)), None)
+    lines = [
+        f"# Learning check: {art.name}",
+        "",
+        f"`make train CONFIG={settings.get('config') or 'default'} STEPS={settings.get('steps')} "
+        f"SEED={settings.get('seed')} PRECISION={settings.get('precision')}`, {hardware()}; "
+        + (f"trained in {wall_s / 60:.0f} min." if wall_s else "wall time unknown."),
+        "",
+        f"Goal: RC >= {RC_GOAL} and CR <= {CR_GOAL} over the {episodes} fixed evaluation routes of "
+        "town-a in normal traffic, deterministic policy (`services/learning.py`).",
+        "",
+        "![learning curve](learning_curve.png)",
+        "",
+        "| policy | env steps | updates | RC | CR | AS [km/h] | meets the goal | episode ends |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for p in [*points, final]:
+        lines.append(
+            f"| {p.get('label', 'checkpoint')} | {p['env_steps']} | {p['updates']} | {p['RC']:.2f} "
+            f"| {p['CR']:.2f} | {p['AS']:.1f} | {'yes' if drives(p) else 'no'} | "
+            + ", ".join(f"{k} {v}" for k, v in p["end_reasons"].items())
+            + " |"
+        )
+    lines += [
+        "",
+        (
+            f"The first policy that meets the goal: {first['env_steps']} env steps "
+            f"({first['updates']} updates)."
+            if first
+            else "No evaluated policy meets the goal yet."
+        ),
+        "",
+        "The final policy in both traffic kinds: [eval/results.md](eval/results.md).",
+        "",
+    ]
+    text = "\n".join(lines)
+    (art / "README.md").write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.learning", description=__doc__.split("\n")[0])
+    parser.add_argument("--run", required=True, help="a finished training folder, e.g. runs/sac-s0")
+    parser.add_argument(
+        "--every", type=int, default=20000, help="evaluate a checkpoint about every N updates"
+    )
+    parser.add_argument("--episodes", type=int, default=20, help="evaluation routes")
+    parser.add_argument("--map", default="town-a", help="the evaluation town (the training town)")
+    parser.add_argument("--out", default="reports/learning", help="where <run>/ is written")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args(argv)
+    run = Path(args.run)
+    if not finished(run):
+        print(
+            f"make learning: {run} is not a finished run (it needs summary.json and policy.bin); "
+            f"finish it with `make train RESUME={run}`",
+            file=sys.stderr,
+        )
+        return 2
+    if args.every < 1 or args.episodes < 1:
+        print("make learning: EVERY and EPISODES must be >= 1", file=sys.stderr)
+        return 2
+    art = Path(args.out) / run.name
+    config = json.loads((run / "config.json").read_text())
+    settings = config.get("settings") or {}
+    collect(
+        run,
+        art,
+        PlannedRun(settings.get("config") or "default", int(settings.get("seed", 0)), run.name),
+        args.map,
+    )
+    points = evaluate_checkpoints(run, art, args.map, args.episodes, args.every, args.workers)
+    eval_config = eval_settings([args.map], args.episodes, None)
+    if not evaluated(art, eval_config):
+        evaluate_run(art, eval_config, args.workers)
+    final_results = json.loads((art / "eval" / "results.json").read_text())["episodes"]
+    normal = [r for r in final_results if r["traffic"] == "normal"]
+    from services.metrics_table import EpisodeResult
+
+    figures = cell_metrics([EpisodeResult(**r) for r in normal])
+    summary = json.loads((art / "summary.json").read_text())
+    final = {
+        "label": "final (policy.bin)",
+        "env_steps": summary.get("env_steps", 0),
+        "updates": summary.get("updates", 0),
+        **{m: figures[m] for m in CURVE_METRICS},
+        "end_reasons": _count(r["end_reason"] for r in normal),
+    }
+    metrics = read_metrics(art / "metrics.jsonl")
+    learning_curve(
+        metrics, [*points, final], art / "learning_curve.png", f"{run.name}: learning to drive (town-a)"
+    )
+    print(report(art, points, final, args.episodes, summary.get("wall_s") or summary.get("wall_time_s")))
+    print(f"written: {art}/README.md, learning_curve.png, checkpoints.json, eval/")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
