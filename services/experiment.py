@@ -84,7 +84,32 @@ class PlannedRun:
 
 
 def plan(name: str, configs: list[str], seeds: int) -> list[PlannedRun]:
-    return [PlannedRun(c, s, f"exp-{name}-{c}-s{s}") for c in configs for s in range(seeds)]
+    """Seed-major: every configuration's seed 0 first, so that a campaign cut short by the end of a
+    session has compared all configurations on one seed before it adds seeds."""
+    return [PlannedRun(c, s, f"exp-{name}-{c}-s{s}") for s in range(seeds) for c in configs]
+
+
+def trained_steps_of(art: Path) -> int | None:
+    """The ``STEPS`` a collected run was trained with (its learner settings), if recorded."""
+    config = json.loads((art / "config.json").read_text())
+    steps = (config.get("settings") or {}).get("steps")
+    return int(steps) if steps is not None else None
+
+
+def reusable(report_dir: Path, run: PlannedRun, steps: int | None) -> Path | None:
+    """A run of the same configuration, seed and budget collected by another experiment.
+
+    Training is what costs (hours on these 2 cores); ``make experiment CONFIGS=sac,sac-bf16`` after
+    the main comparison takes its ``sac`` seeds from there instead of training them again."""
+    for art in sorted(report_dir.glob(f"*/runs/exp-*-{run.config}-s{run.seed}")):
+        if not collected(art):
+            continue
+        provenance = (
+            json.loads((art / "provenance.json").read_text()) if (art / "provenance.json").is_file() else {}
+        )
+        if provenance.get("config") == run.config and steps is not None and trained_steps_of(art) == steps:
+            return art
+    return None
 
 
 def finished(run: Path) -> bool:
@@ -605,10 +630,19 @@ def main(argv: list[str] | None = None) -> int:
     for run in planned:
         work, art = runs_dir / run.name, report_dir / name / "runs" / run.name
         changed = False
+        donor = None if collected(art) or args.report_only else reusable(report_dir, run, args.steps)
         if collected(art):
             print(f"experiment {name}: {run.name} finished before, not retrained", flush=True)
         elif args.report_only:
             continue
+        elif donor is not None:
+            print(f"experiment {name}: {run.name} reuses {donor} (same config, seed and STEPS)", flush=True)
+            shutil.copytree(donor, art, dirs_exist_ok=True)  # its evaluation too, if the settings match
+            provenance = json.loads((art / "provenance.json").read_text())
+            (art / "provenance.json").write_text(
+                json.dumps(provenance | {"reused_from": str(donor)}, indent=2) + "\n"
+            )
+            changed = True
         else:
             if not finished(work):
                 print(f"experiment {name}: training {run.name}", flush=True)

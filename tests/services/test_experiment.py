@@ -124,6 +124,15 @@ def test_make_experiment_trains_evaluates_reports_and_resumes(tmp_path: Path) ->
     assert partial.returncode == 0, partial.stdout[-4000:] + partial.stderr[-4000:]
     assert "**Runs done: 4 of 6 planned**" in report.read_text()
     assert "exp-sac-vilta-sac-s2, exp-sac-vilta-vilta-s2" in report.read_text()
+    # Another experiment over the same configs, seeds and STEPS takes those runs instead of training.
+    again = _make_experiment(env, 300, "NAME=again")
+    assert again.returncode == 0, again.stdout[-4000:] + again.stderr[-4000:]
+    assert "training" not in again.stdout and again.stdout.count(" reuses ") == 4, again.stdout[-2000:]
+    reused = tmp_path / "reports" / "again" / "runs" / "exp-again-vilta-s1"
+    assert json.loads((reused / "provenance.json").read_text())["reused_from"].endswith(
+        "exp-sac-vilta-vilta-s1"
+    )
+    assert "**Runs done: 4 of 4 planned**" in (tmp_path / "reports" / "again.md").read_text()
 
     # `make eval` on an artefact folder (policy.bin and config.json, no checkpoints), moved elsewhere.
     moved = tmp_path / "moved" / RUNS[2]
