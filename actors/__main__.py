@@ -10,7 +10,7 @@ import threading
 import torch
 
 from actors.runner import ActorSettings, run_actor
-from proto.transport import open_bus
+from proto.bus import open_bus
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -38,21 +38,13 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 import actors  # noqa: F401 - registers vilta/Town-v0
 from actors.env import episode_metrics
+from proto.bus import Bus
 from proto.chunks import ControlMessage, EpisodeSummary, TransitionChunk
 from proto.edit import EditRequest, EditResponse
 from proto.episode import EpisodeSpec
+from proto.keys import CONTROL, POLICY, SCHEDULE, drained_key, edit_key, stats_key, transitions_key
 from proto.policy import PolicyRunner, PolicySpec
 from proto.runconfig import load_run_config
-from proto.transport import (
-    CONTROL,
-    POLICY,
-    SCHEDULE,
-    Bus,
-    drained_key,
-    edit_key,
-    stats_key,
-    transitions_key,
-)
 
 BINARY_OBS = ("bev",)
 """Observation keys that hold only 0/255 (bit-packed on the wire)."""

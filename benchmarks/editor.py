@@ -31,7 +31,8 @@ import httpx
 import numpy as np
 import zenoh
 
-from proto.transport import edit_key, open_session, query_options
+from proto.keys import edit_key
+from proto.zenoh_session import open_session, query_options
 from tests.editor_service.fake_vlm import FakeVlmServer, gemini_ok
 from tests.editor_service.test_backends import make_request
 from tests.editor_service.test_vlm_backends import answer_dict

@@ -25,9 +25,11 @@ from benchmarks.sac_reference import PlainSACStep
 from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
 from learner.replay import FrameReplay
+from proto.bus import open_bus
 from proto.chunks import TransitionChunk
+from proto.keys import TRANSITIONS_ALL, transitions_key
 from proto.observation import BEV_CHANNELS
-from proto.transport import TRANSITIONS_ALL, open_bus, open_session, transitions_key
+from proto.zenoh_session import open_session
 
 TARGETS = {
     "replay_bytes_per_transition.bev": ("<=", 15_000.0),

@@ -51,7 +51,9 @@ import torch
 
 from benchmarks.learner import sac_single_process, updates_per_s
 from learner.config import LearnerSettings
-from proto.transport import STATS, ZenohBus, open_session
+from proto.bus import ZenohBus
+from proto.keys import STATS
+from proto.zenoh_session import open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 

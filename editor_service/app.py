@@ -27,8 +27,9 @@ from editor_service.service import BadRequest, parse_edit_payload, serve_edit, s
 from editor_service.settings import EditorSettings
 from editor_service.store import EditStore
 from editor_service.zenoh_link import ZenohLink
+from proto.bus import QueryHandler
 from proto.edit import SCHEMA_VERSION
-from proto.transport import QueryHandler, ZenohSettings
+from proto.zenoh_session import ZenohSettings
 
 
 class BodyLimit:

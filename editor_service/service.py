@@ -94,16 +94,21 @@ def parse_edit_payload(payload: bytes, *, limit: int) -> EditRequest:
         raise BadRequest(f"invalid EditRequest: {describe_errors(errors)}", loc=first) from None
 
 
+def check_image(request: EditRequest) -> None:
+    """:class:`BadRequest` for a request whose picture is not a PNG of the declared size."""
+    try:
+        check_png(request.bev)
+    except ValueError as err:
+        raise BadRequest(str(err), loc=("bev", "png_base64"), reason="bad_image") from None
+
+
 async def serve_edit(state: EditorState, request: EditRequest, *, transport: str) -> EditResponse:
     """Check the image, run the pipeline, count, store and log; the response (never raises for a VLM
     fault: that is a ``fallback``). :class:`BadRequest` for an image that is not a PNG or a
     ``T_base`` that cannot be executed."""
     metrics = state.metrics
     metrics.requests.labels(transport).inc()
-    try:
-        check_png(request.bev)
-    except ValueError as err:
-        raise BadRequest(str(err), loc=("bev", "png_base64"), reason="bad_image") from None
+    check_image(request)
     metrics.in_flight.inc()
     start = time.perf_counter()
     try:

@@ -62,7 +62,7 @@ class EditorSettings(BaseSettings):
     """[USD per million completion tokens] (thinking tokens included, as the providers bill them)."""
     zenoh: bool = Field(True, validation_alias="VILTA_ZENOH")
     """Serve the ``vilta/edit/**`` queryable (``VILTA_ZENOH=0``: REST only). The session's endpoints
-    come from ``ZENOH_MODE`` / ``ZENOH_CONNECT`` / ``ZENOH_LISTEN`` (``proto.transport``)."""
+    come from ``ZENOH_MODE`` / ``ZENOH_CONNECT`` / ``ZENOH_LISTEN`` (``proto.zenoh_session``)."""
     editor_id: str = Field(
         default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}",
         pattern=r"^[A-Za-z0-9_.\-]+$",

@@ -13,7 +13,7 @@ queryable (declared complete: queriers pick one best-matching editor) and the to
     await link.close(drain_s=10)   # no new queries; in-flight ones get their replies; session closed
 
 ``handler(key, payload) -> bytes`` raises ``ValueError`` for a bad payload, which becomes an error
-reply with its message (``proto.transport.AsyncQueryable``).
+reply with its message (``proto.bus.AsyncQueryable``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,9 @@ from typing import Literal
 
 import zenoh
 
-from proto.transport import EDIT_ALL, AsyncQueryable, QueryHandler, ZenohSettings, alive_key, open_session
+from proto.bus import AsyncQueryable, QueryHandler
+from proto.keys import EDIT_ALL, alive_key
+from proto.zenoh_session import ZenohSettings, open_session
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ import sys
 
 from learner.config import load_settings
 from learner.process import LearnerProcess
-from proto.transport import open_bus
+from proto.bus import open_bus
 
 
 def main() -> int:

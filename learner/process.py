@@ -37,9 +37,10 @@ from tqdm import tqdm
 
 from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
+from proto.bus import Bus
 from proto.chunks import ControlMessage, TransitionChunk
+from proto.keys import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, stats_key
 from proto.runconfig import RunConfig
-from proto.transport import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, Bus, stats_key
 
 CHECKPOINT = "checkpoints/latest.pt"
 POLICY_FILE = "policy.bin"

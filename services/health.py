@@ -21,7 +21,7 @@ import urllib.request
 
 import zenoh
 
-from proto.transport import ZenohSettings, zenoh_config
+from proto.zenoh_session import ZenohSettings, zenoh_config
 
 
 def zenoh_ok(endpoint: str | None, timeout_s: float) -> tuple[bool, str]:

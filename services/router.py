@@ -32,7 +32,7 @@ from pathlib import Path
 
 import zenoh
 
-from proto.transport import ZenohSettings, open_session, zenoh_config
+from proto.zenoh_session import ZenohSettings, open_session, zenoh_config
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 

@@ -23,10 +23,11 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from actors.episodes import random_episode, route_bounds
 from actors.town.layout import MAPS
+from proto.bus import Bus, open_bus
 from proto.chunks import ControlMessage
 from proto.episode import EpisodeSpec
+from proto.keys import CONTROL, SCHEDULE, stats_key
 from proto.runconfig import apply_section, load_run_config
-from proto.transport import CONTROL, SCHEDULE, Bus, open_bus, stats_key
 
 
 class SchedulerSettings(BaseSettings):

@@ -15,12 +15,13 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future
 
-from pydantic import ValidationError
-
 from editor_service.backends import EditorBackend
 from editor_service.pipeline import EditOutcome, run_edit
+from editor_service.service import check_image, parse_edit_payload
+from editor_service.settings import EditorSettings
+from proto.bus import Bus, Closeable
 from proto.edit import EditRequest, EditResponse
-from proto.transport import EDIT_ALL, Bus, Closeable
+from proto.keys import EDIT_ALL
 
 
 class LocalEditSource:
@@ -57,18 +58,21 @@ class LocalEditSource:
         self.close()
 
 
-def serve_edits(bus: Bus, source: LocalEditSource, timeout_s: float = 60.0) -> Closeable:
+def serve_edits(
+    bus: Bus, source: LocalEditSource, timeout_s: float = 60.0, limit: int | None = None
+) -> Closeable:
     """Answer ``vilta/edit/**`` queries on ``bus`` with the in-process pipeline (serial mode).
 
-    The same wire contract as the editor service: EditRequest JSON in, EditResponse JSON out, a
-    ``ValueError`` (an error reply) for a payload that is not a valid request.
+    The same wire contract as the editor service, refusals included: the payload is read by the
+    service's own ``parse_edit_payload`` (at most ``limit`` bytes, default ``VILTA_MAX_BODY_BYTES``)
+    and the picture checked as the service checks it; a refused request raises ``BadRequest`` (a
+    ``ValueError``), which the bus answers with the same error reply as the editor's queryable.
     """
+    limit = EditorSettings.load().max_body_bytes if limit is None else limit
 
     def handle(key: str, payload: bytes) -> bytes:
-        try:
-            request = EditRequest.model_validate_json(payload)
-        except ValidationError as err:
-            raise ValueError(f"not a valid EditRequest: {err}") from err
+        request = parse_edit_payload(payload, limit=limit)
+        check_image(request)
         return source.submit(request).result(timeout=timeout_s).model_dump_json().encode()
 
     return bus.serve(EDIT_ALL, handle)
@@ -94,10 +98,9 @@ def train_serial(
 
     from actors.runner import Actor, ActorSettings
     from editor_service.backends import make_backend
-    from editor_service.settings import EditorSettings
     from learner.config import load_settings
     from learner.process import LearnerProcess
-    from proto.transport import MemoryBus
+    from proto.bus import MemoryBus
     from services.scheduler import Schedule, SchedulerService, SchedulerSettings
 
     bus = MemoryBus()

@@ -11,9 +11,10 @@ import pytest
 
 from actors.runner import Actor, ActorSettings
 from editor_service.backends import make_backend
+from proto.bus import MemoryBus
 from proto.chunks import ControlMessage, TransitionChunk
+from proto.keys import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, drained_key
 from proto.policy import PolicyNet, WeightsHeader, encode_weights
-from proto.transport import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, MemoryBus, drained_key
 from services.scheduler import Schedule, SchedulerService, SchedulerSettings
 from services.serial import LocalEditSource, serve_edits
 

@@ -20,7 +20,7 @@ from schemathesis.checks import content_type_conformance, not_a_server_error, st
 
 from editor_service.app import create_app
 from editor_service.settings import EditorSettings
-from proto.transport import ZenohSettings, open_session
+from proto.zenoh_session import ZenohSettings, open_session
 from tests.editor_service.server import serve
 from tests.editor_service.test_zenoh import _free_port, _wait
 

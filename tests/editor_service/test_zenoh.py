@@ -19,9 +19,13 @@ import pytest
 import zenoh
 
 from editor_service.app import create_app
+from editor_service.backends import make_backend
 from editor_service.settings import EditorSettings
+from proto.bus import MemoryBus
 from proto.edit import EditResponse
-from proto.transport import ZenohSettings, alive_key, edit_key, open_session, query_options
+from proto.keys import alive_key, edit_key
+from proto.zenoh_session import ZenohSettings, open_session, query_options
+from services.serial import LocalEditSource, serve_edits
 from tests.editor_service.server import serve
 from tests.editor_service.test_backends import make_request
 
@@ -194,6 +198,12 @@ def test_bad_payloads_get_an_error_reply_that_names_the_problem(
     for word in words:
         assert word in detail, detail
     assert "vilta_requests_rejected_total" in http.get("/metrics").text
+    # serial mode (the pipeline on the in-memory bus) refuses the same payload with the same reply
+    bus = MemoryBus()
+    with LocalEditSource(make_backend("scripted")) as source:
+        serve_edits(bus, source)
+        [serial] = bus.query(edit_key("test-actor"), payload, timeout_s=QUERY_TIMEOUT_S)
+    assert not serial.ok and serial.payload.decode() == replies.errors[0]
 
 
 def test_a_payload_over_the_limit_gets_an_error_reply(router: int) -> None:

@@ -8,10 +8,11 @@ import threading
 from pathlib import Path
 
 from learner.process import LearnerProcess
+from proto.bus import MemoryBus
 from proto.chunks import ControlMessage, TransitionChunk
+from proto.keys import CONTROL, POLICY, drained_key, transitions_key
 from proto.policy import decode_weights
 from proto.runconfig import RunConfig
-from proto.transport import CONTROL, POLICY, MemoryBus, drained_key, transitions_key
 from tests.learner.conftest import small_settings
 
 

@@ -23,7 +23,7 @@ import yaml
 import zenoh
 from pydantic import SecretStr
 
-from proto.transport import open_session
+from proto.zenoh_session import open_session
 from services.router import config_from_file
 from services.up import ComposeError, load_project
 

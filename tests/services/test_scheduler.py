@@ -6,9 +6,10 @@ import json
 
 import pytest
 
+from proto.bus import MemoryBus
 from proto.chunks import ControlMessage
 from proto.episode import EpisodeSpec
-from proto.transport import CONTROL, SCHEDULE, MemoryBus
+from proto.keys import CONTROL, SCHEDULE
 from services.scheduler import Schedule, SchedulerService, SchedulerSettings
 
 

@@ -1,7 +1,9 @@
-"""The transport helper: settings, key matching, and the Bus over a real Zenoh router and in memory."""
+"""The Bus over a real Zenoh router and in memory: the same behaviour, reply for reply."""
 
 from __future__ import annotations
 
+import asyncio
+import json
 import socket
 import threading
 import time
@@ -9,14 +11,8 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from proto.transport import (
-    Bus,
-    MemoryBus,
-    ZenohSettings,
-    key_matches,
-    open_bus,
-    open_session,
-)
+from proto.bus import AsyncQueryable, Bus, MemoryBus, Reply, ZenohBus, open_bus
+from proto.zenoh_session import open_session
 
 
 def free_port() -> int:
@@ -57,39 +53,6 @@ def buses(request, router_endpoint: str) -> Iterator[tuple[Bus, Bus]]:
     yield a, b
     a.close()
     b.close()
-
-
-def test_settings_split_comma_lists_and_reject_endpoints_without_protocol(monkeypatch) -> None:
-    monkeypatch.setenv("ZENOH_CONNECT", "tcp/a:1, tcp/b:2")
-    monkeypatch.setenv("ZENOH_LISTEN", "")
-    settings = ZenohSettings()
-    assert settings.connect == ["tcp/a:1", "tcp/b:2"]
-    assert settings.listen == []
-    monkeypatch.setenv("ZENOH_CONNECT", "router:7447")
-    with pytest.raises(ValueError, match="needs a protocol"):
-        ZenohSettings()
-
-
-def test_password_never_prints(monkeypatch) -> None:
-    monkeypatch.setenv("ZENOH_PASSWORD", "hunter2")
-    assert "hunter2" not in repr(ZenohSettings())
-
-
-@pytest.mark.parametrize(
-    ("expr", "key", "expected"),
-    [
-        ("vilta/edit/**", "vilta/edit/3", True),
-        ("vilta/edit/**", "vilta/edit/a/b", True),
-        ("vilta/edit/**", "vilta/edit", True),
-        ("vilta/transitions/*", "vilta/transitions/7", True),
-        ("vilta/transitions/*", "vilta/transitions/7/x", False),
-        ("vilta/policy", "vilta/policy", True),
-        ("vilta/policy", "vilta/policyx", False),
-        ("vilta/*/x", "vilta/a/y", False),
-    ],
-)
-def test_key_matches(expr: str, key: str, expected: bool) -> None:
-    assert key_matches(expr, key) is expected
 
 
 def test_put_reaches_subscriber_in_order(buses: tuple[Bus, Bus]) -> None:
@@ -161,3 +124,68 @@ def test_a_client_reconnects_after_the_router_restarts() -> None:
     a.close()
     b.close()
     router.close()
+
+
+def _bad_request(key: str, payload: bytes) -> bytes:
+    raise ValueError(f"payload {payload!r} is not a request")
+
+
+def _bug(key: str, payload: bytes) -> bytes:
+    return {"a": 1}[payload.decode()]  # KeyError: a bug in the handler, not a bad request
+
+
+def _not_bytes(key: str, payload: bytes) -> bytes:
+    return payload.decode()  # type: ignore[return-value]  # str, not bytes
+
+
+def _echo(key: str, payload: bytes) -> bytes:
+    return key.encode() + b":" + payload
+
+
+HANDLERS = {"bad-request": _bad_request, "bug": _bug, "not-bytes": _not_bytes, "ok": _echo}
+EXPECTED = {
+    "bad-request": Reply(False, b'{"detail": "payload b\'x\' is not a request"}'),
+    "bug": Reply(False, b'{"detail": "internal error: KeyError: \'x\'"}'),
+    "not-bytes": Reply(
+        False, b'{"detail": "internal error: TypeError: the handler returned str, not bytes"}'
+    ),
+    "ok": Reply(True, b"vilta/schedule:x"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HANDLERS))
+def test_every_query_path_answers_a_query_alike(router_endpoint: str, case: str) -> None:
+    """The same query against ZenohBus.serve, MemoryBus and AsyncQueryable: the very same reply, so
+    serial mode answers a bad request (or a broken handler) exactly as a distributed run does."""
+    handler = HANDLERS[case]
+    memory = MemoryBus()
+    memory.serve("vilta/schedule", handler)
+    replies = {"memory": memory.query("vilta/schedule", b"x", timeout_s=10.0)}
+
+    server, client = zenoh_pair(router_endpoint)
+    try:
+        serving = server.serve("vilta/schedule", handler)
+        time.sleep(0.3)  # let the queryable propagate through the router
+        replies["zenoh"] = client.query("vilta/schedule", b"x", timeout_s=10.0)
+        serving.close()
+
+        async def async_handler(key: str, payload: bytes) -> bytes:
+            return handler(key, payload)
+
+        loop = asyncio.new_event_loop()
+        thread = threading.Thread(target=loop.run_forever, daemon=True)
+        thread.start()
+        assert isinstance(server, ZenohBus)
+        queryable = AsyncQueryable(server.session, "vilta/schedule", async_handler, loop=loop)
+        time.sleep(0.3)
+        replies["async"] = client.query("vilta/schedule", b"x", timeout_s=10.0)
+        queryable.close()
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout=5)
+        loop.close()
+    finally:
+        server.close()
+        client.close()
+    assert replies == {path: [EXPECTED[case]] for path in ("memory", "zenoh", "async")}
+    if not EXPECTED[case].ok:
+        json.loads(EXPECTED[case].payload)  # error replies are JSON, as REST errors are
