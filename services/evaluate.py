@@ -38,6 +38,10 @@ from services.metrics_table import DEFINITIONS, TOTAL_DEFINITION, EpisodeResult,
 EVAL_SEED = 20260101
 """Fixes the evaluation routes; never used in training (the scheduler draws from ``[SEED, k]``)."""
 TRAFFIC = ("normal", "challenging")
+EVAL_ENV: dict[str, Any] = {"offroute_max_m": 0.0}
+"""Env settings of every evaluation episode. VLM-RL ends a *training* episode 3 m off the lane centre
+("off-track", its ``not env.eval``) but lets an evaluation episode go on until it crashes, leaves the
+road, arrives or times out; so do we (``offroute_max_m`` 0 = never)."""
 
 
 @dataclass(frozen=True)
@@ -143,7 +147,7 @@ def run_episode(task: EpisodeTask) -> EpisodeResult:
 
     torch.set_num_threads(1)
     model, spec = task.model, task.spec
-    config = {**task.env, **model.env, "obs": model.spec.obs_type, "map": spec.map}
+    config = {**EVAL_ENV, **task.env, **model.env, "obs": model.spec.obs_type, "map": spec.map}
     env = gymnasium.make("vilta/Town-v0", config=config, disable_env_checker=True)
     source = _edit_source() if spec.kind == "challenging" else None
     env.unwrapped.edit_source = source
@@ -314,6 +318,7 @@ def eval_settings(maps: list[str], episodes: int, duration_s: float | None) -> d
         "episodes": episodes,
         "duration_s": duration_s,
         "eval_seed": EVAL_SEED,
+        "env": EVAL_ENV,
         "editor_backend": EditorSettings.load().backend,
     }
 

@@ -187,6 +187,37 @@ def test_evaluation_is_reproducible_and_writes_its_files(tmp_path: Path) -> None
     assert len(data["episodes"]) == 2 and "CPM" in data["definitions"]
 
 
+def test_evaluation_episodes_are_not_cut_off_track_as_training_ones_are(tmp_path: Path) -> None:
+    """VLM-RL ends a training episode 3 m off the lane centre, never an evaluation one."""
+    import gymnasium
+    import torch
+
+    import actors  # noqa: F401 - registers the env
+
+    run = make_run(tmp_path / "run")
+    net = PolicyNet(PolicySpec(obs_type="vector", vector_dim=77))
+    with torch.no_grad():  # a policy that steers hard left and drives on, whatever it sees
+        for p in net.parameters():
+            p.zero_()
+        net.mlp[-1].bias[:2] = torch.tensor([3.0, 1.0])
+    spec = PolicySpec(obs_type="vector", vector_dim=77)
+    header = WeightsHeader(version=3, learning=True, layout_hash=spec.layout_hash, spec=spec)
+    (run / "policy.bin").write_bytes(encode_weights(net, header))
+    episode = [
+        r for r in evaluate([str(run)], ["town-a"], 1, workers=1, progress=False) if r.traffic == "normal"
+    ]
+    assert episode[0].end_reason in ("off_road", "collision", "time_limit")  # not off_route
+
+    env = gymnasium.make("vilta/Town-v0", config={"map": "town-a"}, disable_env_checker=True)
+    env.reset(seed=0, options={"episode": eval_episodes("town-a", 1)[0]})
+    info: dict = {}
+    for _ in range(200):
+        _, _, terminated, truncated, info = env.step([1.0, 1.0])
+        if terminated or truncated:
+            break
+    assert info["end_reason"] == "off_route"  # the training env's default ends it there
+
+
 def test_bad_input_is_refused_before_any_episode(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="does not exist"):
         evaluate([str(tmp_path / "nope")], ["town-a"], 1)
