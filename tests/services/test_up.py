@@ -1,4 +1,5 @@
-"""services.up: compose interpolation, .env files, dependency order, hostnames, and real local runs.
+"""services.up: compose interpolation, .env files, dependency order, hostnames, refusals of what the
+project's compose files do not use, and real local runs.
 
 The real runs launch ``python -m services.up`` on small compose files in ``tmp_path`` whose commands
 are tiny Python scripts, so they exercise processes, signals and restarts without the VILTA services.
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -165,6 +167,11 @@ def write_compose(directory: Path, services: dict, **top: object) -> Path:
     return path
 
 
+def started(*names: str) -> dict:
+    """``depends_on`` waiting for ``names`` to be started."""
+    return {name: {"condition": "service_started"} for name in names}
+
+
 def test_env_file_feeds_interpolation_and_shell_wins(tmp_path: Path) -> None:
     (tmp_path / ".env").write_text("FROM_FILE=file\nBOTH=file\nACTORS=3\n")
     path = write_compose(
@@ -200,17 +207,20 @@ def test_required_variable_fails_before_start(tmp_path: Path) -> None:
 # -- the model -------------------------------------------------------------------------------------
 
 
-def test_environment_list_and_mapping_forms(tmp_path: Path) -> None:
+def test_command_forms_and_environment_values(tmp_path: Path) -> None:
     path = write_compose(
         tmp_path,
         {
-            "a": {"command": "python a.py --x 'two words'", "environment": ["A=1", "B=x=y", "C", "D"]},
+            "a": {
+                "command": "python a.py --x 'two words'",
+                "environment": {"A": "x=y", "C": None, "D": None},
+            },
             "b": {"command": ["python", "b.py"], "environment": {"N": 3, "T": True, "S": "s"}},
         },
     )
     project = load_project(path, environ={"C": "from-env"})
     assert project.services["a"].command == ["python", "a.py", "--x", "two words"]
-    assert project.services["a"].environment == {"A": "1", "B": "x=y", "C": "from-env"}
+    assert project.services["a"].environment == {"A": "x=y", "C": "from-env"}
     assert project.services["b"].environment == {"N": "3", "T": "true", "S": "s"}
 
 
@@ -248,7 +258,7 @@ def test_hostnames_are_mapped_in_environment(tmp_path: Path) -> None:
     assert project.services["router"].environment["ZENOH_MODE"] == "router"
 
 
-def test_dependency_order_list_and_mapping(tmp_path: Path) -> None:
+def test_dependency_order(tmp_path: Path) -> None:
     path = write_compose(
         tmp_path,
         {
@@ -257,10 +267,10 @@ def test_dependency_order_list_and_mapping(tmp_path: Path) -> None:
                 "depends_on": {
                     "router": {"condition": "service_healthy"},
                     "learner": {"condition": "service_started"},
-                    "init": {"condition": "service_completed_successfully"},
+                    "init": {},
                 },
             },
-            "learner": {"command": ["true"], "depends_on": ["router"]},
+            "learner": {"command": ["true"], "depends_on": {"router": None}},
             "router": {"command": ["true"], "healthcheck": {"test": ["CMD", "true"]}},
             "init": {"command": ["true"]},
         },
@@ -270,6 +280,7 @@ def test_dependency_order_list_and_mapping(tmp_path: Path) -> None:
     assert order.index("router") < order.index("learner") < order.index("actor")
     assert order.index("init") < order.index("actor")
     assert project.services["learner"].depends_on == {"router": "service_started"}
+    assert project.services["actor"].depends_on["init"] == "service_started"
     assert select(project, ["learner"]) == ["router", "learner"]
     assert select(project, ["learner"], with_deps=False) == ["learner"]
 
@@ -279,21 +290,21 @@ def test_dependency_order_list_and_mapping(tmp_path: Path) -> None:
     [
         (
             {
-                "a": {"command": ["true"], "depends_on": ["b"]},
-                "b": {"command": ["true"], "depends_on": ["a"]},
+                "a": {"command": ["true"], "depends_on": started("b")},
+                "b": {"command": ["true"], "depends_on": started("a")},
             },
             r"dependency cycle: (a -> b -> a|b -> a -> b)",
         ),
         (
             {
-                "a": {"command": ["true"], "depends_on": ["c"]},
-                "b": {"command": ["true"], "depends_on": ["a"]},
-                "c": {"command": ["true"], "depends_on": ["b"]},
+                "a": {"command": ["true"], "depends_on": started("c")},
+                "b": {"command": ["true"], "depends_on": started("a")},
+                "c": {"command": ["true"], "depends_on": started("b")},
             },
             "dependency cycle",
         ),
-        ({"a": {"command": ["true"], "depends_on": ["a"]}}, r"dependency cycle: a -> a"),
-        ({"a": {"command": ["true"], "depends_on": ["ghost"]}}, "unknown service 'ghost'"),
+        ({"a": {"command": ["true"], "depends_on": started("a")}}, r"dependency cycle: a -> a"),
+        ({"a": {"command": ["true"], "depends_on": started("ghost")}}, "unknown service 'ghost'"),
         ({"a": {"image": "x"}}, "service 'a': no 'command'"),
         (
             {
@@ -307,15 +318,64 @@ def test_dependency_order_list_and_mapping(tmp_path: Path) -> None:
                 "a": {"command": ["true"], "depends_on": {"b": {"condition": "soon"}}},
                 "b": {"command": ["true"]},
             },
-            "unknown condition",
+            "condition 'soon' is not supported",
         ),
-        ({"a": {"command": ["true"], "restart": "sometimes"}}, "restart must be"),
+        ({"a": {"command": ["true"], "restart": "sometimes"}}, "restart 'sometimes' is not supported"),
         ({"a": {"command": ["true"], "deploy": {"replicas": "many"}}}, "replicas must be an integer"),
     ],
 )
 def test_configuration_errors(tmp_path: Path, services: dict, message: str) -> None:
     with pytest.raises(ComposeError, match=message):
         load_project(write_compose(tmp_path, services), environ={})
+
+
+@pytest.mark.parametrize(
+    ("service", "feature", "supported"),
+    [
+        ({"env_file": ".env"}, "key 'env_file'", "command, environment, deploy"),
+        ({"profiles": ["debug"]}, "key 'profiles'", "with no local meaning, build"),
+        ({"stop_grace_period": "1s"}, "key 'stop_grace_period'", "restart"),
+        ({"scale": 2}, "key 'scale'", "deploy"),
+        ({"environment": ["A=1"]}, "environment as a list", "a mapping"),
+        ({"depends_on": ["b"]}, "depends_on as a list", "service_started | service_healthy"),
+        (
+            {"depends_on": {"b": {"condition": "service_completed_successfully"}}},
+            "condition 'service_completed_successfully'",
+            "service_started, service_healthy",
+        ),
+        ({"depends_on": {"b": {"restart": True}}}, "depends_on b: 'restart'", "condition"),
+        ({"deploy": {"resources": {}}}, "deploy key 'resources'", "replicas"),
+        ({"healthcheck": {"test": "true"}}, "healthcheck.test 'true'", r"\[CMD, program"),
+        ({"healthcheck": {"test": ["CMD-SHELL", "true"]}}, "healthcheck.test", r"\[CMD, program"),
+        ({"healthcheck": {"test": ["CMD", "true"], "start_interval": "1s"}}, "'start_interval'", "retries"),
+        ({"restart": "always"}, "restart 'always'", "no, on-failure, unless-stopped"),
+        ({"restart": "on-failure:3"}, "restart 'on-failure:3'", "no, on-failure, unless-stopped"),
+    ],
+)
+def test_features_the_compose_files_do_not_use_are_refused_by_name(
+    tmp_path: Path, service: dict, feature: str, supported: str
+) -> None:
+    services = {"a": {"command": ["true"], **service}, "b": {"command": ["true"]}}
+    with pytest.raises(ComposeError) as error:
+        load_project(write_compose(tmp_path, services), environ={})
+    message = str(error.value)
+    assert message.startswith("service 'a': "), message
+    assert re.search(f"{feature}.* is not supported by services.up", message), message
+    assert re.search(f"supported: .*{supported}", message), message
+
+
+def test_unknown_top_level_keys_are_refused(tmp_path: Path) -> None:
+    path = write_compose(tmp_path, {"a": {"command": ["true"]}}, volumes={"data": {}}, **{"x-anchor": {}})
+    with pytest.raises(ComposeError, match=r"top-level key 'volumes' is not supported.*x-\* fields"):
+        load_project(path, environ={})
+
+
+@pytest.mark.parametrize("compose", ["docker-compose.yml", "docker-compose.actors.yml"])
+def test_the_project_compose_files_use_only_what_the_launcher_supports(compose: str) -> None:
+    """Every key of the project's own files is honoured or Docker-only (this is what SUPPORTED is for)."""
+    environ = {"ZENOH_CONNECT": "tcp/10.0.0.5:7447", "ZENOH_ACTOR_PASSWORD": "pw"}
+    project = load_project(REPO / compose, env_file=None, environ=environ)
+    assert project.services["actor"].restart == "on-failure"
 
 
 def test_missing_file(tmp_path: Path) -> None:
@@ -327,16 +387,12 @@ def test_restart_policies_and_unquoted_no(tmp_path: Path) -> None:
     (tmp_path / "docker-compose.yml").write_text(
         "services:\n"
         "  a: {command: [x], restart: no}\n"
-        "  b: {command: [x], restart: on-failure:3}\n"
+        "  b: {command: [x], restart: on-failure}\n"
         "  c: {command: [x], restart: unless-stopped}\n"
+        "  d: {command: [x]}\n"
     )
     services = load_project(tmp_path / "docker-compose.yml", environ={}).services
-    assert (services["a"].restart, services["b"].restart, services["b"].max_restarts) == (
-        "no",
-        "on-failure",
-        3,
-    )
-    assert services["c"].restart == "unless-stopped"
+    assert [services[name].restart for name in "abcd"] == ["no", "on-failure", "unless-stopped", "no"]
 
 
 # -- real runs -------------------------------------------------------------------------------------
@@ -432,49 +488,48 @@ def test_dependency_order_waits_for_healthcheck(tmp_path: Path) -> None:
     assert "slow is healthy" in result.stdout
 
 
-def test_completed_successfully_gates_and_replicas_get_an_index(tmp_path: Path) -> None:
-    script(tmp_path, "init.py", "open('init.done', 'w').write('ok')\n")
+def test_replicas_get_an_index(tmp_path: Path) -> None:
     script(
         tmp_path,
         "worker.py",
         """\
-        import os, pathlib, sys
-        print(f"replica={os.environ['VILTA_REPLICA']} init={pathlib.Path('init.done').exists()}", flush=True)
+        import os, sys
+        print(f"replica={os.environ['VILTA_REPLICA']}", flush=True)
         sys.exit(3)
         """,
     )
     compose = write_compose(
-        tmp_path,
-        {
-            "init": {"command": ["python", "init.py"]},
-            "worker": {
-                "command": ["python", "worker.py"],
-                "deploy": {"replicas": 2},
-                "depends_on": {"init": {"condition": "service_completed_successfully"}},
-            },
-        },
+        tmp_path, {"worker": {"command": ["python", "worker.py"], "deploy": {"replicas": 2}}}
     )
     result = up(compose, "--exit-code-from", "worker")
     assert result.returncode == 3, result.stdout + result.stderr
-    assert "worker.1 | replica=1 init=True" in result.stdout
-    assert "worker.2 | replica=2 init=True" in result.stdout
+    assert "worker.1 | replica=1" in result.stdout
+    assert "worker.2 | replica=2" in result.stdout
 
 
-def test_failed_dependency_stops_the_run(tmp_path: Path) -> None:
+def test_an_unhealthy_dependency_stops_the_run(tmp_path: Path) -> None:
     script(tmp_path, "after.py", "open('after.ran', 'w').write('no')\n")
     compose = write_compose(
         tmp_path,
         {
-            "init": {"command": ["python", "-c", "raise SystemExit(4)"]},
+            "sick": {
+                "command": ["python", "-c", "import time; time.sleep(600)"],
+                "healthcheck": {
+                    "test": ["CMD", "python", "-c", "raise SystemExit(1)"],
+                    "interval": "100ms",
+                    "retries": 2,
+                },
+            },
             "after": {
                 "command": ["python", "after.py"],
-                "depends_on": {"init": {"condition": "service_completed_successfully"}},
+                "depends_on": {"sick": {"condition": "service_healthy"}},
             },
         },
     )
     result = up(compose)
-    assert result.returncode == 1
-    assert "dependency failed: init exited with code 4" in result.stdout
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "sick is unhealthy after 2 failed checks" in result.stdout
+    assert "dependency failed: sick is unhealthy" in result.stdout
     assert not (tmp_path / "after.ran").exists()
 
 
@@ -507,7 +562,7 @@ def test_crashing_service_is_restarted(tmp_path: Path) -> None:
         tmp_path,
         {
             "crash": {"command": ["python", "crash.py"], "restart": "on-failure"},
-            "watch": {"command": ["python", "watch.py"], "depends_on": ["crash"]},
+            "watch": {"command": ["python", "watch.py"], "depends_on": started("crash")},
         },
     )
     result = up(compose, "--exit-code-from", "watch")
@@ -539,8 +594,8 @@ def test_config_errors_start_nothing(tmp_path: Path) -> None:
         tmp_path,
         {
             "a": {"command": ["python", "a.py"]},
-            "b": {"command": ["true"], "depends_on": ["c"]},
-            "c": {"command": ["true"], "depends_on": ["b"]},
+            "b": {"command": ["true"], "depends_on": started("c")},
+            "c": {"command": ["true"], "depends_on": started("b")},
         },
     )
     result = up(compose)
@@ -578,13 +633,12 @@ def test_sigint_stops_every_process_and_leaves_no_orphans(tmp_path: Path) -> Non
             "stubborn": {
                 "command": ["python", "sleeper.py"],
                 "environment": {"NAME": "stubborn", "STUBBORN": "1"},
-                "stop_grace_period": "1s",
-                "restart": "always",
+                "restart": "on-failure",
             },
         },
     )
     launcher = subprocess.Popen(
-        [sys.executable, "-m", "services.up", "-f", str(compose)],
+        [sys.executable, "-m", "services.up", "-f", str(compose), "--timeout", "1"],
         cwd=REPO,
         env={**os.environ, "NO_COLOR": "1"},
         stdout=subprocess.PIPE,
