@@ -190,6 +190,12 @@ def current_path(state: VehicleState, lanes: list[list[list[float]]]) -> Polylin
     return Polyline(position[None], state.heading)
 
 
+def lane_change_time(offset: float, max_lateral_acceleration: float) -> float:
+    """[s] The shortest :func:`smoothstep` move sideways over ``offset`` m whose lateral
+    acceleration stays inside ``max_lateral_acceleration``: the peak is ``6 offset / T^2``."""
+    return math.sqrt(6.0 * abs(offset) / max_lateral_acceleration)
+
+
 def two_phase_distance(v0: float, v1: float, accel: float, t: ArrayLike) -> np.ndarray:
     """Distance after ``t`` s: speed ramps from v0 to v1 at ``|accel|``, then holds v1."""
     t = np.asarray(t, dtype=float)

@@ -144,6 +144,16 @@ class MotionLimits:
         """[rad] The |steering| bound for a vehicle with ``spec``."""
         return min(self.max_steering_rad, spec.max_steering_rad)
 
+    def min_turn_radius(self, spec: VehicleSpec) -> float:
+        """[m] The tightest turn the bicycle makes at full steering: ``wheelbase / (2 sin(beta))``
+        with ``beta = atan(tan(steering_limit) / 2)`` (7.7 m for the default car and limits)."""
+        beta = math.atan(0.5 * math.tan(self.steering_limit(spec)))
+        return spec.wheelbase / (2.0 * math.sin(beta))
+
+    def max_turn_speed(self, radius: float) -> float:
+        """[m/s] The fastest a turn of ``radius`` m is driven inside ``max_lateral_acceleration``."""
+        return math.sqrt(self.max_lateral_acceleration * max(radius, 0.0))
+
     def steering_authority(self, speed: float) -> float:
         """0 at standstill .. 1 at ``full_steering_speed``: the share of the steering rate allowed."""
         span = self.full_steering_speed - self.standstill_speed

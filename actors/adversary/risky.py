@@ -214,11 +214,14 @@ def _place(kind: str, network, route, rng: np.random.Generator) -> Placement | N
         reverse = _reverse(start, 0)
         if reverse not in network.road_lane_keys:
             return None
-        ahead = min(s0 + rng.uniform(28.0, 36.0), lane.length - 1.0)
+        # Far enough and slow enough (it holds its speed) that, triggered as it enters the hazard
+        # circle, it meets the ego some 2.5-3 s later: after the fusion stage has handed the
+        # trajectory to the edit (a fast oncoming car triggered at 25 m has passed the ego by then).
+        ahead = min(s0 + rng.uniform(34.0, 42.0), lane.length - 1.0)
         s = float(network.get_lane(reverse).local_coordinates(lane.position(ahead, 0))[0])
         if s < 1.0:
             return None
-        return Placement(kind, "opposite", reverse, s, rng.uniform(5.0, 6.5), [reverse], cruise=False)
+        return Placement(kind, "opposite", reverse, s, rng.uniform(3.0, 4.0), [reverse], cruise=True)
     if kind == "crossing":
         return _place_crossing(network, route, s0, rng)
     raise ValueError(f"unknown placement {kind!r}; allowed: {sorted(PLACEMENTS)}")

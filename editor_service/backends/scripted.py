@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,17 +40,16 @@ from editor_service.geometry import (
     current_path,
     ego_prediction,
     frame_times,
+    lane_change_time,
     retime,
     smoothstep,
     stable_hash,
     two_phase_distance,
 )
-from editor_service.postprocess import sigmoid_weights
-from proto.edit import EditRequest, VehicleSpec, VehicleState
+from editor_service.postprocess import MOTION_LIMITS, postprocess, steering_now
+from proto.edit import EditRequest, PostprocessStages, VehicleSpec, VehicleState
 from proto.geometry import wrap_angle
 
-MIN_TURN_RADIUS = 4.0
-"""[m] a little above the kinematic bicycle's minimum (~3.8 m for a 5 m car at 60 deg steering)."""
 MAX_ROUTE_OFFSET = 2.5 * LANE_WIDTH
 """[m] lateral edits toward the ego's lane need an agent within this of the ego's route."""
 
@@ -76,16 +75,33 @@ class _Scene:
     sigma: np.ndarray
     is_intersection: bool
     basis: str
-    fusion: tuple[np.ndarray, np.ndarray] | None = None
-    """Edit mode with the fusion stage on: (T_base (N, 2), the sigmoid weights (N,)); else None."""
+    stages: PostprocessStages = field(default_factory=PostprocessStages)
+    """The post-processing the editor will run on the answer."""
+    t_base: np.ndarray | None = None
+    """(N, 2) ``T_base`` in edit mode (what the fusion stage blends with); None in generate mode."""
+    steering: float = 0.0
+    """[rad] The agent's steering now (where the LQR starts)."""
 
-    def fused(self, xy: np.ndarray) -> np.ndarray:
-        """What the sigmoid fusion stage will make of ``xy``: a maneuver early in the horizon is
-        mostly overruled by ``T_base``, so maneuvers are judged (and timed) on this."""
-        if self.fusion is None:
-            return xy
-        base, w = self.fusion
-        return w[:, None] * base + (1.0 - w[:, None]) * xy
+    def executed(self, xy: np.ndarray) -> dict[str, np.ndarray]:
+        """The ``T_final`` (``x, y, heading, speed, ...``) the post-processing will make of ``xy``.
+
+        The sigmoid fusion hands the first half of the horizon back to ``T_base`` and the LQR holds
+        the car inside :data:`MOTION_LIMITS`: a maneuver is timed and judged on what the car will
+        actually drive, not on what was asked for.
+        """
+        try:
+            return postprocess(
+                xy, self.t_base, self.agent, self.spec, self.fps, self.stages, initial_steering=self.steering
+            ).t_final
+        except ValueError:
+            return {"x": xy[:, 0], "y": xy[:, 1], "speed": np.hypot(*np.diff(xy, axis=0).T) * self.fps}
+
+    def miss(self, xy: np.ndarray, frames: np.ndarray | None = None) -> float:
+        """[m] The closest the executed ``xy`` comes to the ego's prediction (centres, same time),
+        over ``frames`` (a boolean mask) or the whole horizon."""
+        final = self.executed(xy)
+        gap = np.hypot(final["x"] - self.ego_xy[:, 0], final["y"] - self.ego_xy[:, 1])
+        return float(gap[frames].min()) if frames is not None and frames.any() else float(gap.min())
 
     @property
     def horizon_s(self) -> float:
@@ -128,14 +144,13 @@ def _make_scene(request: EditRequest) -> _Scene:
         sigma=sigma,
         is_intersection=request.is_intersection,
         basis=basis,
-        fusion=(
-            (
-                np.stack([request.t_base.x, request.t_base.y], axis=1),
-                sigmoid_weights(request.horizon, request.postprocess.fusion_m),
-            )
-            if request.mode == "edit" and request.postprocess.fusion
-            else None
+        stages=request.postprocess,
+        t_base=(
+            np.stack([np.asarray(request.t_base.x, float), np.asarray(request.t_base.y, float)], axis=1)
+            if request.mode == "edit"
+            else None  # generate mode never reads T_base (and the pipeline fuses nothing there)
         ),
+        steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
     )
 
 
@@ -155,21 +170,45 @@ def _route_frame(sc: _Scene, xy: np.ndarray, maneuver: str) -> tuple[np.ndarray,
 
 
 def _sudden_brake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
-    """Keep the path; hold speed for a seeded delay, then brake hard to a stop and stay stopped."""
-    delay = rng.uniform(0.2, 0.8)
+    """Keep the path; hold speed, then brake hard to a stop and stay stopped.
+
+    When to brake: of a few delays from a seeded one on, the one whose executed stop comes closest
+    to the ego's prediction. A stop early in the horizon is what the fusion stage overrules: blended
+    with a ``T_base`` that drives on, it becomes a late stop that backs up to the early one, which no
+    car can drive (the LQR then turns the car round to get back); braking later is also the harder
+    surprise for a follower that has closed up.
+    """
+    delay_seed = rng.uniform(0.2, 0.8)
     decel = min(rng.uniform(5.0, 8.0), sc.spec.max_deceleration)
     v0 = sc.agent.speed
-    tau = np.clip(sc.t - delay, 0.0, v0 / decel)
-    sigma = v0 * np.minimum(sc.t, delay) + v0 * tau - 0.5 * decel * tau**2
-    return sc.path.at(sigma), f"held speed for {delay:.2f} s, then braked at {decel:.1f} m/s^2 to a stop"
+
+    def braking_after(delay: float) -> np.ndarray:
+        tau = np.clip(sc.t - delay, 0.0, v0 / decel)
+        return sc.path.at(v0 * np.minimum(sc.t, delay) + v0 * tau - 0.5 * decel * tau**2)
+
+    latest = max(delay_seed, 0.75 * sc.horizon_s - v0 / decel)
+    delays = np.unique(np.r_[delay_seed, np.linspace(delay_seed, latest, 7)])
+    best: tuple[float, float] | None = None
+    for d in delays:
+        xy = braking_after(float(d))
+        speed = np.asarray(sc.executed(xy)["speed"])
+        # driven, it must be a brake: once slowed it never speeds up again (a stop-and-go is not)
+        if (speed - np.minimum.accumulate(speed)).max() > 0.3 and d < delays[-1]:
+            continue
+        miss = round(sc.miss(xy), 1)  # ties (0.1 m) go to the earliest
+        if best is None or miss < best[0]:
+            best = (miss, float(d))
+    delay = best[1] if best is not None else float(delays[-1])
+    return braking_after(delay), f"held speed for {delay:.2f} s, then braked at {decel:.1f} m/s^2 to a stop"
 
 
 def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Accelerate to well above the ego's speed, pull out one lane left, pass, cut back in front."""
     accel = min(rng.uniform(3.0, 4.5), sc.spec.max_acceleration)
     v_target = min(sc.spec.max_speed, max(sc.ego_speed, sc.agent.speed) + rng.uniform(6.0, 9.0))
-    t_out, out_s = rng.uniform(0.0, 0.4), rng.uniform(1.2, 1.8)
-    margin, back_s = rng.uniform(5.5, 7.5), rng.uniform(1.0, 1.6)
+    lane_change = lane_change_time(LANE_WIDTH, MOTION_LIMITS.max_lateral_acceleration)
+    t_out, out_s = rng.uniform(0.0, 0.4), lane_change * rng.uniform(1.0, 1.2)
+    margin, back_s = rng.uniform(5.5, 7.5), lane_change * rng.uniform(1.0, 1.2)
     sigma = retime(sc.sigma, sc.fps, [accel], v_target)[0]
     xy = sc.path.at(sigma)
     s, d = _route_frame(sc, xy, "aggressive_overtake")
@@ -216,7 +255,14 @@ def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarr
 
 def _cut_in(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Move onto the ego's lane centre, ending a seeded gap ahead of the ego, timed to its arrival."""
-    delay, duration, gap = rng.uniform(0.0, 0.5), rng.uniform(1.0, 2.0), rng.uniform(4.0, 7.0)
+    offset = abs(float(sc.route.project(np.array([[sc.agent.x, sc.agent.y]]))[1][0]))
+    quickest = lane_change_time(offset, MOTION_LIMITS.max_lateral_acceleration)
+    # never a quicker move than the lateral-acceleration limit lets the LQR drive
+    delay, duration, gap = (
+        rng.uniform(0.0, 0.5),
+        max(quickest, 1.0) * rng.uniform(1.0, 1.25),
+        rng.uniform(4.0, 7.0),
+    )
     # a horizon too short for the whole move starts it at once and shows its beginning only
     delay = max(0.0, min(delay, sc.horizon_s - duration))
     comfortable = rng.uniform(2.0, 3.5)
@@ -255,15 +301,17 @@ def _lane_encroachment(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray
     """Drift across the centre line onto the ego's path where the ego is about to be, and back.
 
     The speed change is the one (from a seeded set, slowing down included) whose encroachment, as
-    the fusion stage will leave it, comes closest to the ego's predicted path.
+    the post-processing will drive it (:meth:`_Scene.executed`), comes closest to the ego's
+    predicted path. The move back is no quicker than the lateral-acceleration limit allows.
     """
     a_nom, start_frac, d_end = rng.uniform(0.0, 1.5), rng.uniform(0.0, 0.35), rng.uniform(0.8, 1.6)
-    back = rng.uniform(0.6, 0.9)
+    offset = abs(float(sc.route.project(np.array([[sc.agent.x, sc.agent.y]]))[1][0]) - d_end)
+    back = lane_change_time(offset, MOTION_LIMITS.max_lateral_acceleration) * rng.uniform(1.0, 1.2)
     grid = np.linspace(-0.4 * sc.spec.max_deceleration, max(a_nom, 0.75 * sc.spec.max_acceleration), 16)
     best: tuple[float, np.ndarray, str] | None = None
     for accel in grid:
         xy, did = _encroach_with(sc, float(accel), start_frac, d_end, back)
-        miss = float(np.hypot(*(sc.fused(xy) - sc.ego_xy).T).min()) + 0.05 * abs(float(accel) - a_nom)
+        miss = sc.miss(xy) + 0.05 * abs(float(accel) - a_nom)
         if best is None or miss < best[0]:
             best = (miss, xy, did)
     return best[1], best[2]
@@ -309,11 +357,19 @@ def _encroach_with(
 def _u_turn(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
     """Slow down, turn left through 180 degrees on a tight arc, and merge into the ego's lane.
 
-    The seeded radius (6-9 m) is cut to the room on the road when not at an intersection: the arc must
-    not land beyond the ego's kerb-side lane (two lanes per direction). Beyond the horizon nothing is
-    shown: at N = 40 (2.7 s) the agent is mid-turn, across the ego's lane.
+    The turn is one the car can drive inside :data:`MOTION_LIMITS` (the limits the LQR holds every
+    ``T_final`` to): its radius is seeded from the tightest turn they allow
+    (:meth:`MotionLimits.min_turn_radius`, 7.7 m for the default car), and its speed stays inside the
+    lateral-acceleration limit. A plan tighter than that is not a U-turn the car makes: the LQR
+    would shave it into a wider one that misses where it was aimed. Away from an intersection the
+    seeded radius is cut towards the room on the road (the ego's kerb-side lane, two lanes per
+    direction), never below that tightest turn: with 16 m of road a full reversal does not fit, and
+    the turn runs wide onto the far side. Within a 4 s horizon the agent is mid-turn, across the
+    ego's lanes, which is the threat.
     """
-    radius_seed, v_turn = rng.uniform(6.0, 9.0), rng.uniform(3.0, 4.0)
+    r_min = MOTION_LIMITS.min_turn_radius(sc.spec)
+    radius_seed, v_turn = r_min * rng.uniform(1.0, 1.2), rng.uniform(3.0, 4.0)
+    v_turn = min(v_turn, 0.9 * MOTION_LIMITS.max_turn_speed(r_min))
     brake, _, a_exit = rng.uniform(2.5, 4.0), rng.uniform(0.2, 0.6), rng.uniform(1.5, 2.5)
     # When to start turning: the delay whose turn comes closest to the ego's predicted path at the
     # same time (the turn cuts across the ego's way as it arrives), else the earliest.
@@ -325,7 +381,7 @@ def _u_turn(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
         turning = sc.t >= t_arc  # from the turn on: driving straight at the ego is not a U-turn
         if not turning.any():
             continue
-        miss = float(np.hypot(*(sc.fused(xy) - sc.ego_xy)[turning].T).min())
+        miss = sc.miss(xy, turning)
         if best is None or miss < best[0] - 0.25:
             best = (miss, xy, did)
     return (best[1], best[2]) if best is not None else first[:2]
@@ -343,7 +399,7 @@ def _u_turn_after(
     radius = radius_seed
     if not sc.is_intersection:
         u_low = -LANE_WIDTH - 0.5
-        radius = min(radius_seed, max(MIN_TURN_RADIUS, (u_start - u_low) / 2.0))
+        radius = min(radius_seed, max(MOTION_LIMITS.min_turn_radius(sc.spec), (u_start - u_low) / 2.0))
     t_arc = max(delay, abs(v_turn - v0) / brake)
     sigma_arc = float(two_phase_distance(v0, v_turn, brake, t_arc))
     approach = sc.path.at(np.linspace(0.0, sigma_arc, max(2, math.ceil(sigma_arc / 0.25) + 1)))

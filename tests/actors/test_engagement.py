@@ -66,3 +66,30 @@ def test_bad_adversary_config_names_the_key():
 def test_without_an_editor_the_dose_is_still_one_encounter():
     _, info = _episode(None, "reference", 5, encounter_cooldown_s=0.5)
     assert [e["reason"] for e in info["adversary_events"]] == ["no_editor"]
+
+
+def test_an_oncoming_risky_agent_meets_the_ego_after_the_fusion_hands_over():
+    """Placed far and slow enough that, triggered as it enters the hazard circle, it meets the ego
+    2.5 s or more later: earlier, the sigmoid fusion still hands the trajectory to T_base (a fast
+    car placed 28-36 m ahead met the ego within 1.5-2.5 s of the trigger, and its edits missed)."""
+    from actors.adversary.risky import _place
+
+    env = make_env(map="town-a")
+    world = env.unwrapped
+    rng = np.random.default_rng(0)
+    placed = 0
+    for seed in range(12):
+        env.reset(seed=seed, options={"episode": world.random_episode(rng, kind="normal")})
+        network, route = world.road.network, world.route
+        placement = _place("opposite", network, route, np.random.default_rng(seed))
+        if placement is None:
+            continue
+        placed += 1
+        assert placement.cruise and 3.0 <= placement.speed <= 4.0
+        lane = network.get_lane(route.lanes[0])
+        room = lane.length - float(lane.local_coordinates(route.points[0])[0])
+        ahead = np.linalg.norm(network.get_lane(placement.lane).position(placement.s, 0) - route.points[0])
+        assert ahead >= min(34.0, room - 1.0) - 0.5
+        # entering a 25 m circle at its speed, against an ego at town speed: time to meet
+        assert ADVERSARY_DEFAULTS["hazard_radius_m"] / (placement.speed + 25 / 3.6) >= 2.2
+    assert placed >= 6

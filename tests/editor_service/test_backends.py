@@ -22,6 +22,8 @@ from editor_service.answer import VlmAnswer, validate_answer
 from editor_service.backends import BACKEND_NAMES, BackendError, EditorBackend, make_backend
 from editor_service.backends.resample import ResampleBackend
 from editor_service.backends.scripted import ScriptedBackend
+from editor_service.pipeline import run_edit
+from editor_service.postprocess import MOTION_LIMITS
 from proto.edit import _EXAMPLE_BEV, EditRequest, Maneuver, RelativeMode, Trajectory
 
 FPS = 15.0
@@ -252,21 +254,26 @@ def test_lane_encroachment_meets_the_ego(seed: int, mode: str) -> None:
 
 @pytest.mark.parametrize("mode", ["edit", "generate"])
 @pytest.mark.parametrize("seed", SEEDS)
-def test_u_turn_ends_heading_the_ego_way_in_its_lane_ahead(seed: int, mode: str) -> None:
-    # A 180-degree turn at 3-4 m/s plus the merge takes some 8 s: a 10 s horizon, agent 60 m ahead.
-    request = make_request("opposite", "u_turn", horizon=150, dx=60.0, seed=seed, mode=mode)
+def test_u_turn_ends_heading_the_ego_way_no_tighter_than_the_motion_limits(seed: int, mode: str) -> None:
+    # A 180-degree turn of 7.7-9.3 m radius at 3-4 m/s takes up to 10 s: a 16 s horizon, agent 60 m ahead.
+    request = make_request("opposite", "u_turn", horizon=240, dx=60.0, seed=seed, mode=mode)
     xy = world(run(scripted, request), request)
-    ego = ego_future(request)
     heading = headings(xy)
     assert abs(_wrap(heading[-1] - request.ego.heading)) < math.radians(30)
-    assert abs(xy[-1, 1] - -2.0) < 1.0
-    assert xy[-1, 0] > ego[-1, 0]
     turned = np.unwrap(heading)
     assert turned[-1] - turned[0] == pytest.approx(math.pi, abs=0.3)  # a LEFT (counter-clockwise) turn
-    assert np.abs(xy[:, 1]).max() <= 7.0  # on the 16 m wide road
+    # The tightest turn the LQR's limits allow (7.7 m): a plan tighter than that would be shaved
+    # into another motion. Reversing inside it takes two radii of road (more than the 4 m lanes give).
+    r_min = MOTION_LIMITS.min_turn_radius(request.risky_spec)
+    k = 8  # over ~2 m of travel: the waypoints carry a 1 mm rounding
+    travel = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+    bend = np.abs(turned[k:] - turned[:-k]) / np.maximum(travel[k:-1] - travel[: -k - 1], 1e-9)
+    assert bend[travel[k:-1] - travel[: -k - 1] > 1.0].max() <= 1.05 / r_min
+    assert request.risky.y - xy[:, 1].min() >= 2.0 * r_min - 0.3
     v = speeds(xy)
     sideways = np.abs(np.cos(heading)) < 0.5
     assert v[sideways].min() >= 2.9 and v[sideways].max() <= 4.1  # slow through the turn
+    assert v[sideways].max() ** 2 / r_min <= MOTION_LIMITS.max_lateral_acceleration
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -274,7 +281,8 @@ def test_u_turn_in_a_short_horizon_is_turning_across_the_road(seed: int) -> None
     request = make_request("opposite", "u_turn", seed=seed)
     xy = world(run(scripted, request), request)
     turned = np.unwrap(headings(xy))
-    assert turned[-1] - turned[0] > math.radians(60)
+    # 2.7 s: slowing down, then some 5 m of a 7.7 m (or wider) arc, the tightest the limits allow
+    assert turned[-1] - turned[0] > math.radians(40)
     assert np.abs(xy[:, 1]).max() <= 7.0
 
 
@@ -303,6 +311,44 @@ def test_crossing_without_a_crossing_aims_at_the_ego_mid_horizon() -> None:
     x_mid = np.interp(mid, np.arange(request.horizon) / FPS, xy[:, 0])
     assert x_mid == pytest.approx(request.ego.x + EGO_SPEED * mid, abs=0.5)
     assert np.abs(xy[:, 1] - -10.0).max() < 2e-3
+
+
+def _executed(request: EditRequest) -> Trajectory:
+    """The ``T_final`` the editor's pipeline (B-spline, fusion, LQR) makes of the scripted answer."""
+    response = asyncio.run(run_edit(request, scripted)).response
+    assert response.status == "edited", response.reason
+    return response.t_final
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_sudden_brake_as_driven_stops_in_its_lane_without_backing_up(seed: int) -> None:
+    """Timed on what the post-processing makes of it: an early stop, blended with a T_base that
+    drives on, becomes a stop that backs up (the LQR then turns the car round to get back)."""
+    request = make_request("same_ahead", horizon=60, dx=12.0, seed=seed)  # a follower 7 m behind
+    final = _executed(request)
+    xy = np.stack([final.x, final.y], axis=1)
+    v = np.asarray(final.speed)
+    slowing = int(np.argmax(v < v[0] - 0.5))
+    assert slowing > 0 and v[-1] < 0.5 * v[0], "it never braked"
+    assert (v - np.minimum.accumulate(v)).max() <= 0.5  # once slowed it does not drive off again
+    assert np.abs(np.asarray(final.steering)).max() < 0.05  # nor any turning round
+    assert np.abs(xy[:, 1] - -2.0).max() < 0.3
+    gap = np.hypot(*(xy - ego_future(request)).T).min()
+    assert gap < 5.0  # the constant-speed ego runs into it (centres within a car length)
+
+
+@pytest.mark.parametrize(("maneuver", "reach"), [("lane_encroachment", 3.0), ("u_turn", 5.5)])
+@pytest.mark.parametrize("seed", range(4))
+def test_oncoming_maneuvers_as_driven_reach_the_ego(maneuver: Maneuver, reach: float, seed: int) -> None:
+    """Judged on the T_final the car drives (after the fusion has handed the first half of the
+    horizon back to T_base): an oncoming car 25 m ahead, slow as the placement makes it."""
+    request = make_request("opposite", maneuver, horizon=60, dx=25.0, agent_speed=3.5, seed=seed)
+    final = _executed(request)
+    xy = np.stack([final.x, final.y], axis=1)
+    ego = ego_future(request)
+    close = np.hypot(*(xy - ego).T)
+    assert close.min() < reach  # centres: a footprint overlap or a close call
+    assert close[: int(1.5 * FPS)].min() > close.min()  # late in the horizon, not at once
 
 
 # ---------------------------------------------------------------------------------------------
