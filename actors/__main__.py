@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import signal
 import threading
@@ -11,9 +12,13 @@ import torch
 
 from actors.runner import ActorSettings, run_actor
 from proto.bus import open_bus
+from proto.logs import setup_logging
+
+log = logging.getLogger("actors")
 
 
 def main(argv: list[str] | None = None) -> int:
+    setup_logging()
     parser = argparse.ArgumentParser(prog="python -m actors", description=__doc__)
     parser.add_argument("--id", help="actor id (default: VILTA_ACTOR_ID, else <host>-<replica>)")
     args = parser.parse_args(argv)
@@ -27,19 +32,25 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    print(
-        f"actor {settings.actor_id}: {settings.envs_per_actor} envs, obs {settings.obs}, "
-        f"{settings.torch_threads} torch thread(s)",
-        flush=True,
+    log.info(
+        "actor %s: %s envs, obs %s, %s torch thread(s)",
+        settings.actor_id,
+        settings.envs_per_actor,
+        settings.obs,
+        settings.torch_threads,
     )
     try:
         counters = run_actor(settings, bus, stop=stop)
     finally:
         bus.close()
-    print(
-        f"actor {settings.actor_id}: {counters.steps} steps, {counters.episodes} episodes, "
-        f"{counters.chunks_sent} chunks sent, {counters.chunks_dropped} dropped, edits {counters.edits}",
-        flush=True,
+    log.info(
+        "actor %s: %s steps, %s episodes, %s chunks sent, %s dropped, edits %s",
+        settings.actor_id,
+        counters.steps,
+        counters.episodes,
+        counters.chunks_sent,
+        counters.chunks_dropped,
+        counters.edits,
     )
     return 0
 

@@ -19,11 +19,11 @@ ends the run: finish the steps in flight, flush, report ``drained`` with what wa
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 import threading
 import time
-import traceback
 import uuid
 import zlib
 from collections import deque
@@ -45,6 +45,8 @@ from proto.episode import EpisodeSpec
 from proto.keys import CONTROL, POLICY, SCHEDULE, drained_key, edit_key, stats_key, transitions_key
 from proto.policy import PolicyRunner, PolicySpec
 from proto.runconfig import load_run_config
+
+log = logging.getLogger(__name__)
 
 BINARY_OBS = ("bev",)
 """Observation keys that hold only 0/255 (bit-packed on the wire)."""
@@ -283,7 +285,7 @@ class Actor:
                 return EpisodeSpec.model_validate_json(replies[0].payload)
             if not warned:
                 why = "no scheduler on vilta/schedule" if not replies else replies[0].payload.decode()
-                print(f"actor {self.settings.actor_id}: waiting for episodes ({why})", flush=True)
+                log.info("actor %s: waiting for episodes (%s)", self.settings.actor_id, why)
                 warned = True
             time.sleep(0.2)
         raise InterruptedError("stopped while waiting for the scheduler")
@@ -296,7 +298,7 @@ class Actor:
         try:
             self.header = self.policy.load(payload)
         except ValueError as err:  # weights for another architecture: say so, keep the old ones
-            print(f"actor {self.settings.actor_id}: ignored weights: {err}", flush=True)
+            log.warning("actor %s: ignored weights: %s", self.settings.actor_id, err)
             return
 
     def _lagging(self) -> bool:
@@ -358,12 +360,13 @@ class Actor:
             if state != self._edit_state:
                 if state == "edited":
                     what = "edits resumed" if self._edit_state is not None else "first edit"
-                    print(f"actor {self.settings.actor_id}: {what}: {event['request_id']} edited", flush=True)
+                    log.info("actor %s: %s: %s edited", self.settings.actor_id, what, event["request_id"])
                 else:
-                    print(
-                        f"actor {self.settings.actor_id}: encounter {event['request_id']} fell back to "
-                        f"T_base: {event.get('reason')}",
-                        flush=True,
+                    log.warning(
+                        "actor %s: encounter %s fell back to T_base: %s",
+                        self.settings.actor_id,
+                        event["request_id"],
+                        event.get("reason"),
                     )
                 self._edit_state = state
         slot.edit_events = len(events)
@@ -371,8 +374,7 @@ class Actor:
     def _env_failed(self, slot: EnvSlot, next_episode: bool) -> None:
         self.counters.env_errors += 1
         episode = slot.episode.episode_id if slot.episode is not None else "?"
-        print(f"actor {self.settings.actor_id}: env {slot.index} failed in episode {episode}:", flush=True)
-        traceback.print_exc()
+        log.exception("actor %s: env %s failed in episode %s:", self.settings.actor_id, slot.index, episode)
         slot.actions.pop()  # the step that raised has no outcome
         slot.versions.pop()
         self._emit(slot, terminated=False, truncated=True, summary=None)  # what came before is valid

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import queue
 import signal
 import sys
@@ -41,6 +42,8 @@ from proto.bus import Bus
 from proto.chunks import ControlMessage, TransitionChunk
 from proto.keys import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, stats_key
 from proto.runconfig import RunConfig
+
+log = logging.getLogger(__name__)
 
 CHECKPOINT = "checkpoints/latest.pt"
 POLICY_FILE = "policy.bin"
@@ -90,11 +93,14 @@ class LearnerProcess:
             self.learner.restore(self.run_dir / CHECKPOINT)
             self.resumed_from = self._resume_report()
             r = self.resumed_from
-            print(
-                f"learner: resumed {s.run_id} from its checkpoint at {r['env_steps']} env steps, "
-                f"{r['updates']} updates; {r['lost_transitions']} transitions ({r['lost_chunks']} chunks) "
-                "the previous learner ingested after it are lost",
-                flush=True,
+            log.warning(
+                "learner: resumed %s from its checkpoint at %s env steps, %s updates; %s transitions "
+                "(%s chunks) the previous learner ingested after it are lost",
+                s.run_id,
+                r["env_steps"],
+                r["updates"],
+                r["lost_transitions"],
+                r["lost_chunks"],
             )
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         if not (self.run_dir / "config.json").is_file():
@@ -240,7 +246,7 @@ class LearnerProcess:
                 self.learner.ingest(chunk)
             except ValueError as err:
                 self.bad_chunks += 1  # a malformed chunk is reported, never fatal
-                print(f"learner: dropped a bad chunk: {err}", file=sys.stderr)
+                log.warning("learner: dropped a bad chunk: %s", err)
                 continue
             self.bar.update(self.learner.env_steps - before)
         return n
@@ -346,7 +352,6 @@ class LearnerProcess:
             "run_id": self.settings.run_id,
             "run_dir": str(self.run_dir),
             "stop_reason": self.stop_reason or "stopped",
-            "wall_time_s": wall_s,
             "wall_s": wall_s,
             "schedule": self.schedule_stats,
             "bad_chunks": self.bad_chunks,
@@ -363,7 +368,7 @@ class LearnerProcess:
         )
         s = summary
         print(
-            f"learner {s['run_id']}: {s['stop_reason']} after {s['wall_time_s']:.0f} s; "
+            f"learner {s['run_id']}: {s['stop_reason']} after {s['wall_s']:.0f} s; "
             f"{s['env_steps']} env steps, {s['updates']} updates, {s['versions']} versions, "
             f"{s['lost_chunks']} chunks lost; {kinds or 'no episodes'}; edits {s['edits'] or {}}; "
             f"files in {s['run_dir']}/",

@@ -30,6 +30,7 @@ from editor_service.backends import make_backend
 from editor_service.overlay import COLOURS
 from editor_service.pipeline import EditOutcome
 from proto.edit import EditRequest, Trajectory
+from proto.logs import setup_logging
 from services.serial import LocalEditSource
 
 
@@ -60,6 +61,7 @@ def overlay(raster: TownRaster, request: EditRequest, outcome: EditOutcome) -> n
 
 
 def main(argv: list[str] | None = None) -> int:
+    setup_logging()  # the editor backends' diagnostics
     parser = argparse.ArgumentParser(prog="python -m services.inspect", description=__doc__.splitlines()[0])
     parser.add_argument("--map", default="town-a", choices=sorted(MAPS))
     parser.add_argument("--seed", type=int, default=3)

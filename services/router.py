@@ -32,6 +32,7 @@ from pathlib import Path
 
 import zenoh
 
+from proto.logs import setup_logging
 from proto.zenoh_session import ZenohSettings, open_session, zenoh_config
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         help="print the effective Zenoh config as JSON and exit (checks ZENOH_CONFIG without listening)",
     )
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging()
     listen = listen_endpoints()
     config_path = os.environ.get("ZENOH_CONFIG") or None
     if args.print_config:

@@ -13,6 +13,7 @@ An actor asks with a query whose payload is ``{"actor_id": "..."}`` and gets an 
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import threading
 from typing import Annotated, Any
@@ -27,7 +28,10 @@ from proto.bus import Bus, open_bus
 from proto.chunks import ControlMessage
 from proto.episode import EpisodeSpec
 from proto.keys import CONTROL, SCHEDULE, stats_key
+from proto.logs import setup_logging
 from proto.runconfig import apply_section, load_run_config
+
+log = logging.getLogger("services.scheduler")  # also under python -m (__main__)
 
 
 class SchedulerSettings(BaseSettings):
@@ -178,16 +182,18 @@ class SchedulerService:
 
 
 def main() -> int:
+    setup_logging()
     settings = SchedulerSettings.load()
     bus = open_bus()  # waits for the router; a signal meanwhile ends the process at once
     service = SchedulerService(bus, Schedule(settings)).start()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: service.stopped.set())
-    print(
-        f"scheduler: ratio {settings.ratio} (1 challenging per {settings.ratio} normal), "
-        f"seed {settings.seed}, "
-        f"maps {','.join(settings.maps)}",
-        flush=True,
+    log.info(
+        "scheduler: ratio %s (1 challenging per %s normal), seed %s, maps %s",
+        settings.ratio,
+        settings.ratio,
+        settings.seed,
+        ",".join(settings.maps),
     )
     try:
         while not service.stopped.wait(2.0):
@@ -195,10 +201,12 @@ def main() -> int:
     finally:
         service.publish_stats()
         stats = service.schedule.stats()
-        print(
-            f"scheduler: {stats['issued']} episodes, {stats['challenging']} challenging "
-            f"({stats['challenging_share']:.1%}, target {stats['target_share']:.1%})",
-            flush=True,
+        log.info(
+            "scheduler: %s episodes, %s challenging (%.1f%%, target %.1f%%)",
+            stats["issued"],
+            stats["challenging"],
+            100 * stats["challenging_share"],
+            100 * stats["target_share"],
         )
         service.close()
         bus.close()

@@ -22,6 +22,7 @@ from editor_service.settings import EditorSettings
 from proto.bus import Bus, Closeable
 from proto.edit import EditRequest, EditResponse
 from proto.keys import EDIT_ALL
+from proto.logs import setup_logging
 
 
 class LocalEditSource:
@@ -140,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.serial", description=train_serial.__doc__)
     parser.add_argument("--actors", type=int, default=1)
     args = parser.parse_args(argv)
+    setup_logging()  # the actors' and the learner's diagnostics
     summary = train_serial(actors=args.actors)
     print(
         f"serial run: {summary['env_steps']} env steps, {summary['updates']} updates, {summary['run_dir']}/"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from pathlib import Path
@@ -112,13 +113,11 @@ def test_without_a_learner_chunks_are_held_then_the_oldest_dropped(short_config:
     scheduler.close()
 
 
-def test_actor_waits_for_the_scheduler_and_says_so(short_config: str, capsys) -> None:
+def test_actor_waits_for_the_scheduler_and_says_so(short_config: str, caplog) -> None:
+    caplog.set_level(logging.INFO, logger="actors.runner")
     bus = MemoryBus()
     actor, thread, _ = start_actor(bus, short_config)
-    seen: list[str] = []
-    assert wait_for(
-        lambda: seen.append(capsys.readouterr().out) or "waiting for episodes" in "".join(seen), 30
-    )
+    assert wait_for(lambda: "waiting for episodes (no scheduler on vilta/schedule)" in caplog.text, 30)
     actor.stop.set()
     thread.join(30)
     assert not thread.is_alive()

@@ -26,7 +26,7 @@ from tests.e2e.stack import Stack, read_jsonl, write_fault_config
 pytestmark = pytest.mark.e2e
 
 FINAL_LINE = re.compile(
-    r"\[actor\.(?P<replica>\d+)\] actor \S+: \d+ steps, \d+ episodes, (?P<sent>\d+) chunks sent"
+    r"\[actor\.(?P<replica>\d+)\] [^\n]*?actor \S+: \d+ steps, \d+ episodes, (?P<sent>\d+) chunks sent"
 )
 
 
