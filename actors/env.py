@@ -24,6 +24,7 @@ from highway_env.road.road import LaneIndex
 from actors.adversary.encounter import ADVERSARY_DEFAULTS, Adversary
 from actors.bev import Box, TownRaster, map_picture
 from actors.episodes import ROUTE_DEFAULTS, random_episode
+from actors.perception import Perception
 from actors.reward import REWARD_DEFAULTS, total_reward
 from actors.route import Route
 from actors.town.layout import MAPS
@@ -33,11 +34,9 @@ from actors.town.world import CLASS_SETS, layout_of, network_of, spawn_traffic
 from proto.edit import EditSource
 from proto.episode import EpisodeSpec
 from proto.geometry import wrap_angle
-from proto.observation import BEV_CHANNELS, NEIGHBOUR_FEATURES, OBSERVATION_DEFAULTS, vector_size
+from proto.observation import BEV_CHANNELS, OBSERVATION_DEFAULTS, vector_size
 
 OBS_TYPES = ("vector", "bev")
-VECTOR_SCALE = {"speed": 10.0, "position": 50.0, "velocity": 10.0}
-"""Normalisers of the vector observation (m/s, m, m/s)."""
 
 
 def episode_metrics(info: dict[str, Any]) -> dict[str, Any]:
@@ -224,7 +223,6 @@ class TownEnv(AbstractEnv):
         self.vehicle = ego
         spawn_traffic(self.road, classes.car, c["vehicles_count"], traffic_rng, [ego.position.copy()])
         self.raster = raster_of(c["map"], c["bev_scale_m"])
-        self._episode_layers = self.raster.episode_layers(self.route.points) if c["obs"] == "bev" else None
         self.applied_action = np.zeros(2)
         self.recent_lateral: deque[float] = deque(maxlen=int(c["stable_window_steps"]))
         self.metrics = {
@@ -233,7 +231,7 @@ class TownEnv(AbstractEnv):
             "steps": 0,
         }
         self.risky_vehicle = None  # set by the adversary (challenging episodes)
-        self._neighbourhood_key = None  # a new scene: nothing cached from the last one
+        self.perception = Perception(self)  # a new scene: nothing cached from the last one
         self.end_reason: str | None = None
         self.history: dict[int, deque[tuple[float, float, float, float]]] = {}
         self._record_history()
@@ -342,126 +340,28 @@ class TownEnv(AbstractEnv):
         self.road.vehicles.append(car)
         return car.vehicle_id
 
-    # -- perception -----------------------------------------------------------------------------
+    # -- perception (actors/perception.py) ------------------------------------------------------
     def others(self) -> list:
-        return [v for v in self.road.vehicles if v is not self.vehicle]
-
-    def _neighbourhood(self) -> tuple[list, np.ndarray, np.ndarray]:
-        """(other cars, their positions, squared distances to the ego), computed once per frame:
-        the reward, the observation and the driver all read them."""
-        key = (self.steps, len(self.road.vehicles))
-        if getattr(self, "_neighbourhood_key", None) != key:
-            others = self.others()
-            pos = np.array([v.position for v in others]).reshape(-1, 2)
-            self._neighbourhood_cache = (others, pos, np.sum((pos - self.vehicle.position) ** 2, axis=1))
-            self._neighbourhood_key = key
-        return self._neighbourhood_cache
+        return self.perception.others()
 
     def leader_gap(self) -> float | None:
-        """Bumper gap to the nearest car ahead on the route lanes within ``follow_range_m``."""
-        others, pos, d2 = self._neighbourhood()
-        if not others:
-            return None
-        rng = self.config["follow_range_m"]
-        near = np.flatnonzero(d2 < (rng + 5) ** 2)
-        if len(near) == 0:
-            return None
-        arc, dist = self.route.locate(pos[near], rng + 5)
-        best = None
-        for k, a, d in zip(near, arc, dist, strict=True):
-            if d > 2.5:
-                continue
-            gap = a - self.route.progress - (others[k].LENGTH + self.vehicle.LENGTH) / 2
-            if gap < -self.vehicle.LENGTH / 2 or gap > rng:
-                continue
-            if best is None or gap < best:
-                best = max(gap, 0.0)
-        return best
+        return self.perception.leader_gap()
 
     def nearest_gap(self) -> float | None:
-        """Approximate bumper gap to the nearest car in any direction (centre distance - 5 m)."""
-        others, _, d2 = self._neighbourhood()
-        if not others:
-            return None
-        return max(0.0, float(np.sqrt(np.min(d2))) - self.vehicle.LENGTH)
-
-    def _vector(self) -> np.ndarray:
-        c = self.config
-        ego = self.vehicle
-        ch, sh = math.cos(ego.heading), math.sin(ego.heading)
-        rot = np.array([[ch, sh], [-sh, ch]])  # world -> ego frame (x forward, y left)
-        wp = (
-            self.route.waypoints_ahead(c["route_waypoints"], c["waypoint_spacing_m"]) - ego.position
-        ) @ rot.T
-        head = [
-            self.applied_action[0],
-            self.applied_action[1],
-            ego.speed / VECTOR_SCALE["speed"],
-        ]
-        k = c["neighbours_count"]
-        neighbours = np.zeros((k, NEIGHBOUR_FEATURES))
-        others, _, d2 = self._neighbourhood()
-        if others and k:
-            order = [i for i in np.argsort(d2, kind="stable")[:k] if d2[i] <= c["neighbours_range_m"] ** 2]
-            for row, i in enumerate(order):
-                v = others[i]
-                rel = rot @ (v.position - ego.position)
-                vel = rot @ (v.velocity - ego.velocity)
-                dh = v.heading - ego.heading
-                neighbours[row] = [
-                    1.0,
-                    rel[0] / VECTOR_SCALE["position"],
-                    rel[1] / VECTOR_SCALE["position"],
-                    vel[0] / VECTOR_SCALE["velocity"],
-                    vel[1] / VECTOR_SCALE["velocity"],
-                    math.cos(dh),
-                    math.sin(dh),
-                ]
-        vector = np.concatenate(
-            [
-                head,
-                (wp / VECTOR_SCALE["position"]).ravel(),
-                [self.lateral / 2.0, self.heading_error / math.pi],
-                neighbours.ravel(),
-            ]
-        )
-        return np.clip(vector, -10.0, 10.0).astype(np.float32)
+        return self.perception.nearest_gap()
 
     def boxes(self, risky_vehicle=None) -> tuple[Box, list[Box], Box | None]:
-        """Footprints of the ego, the other cars and the risky car (``risky_vehicle``, by default the
-        encounter's, if any)."""
-        risky_vehicle = risky_vehicle or self.risky_vehicle
-        ego = self.vehicle
-        ego_box = Box(ego.position[0], ego.position[1], ego.heading, ego.LENGTH, ego.WIDTH)
-        others, risky = [], None
-        for v in self.others():
-            box = Box(v.position[0], v.position[1], v.heading, v.LENGTH, v.WIDTH)
-            if v is risky_vehicle:
-                risky = box
-            else:
-                others.append(box)
-        return ego_box, others, risky
+        return self.perception.boxes(risky_vehicle)
+
+    def bev(self) -> np.ndarray:
+        return self.perception.bev()
+
+    def _observe(self) -> Any:
+        return self.perception.observe()
 
     def vlm_raster(self, scale: float = 0.25) -> TownRaster:
         """The map drawn at the VLM picture's resolution (cached per map and scale)."""
         return raster_of(self.config["map"], scale)
-
-    def bev(self) -> np.ndarray:
-        c = self.config
-        layers = self._episode_layers
-        if layers is None:
-            layers = self._episode_layers = self.raster.episode_layers(self.route.points)
-        ego, others, risky = self.boxes()
-        cars = others if risky is None else [*others, risky]  # the policy cannot tell them apart
-        return self.raster.observation(
-            ego, cars, layers, tuple(c["bev_size"]), c["bev_ego_row"], c["bev_scale_m"]
-        )
-
-    def _observe(self) -> Any:
-        vector = self._vector()
-        if self.config["obs"] == "vector":
-            return vector
-        return {"bev": self.bev(), "vector": vector}
 
     # -- metrics --------------------------------------------------------------------------------
     def _info(self, obs: Any, action: Any = None) -> dict[str, Any]:
