@@ -60,10 +60,6 @@ class Route:
         self.progress = 0.0
         self._cursor = 0
 
-    def reset_progress(self) -> None:
-        self.progress = 0.0
-        self._cursor = 0
-
     def update(self, position: np.ndarray) -> tuple[float, float, float]:
         """Advance progress to the closest sample near the last one.
 

@@ -341,7 +341,10 @@ class Actor:
         self._note_encounters(slot, info.get("adversary_events", []))
         ended = terminated or truncated
         if ended or len(slot.actions) >= self.settings.chunk_steps:
-            summary = self._summary(slot, info) if ended else None
+            summary = None
+            if ended:
+                summary = self._episode_summary(slot, info)
+                self._count_episode(summary)
             self._emit(slot, terminated=terminated, truncated=truncated, summary=summary)
             if ended and next_episode:
                 self._begin_episode(slot)
@@ -381,17 +384,14 @@ class Actor:
         if next_episode:
             self._begin_episode(slot)
 
-    def _summary(self, slot: EnvSlot, info: dict) -> EpisodeSummary:
+    def _episode_summary(self, slot: EnvSlot, info: dict) -> EpisodeSummary:
+        """The ended episode of ``slot`` as its last chunk carries it (no side effects)."""
         edits: dict[str, int] = {}
         for event in info.get("adversary_events", []):
             edits[event["status"]] = edits.get(event["status"], 0) + 1
-            self.counters.edits[event["status"]] = self.counters.edits.get(event["status"], 0) + 1
-        kind = slot.episode.kind
-        self.counters.episodes += 1
-        self.counters.episodes_by_kind[kind] = self.counters.episodes_by_kind.get(kind, 0) + 1
         return EpisodeSummary(
             episode_id=slot.episode.episode_id,
-            kind=kind,
+            kind=slot.episode.kind,
             map=slot.episode.map,
             actor_id=self.settings.actor_id,
             episode_return=slot.episode_return,
@@ -400,6 +400,13 @@ class Actor:
             edits=edits,
             policy_version=min(slot.versions) if slot.versions else 0,
         )
+
+    def _count_episode(self, summary: EpisodeSummary) -> None:
+        """An ended episode in the actor's counters: episodes (by kind) and edits by status."""
+        self.counters.episodes += 1
+        self.counters.episodes_by_kind[summary.kind] = self.counters.episodes_by_kind.get(summary.kind, 0) + 1
+        for status, count in summary.edits.items():
+            self.counters.edits[status] = self.counters.edits.get(status, 0) + count
 
     def _emit(
         self, slot: EnvSlot, *, terminated: bool, truncated: bool, summary: EpisodeSummary | None

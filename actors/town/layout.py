@@ -59,11 +59,6 @@ def node(i: int, j: int, arm: str, way: str) -> str:
     return f"x{i}y{j}.{arm}.{way}"
 
 
-def intersection_of(node_name: str) -> str:
-    """``x1y2.E.in`` -> ``x1y2``."""
-    return node_name.split(".", 1)[0]
-
-
 @dataclass
 class LaneSpec:
     """One lane of the map, with what the world and the raster need to know about it."""
@@ -95,9 +90,6 @@ class TownLayout:
 
     def road_lanes(self) -> list[LaneSpec]:
         return [lane for lane in self.lanes if lane.kind == "road"]
-
-    def is_connector(self, start: str, end: str) -> bool:
-        return intersection_of(start) == intersection_of(end)
 
 
 def _rotation(angle: float) -> np.ndarray:

@@ -56,14 +56,6 @@ class TownNetwork(RoadNetwork):
         self._route_cache = lru_cache(maxsize=8192)(self._shortest_nodes)
         self.conflicts = _connector_conflicts(layout)
 
-    def intersection_ahead(self, index: LaneIndex) -> str | None:
-        """The intersection a road lane leads into, or that a connector lies in."""
-        return (
-            index[1].split(".", 1)[0]
-            if index[1].endswith(".in") or (index[0], index[1]) in self.connectors
-            else None
-        )
-
     def _shortest_nodes(self, start: str, goal: str, lane_id: int | None) -> tuple[str, ...]:
         """Dijkstra over nodes, weighted by lane length; ties broken by node name."""
         allowed = self._allowed[lane_id]
