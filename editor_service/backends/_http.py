@@ -23,7 +23,7 @@ import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypedDict
 
 import httpx
 
@@ -190,6 +190,21 @@ def add_usage(a: TokenUsage | None, b: TokenUsage | None) -> TokenUsage | None:
     )
 
 
+class HttpOptions(TypedDict, total=False):
+    """The options every HTTP VLM backend takes besides its own (a backend's ``**options``)."""
+
+    timeout_s: float
+    """[s] per upstream call."""
+    retries: int
+    """Retries of a transient failure (see the module docstring)."""
+    concurrency: int
+    """Upstream calls in flight at most."""
+    backoff_s: float
+    """[s] the base of the exponential backoff."""
+    prices: dict[str, float] | None
+    """USD per million tokens, ``input_per_mtok`` / ``output_per_mtok``, for ``usage.cost_usd``."""
+
+
 class HttpVlmBackend(ABC):
     """A VLM behind an HTTP API: concurrency limit, repair loop and usage bookkeeping.
 
@@ -207,18 +222,24 @@ class HttpVlmBackend(ABC):
 
     def __init__(
         self,
+        client: httpx.AsyncClient,
         *,
         api_key: str | None,
-        timeout_s: float,
-        retries: int,
-        concurrency: int,
-        backoff_s: float,
-        prices: dict[str, float] | None,
+        base_url: str,
+        model: str,
+        timeout_s: float = 60.0,
+        retries: int = 3,
+        concurrency: int = 8,
+        backoff_s: float = 1.0,
+        prices: dict[str, float] | None = None,
     ) -> None:
         if concurrency < 1:
             raise ValueError(f"concurrency must be at least 1, got {concurrency}")
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
+        self.client = client
+        self.base_url = base_url.rstrip("/")
+        self.model = model
         self._api_key = api_key or None
         self._retries_since_read = 0
         self.timeout_s = float(timeout_s)

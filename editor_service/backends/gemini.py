@@ -30,13 +30,13 @@ output).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Unpack
 
 import httpx
 
 from editor_service.answer import answer_json_schema
 from editor_service.backends import BackendError, register_backend
-from editor_service.backends._http import HttpVlmBackend, Temperature, make_usage
+from editor_service.backends._http import HttpOptions, HttpVlmBackend, Temperature, make_usage
 from proto.edit import EditRequest, TokenUsage
 
 if TYPE_CHECKING:
@@ -162,28 +162,15 @@ class GeminiBackend(HttpVlmBackend):
         api_key: str,
         base_url: str = "https://generativelanguage.googleapis.com",
         model: str = "gemini-2.5-flash",
-        timeout_s: float = 60.0,
-        retries: int = 3,
-        concurrency: int = 8,
         temperature: Temperature = "auto",
         thinking_budget: int | None = None,
         thinking_level: str | None = None,
-        prices: dict[str, float] | None = None,
-        backoff_s: float = 1.0,
+        **options: Unpack[HttpOptions],
     ) -> None:
         if not api_key:
             raise ValueError("the gemini backend needs an API key (api_key)")
-        super().__init__(
-            api_key=api_key,
-            timeout_s=timeout_s,
-            retries=retries,
-            concurrency=concurrency,
-            backoff_s=backoff_s,
-            prices=prices,
-        )
-        self.client = client
-        self.base_url = base_url.rstrip("/")
-        self.model = model.removeprefix("models/")
+        model = model.removeprefix("models/")
+        super().__init__(client, api_key=api_key, base_url=base_url, model=model, **options)
         self.temperature = self.resolve_temperature(temperature, takes_any=not is_gemini_3(self.model))
         """Sent as ``generationConfig.temperature``; ``None``: left out (the model's default)."""
         self.thinking = thinking_config(self.model, thinking_budget, thinking_level)

@@ -22,13 +22,13 @@ reason with content is an answer (compatible servers name a natural stop differe
 from __future__ import annotations
 
 import re
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Unpack
 
 import httpx
 
 from editor_service.answer import answer_json_schema
 from editor_service.backends import BackendError, register_backend
-from editor_service.backends._http import HttpVlmBackend, Temperature, make_usage
+from editor_service.backends._http import HttpOptions, HttpVlmBackend, Temperature, make_usage
 from proto.edit import EditRequest, TokenUsage
 
 if TYPE_CHECKING:
@@ -74,25 +74,11 @@ class OpenAIBackend(HttpVlmBackend):
         model: str,
         base_url: str = "http://localhost:8000/v1",
         api_key: str | None = None,
-        timeout_s: float = 60.0,
-        retries: int = 3,
-        concurrency: int = 8,
         temperature: Temperature = "auto",
         reasoning_effort: str | None = None,
-        prices: dict[str, float] | None = None,
-        backoff_s: float = 1.0,
+        **options: Unpack[HttpOptions],
     ) -> None:
-        super().__init__(
-            api_key=api_key,
-            timeout_s=timeout_s,
-            retries=retries,
-            concurrency=concurrency,
-            backoff_s=backoff_s,
-            prices=prices,
-        )
-        self.client = client
-        self.base_url = base_url.rstrip("/")
-        self.model = model
+        super().__init__(client, api_key=api_key, base_url=base_url, model=model, **options)
         if reasoning_effort is not None and reasoning_effort not in REASONING_EFFORTS:
             raise ValueError(
                 f"reasoning effort {reasoning_effort!r} is not one of the API's values: "
