@@ -78,7 +78,7 @@ class TownEnv(AbstractEnv):
                 "simulation_frequency": 15,  # [Hz]
                 "policy_frequency": 5,  # [Hz]
                 "duration": 120.0,  # episode time limit [s] (truncation)
-                "action_smoothing": 0.75,  # applied = s * previous + (1 - s) * action
+                "action_smoothing": 0.75,  # steer = s * previous + (1 - s) * action (throttle: as given)
                 "max_steering_deg": 35.0,  # steer = 1 commands this front-wheel angle
                 "max_acceleration": 3.0,  # throttle_brake = +1 [m/s^2]
                 "max_deceleration": 7.0,  # throttle_brake = -1 [m/s^2]
@@ -244,8 +244,11 @@ class TownEnv(AbstractEnv):
             raise RuntimeError("call reset() before step()")
         c = self.config
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        # VLM-RL smooths the steering only; throttle and brake apply as commanded. Smoothing both damped
+        # each throttle action to a quarter of its effect, which left the critic's Q almost flat in
+        # the action (docs/learning.md, "The action mapping").
         s = c["action_smoothing"]
-        self.applied_action = s * self.applied_action + (1.0 - s) * action
+        self.applied_action = np.array([s * self.applied_action[0] + (1.0 - s) * action[0], action[1]])
         steer, throttle = self.applied_action
         acceleration = throttle * (c["max_acceleration"] if throttle >= 0 else c["max_deceleration"])
         self.adversary.before_step()  # may pause here, the frame frozen, for an edit

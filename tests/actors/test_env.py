@@ -83,9 +83,9 @@ def test_action_smoothing_and_no_reversing(vector_env):
     vector_env.reset(seed=1, options={"episode": straight_episode()})
     world = vector_env.unwrapped
     vector_env.step(np.array([1.0, 1.0], dtype=np.float32))
-    assert np.allclose(world.applied_action, [0.25, 0.25])  # 0.75 * 0 + 0.25 * 1
-    vector_env.step(np.array([1.0, 1.0], dtype=np.float32))
-    assert np.allclose(world.applied_action, [0.4375, 0.4375])
+    assert np.allclose(world.applied_action, [0.25, 1.0])  # steer 0.75 * 0 + 0.25 * 1; throttle as given
+    vector_env.step(np.array([1.0, 0.5], dtype=np.float32))
+    assert np.allclose(world.applied_action, [0.4375, 0.5])  # as VLM-RL: only the steering is smoothed
     for _ in range(20):  # full brake from a crawl: the speed stops at zero
         vector_env.step(np.array([0.0, -1.0], dtype=np.float32))
         assert world.vehicle.speed >= 0.0
