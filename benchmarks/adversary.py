@@ -7,8 +7,12 @@ encounters on town-a with the scripted backend, the conflict rates of Original (
 Edited, Edited's median closest approach between footprints and its avoidable share, the maneuver
 mix's largest share; over ``ROUTES`` routes, the crash rate of the reference driver (the env's
 route follower, braking for its leader) in challenging vs normal episodes and the share of
-challenging episodes with an edit (reference driver and a random policy). Small samples, so that
-the suite fits in a few minutes on 2 cores: the rows are noisier than ``make analyze``'s.
+challenging episodes with an edit for the reference driver. Engagement under a random policy, the
+issue's share of challenging episodes with at least one edit (goal >= 90 %), is measured on its own
+over ``ENGAGEMENT_EPISODES`` challenging episodes (each stops at its first edit, so they are cheap):
+over 24 routes one missed episode moved it by 4 points (0.875 read as a miss), over 60 by 1.7.
+``threat.engagement.episodes`` says that N. Small samples otherwise, so that the suite fits in a
+few minutes on 2 cores: the rows are noisier than ``make analyze``'s.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 
 from editor_service.postprocess import postprocess
 from proto.edit import PostprocessStages, VehicleSpec, VehicleState
-from services.analyze import GOALS, collect, figure_of, reference_runs, summarise
+from services.analyze import GOALS, collect, engagement_runs, figure_of, reference_runs, summarise
 
 TARGETS = {"postprocess_ms.p50": ("<=", 2.0), "resample_ms.p50": ("<=", 10.0)} | {
     f"threat.{key}": goal for key, goal in GOALS.items()
@@ -33,6 +37,8 @@ ROUTES = {False: 24, True: 4}
 """Routes the reference driver drives four times (challenging, normal, control, random policy).
 With no crash in normal traffic the crash ratio counts one (a lower bound): 24 routes let a 25 %
 challenging crash rate show a ratio of 6."""
+ENGAGEMENT_EPISODES = {False: 60, True: 8}
+"""Challenging episodes a random policy drives for ``threat.engagement.edited_share.random``."""
 
 
 def _edits(count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, VehicleState]]:
@@ -98,6 +104,9 @@ def _threat_rows(quick: bool) -> dict[str, float]:
     rows = collect(ENCOUNTERS[quick], "town-a", 0, "scripted", progress=False)
     summary = summarise(rows, reference_runs(ROUTES[quick], "town-a", 0, "scripted", progress=False))
     out = {f"threat.{key}": float(figure_of(summary, key)) for key in GOALS}
+    engaged = engagement_runs(ENGAGEMENT_EPISODES[quick], "town-a", 0, "scripted", progress=False)
+    out["threat.engagement.edited_share.random"] = float(np.mean(engaged))
+    out["threat.engagement.episodes"] = float(len(engaged))
     out["threat.generated.conflict_rate"] = summary["generated"]["conflict_rate"]
     out["threat.edited.limit_touch_share"] = summary["edited"]["limit_touch_share"]
     out["threat.reference.crash_rate.normal"] = summary["reference.crash_rate.normal"]

@@ -222,6 +222,29 @@ def collect(
     return rows
 
 
+def _drive(
+    env, world, policy: str, limit_s: float, rng: np.random.Generator, until_edit: bool = False
+) -> dict:
+    """One episode from its reset: the reference driver or a random policy, for ``limit_s`` of
+    simulated time (or until the first edit, with ``until_edit``); its crash and encounters."""
+    driver = RouteFollower(world)  # keep_distance=True: it brakes for its leader
+    while True:
+        action = (
+            driver.action() if policy == "reference" else rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
+        )
+        _, _, terminated, truncated, info = env.step(action)
+        events = info["adversary_events"]
+        edited = any(e["status"] == "edited" for e in events)
+        if terminated or truncated or world.time >= limit_s - 1e-9 or (until_edit and edited):
+            break
+    return {
+        "collided": bool(info["collided"]),
+        "edited": edited,
+        "encounters": len(events),
+        "maneuver": events[0]["maneuver"] if events else None,
+    }
+
+
 def reference_runs(
     n: int,
     map_name: str,
@@ -233,7 +256,7 @@ def reference_runs(
 ) -> list[dict]:
     """Per route: the reference driver in the challenging episode, in the normal one, and in the
     challenging one with the risky agent replaying ``T_base`` (the control); a random policy in the
-    challenging one (engagement)."""
+    challenging one (engagement: it stops at the first edit, which is all engagement asks)."""
     env = _make_env(map_name, horizon, radius, True, max(REFERENCE_DURATION_S, RANDOM_DURATION_S))
     world = env.unwrapped
     source = LocalEditSource(make_backend(backend_name))
@@ -251,24 +274,27 @@ def reference_runs(
         ):
             world.edit_source = edit_source
             env.reset(seed=seed + k, options={"episode": spec.model_copy(update={"kind": kind})})
-            driver = RouteFollower(world)  # keep_distance=True: it brakes for its leader
-            while True:
-                if policy == "reference":
-                    action = driver.action()
-                else:
-                    action = policy_rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
-                _, _, terminated, truncated, info = env.step(action)
-                limit = REFERENCE_DURATION_S if policy == "reference" else RANDOM_DURATION_S
-                if terminated or truncated or world.time >= limit - 1e-9:
-                    break
-            events = info["adversary_events"]
-            row[name] = {
-                "collided": bool(info["collided"]),
-                "edited": any(e["status"] == "edited" for e in events),
-                "encounters": len(events),
-                "maneuver": events[0]["maneuver"] if events else None,
-            }
+            limit = REFERENCE_DURATION_S if policy == "reference" else RANDOM_DURATION_S
+            row[name] = _drive(env, world, policy, limit, policy_rng, until_edit=policy == "random")
         out.append(row)
+    source.close()
+    env.close()
+    return out
+
+
+def engagement_runs(
+    n: int, map_name: str, seed: int, backend_name: str, policy: str = "random", progress: bool = True
+) -> list[bool]:
+    """Engagement alone: per challenging episode (``n`` routes), did ``policy`` meet an edit
+    within ``RANDOM_DURATION_S``? Each episode stops at its first edit (cheap enough for large n)."""
+    env = _make_env(map_name, 60, 25.0, True, RANDOM_DURATION_S)
+    world = env.unwrapped
+    world.edit_source = source = LocalEditSource(make_backend(backend_name))
+    rng, policy_rng = np.random.default_rng([seed, 3]), np.random.default_rng([seed, 4])
+    out = []
+    for k in tqdm(range(n), desc=f"engagement ({policy})", unit="episode", disable=not progress):
+        env.reset(seed=seed + k, options={"episode": world.random_episode(rng, "challenging")})
+        out.append(_drive(env, world, policy, RANDOM_DURATION_S, policy_rng, until_edit=True)["edited"])
     source.close()
     env.close()
     return out

@@ -47,3 +47,11 @@ def test_analyze_compares_the_three_kinds_on_the_same_scenes(tmp_path):
     )
     assert len(summary["reference_rows"]) == 2
     assert cv2.imread(str(tmp_path / "figure.png")) is not None
+
+
+def test_engagement_runs_count_each_challenging_episode_once():
+    from services.analyze import engagement_runs
+
+    engaged = engagement_runs(3, "town-a", 0, "scripted", progress=False)
+    assert len(engaged) == 3 and all(isinstance(e, bool) for e in engaged)
+    assert all(engaged), engaged  # a random policy meets its risky agent (issue 11: >= 90 %)
