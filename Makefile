@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test lint format bench train up eval experiment learning render inspect analyze clean compose-test
+.PHONY: setup test lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test
 
 setup: $(STAMP)
 
@@ -64,6 +64,21 @@ experiment: setup
 		$(if $(STEPS),--steps $(STEPS)) $(if $(LEARNING_STARTS),--learning-starts $(LEARNING_STARTS)) \
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(MAPS),--maps $(MAPS)) $(if $(NAME),--name $(NAME)) \
 		$(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only)
+
+# The project's committed experiments, in the order they are worth having (docs/experiments.md): one
+# seed of the comparison, one of the precision check, then the other seeds, then the ablations. Each
+# `make experiment` skips what reports/experiments/ holds, so a campaign cut off by the end of a
+# session goes on where it stopped; commit reports/experiments/ after each run.
+BUDGET ?= 100000
+COMPARISON := NAME=comparison CONFIGS=sac$(comma)vilta-x2$(comma)vilta$(comma)cat STEPS=$(BUDGET) EPISODES=20
+PRECISION_CHECK := NAME=precision CONFIGS=sac$(comma)sac-bf16 STEPS=$(BUDGET) EPISODES=20 MAPS=town-a
+ABLATIONS := NAME=ablations CONFIGS=vilta-x2$(comma)vilta-no-pp$(comma)vilta-no-fr$(comma)vilta-generate$(comma)vilta-x4$(comma)vilta$(comma)vilta-x16 STEPS=$(BUDGET) EPISODES=20
+campaign: setup
+	$(MAKE) --no-print-directory experiment $(COMPARISON) SEEDS=1
+	$(MAKE) --no-print-directory experiment $(PRECISION_CHECK) SEEDS=1
+	$(MAKE) --no-print-directory experiment $(COMPARISON) SEEDS=3
+	$(MAKE) --no-print-directory experiment $(PRECISION_CHECK) SEEDS=3
+	$(MAKE) --no-print-directory experiment $(ABLATIONS) SEEDS=1
 
 # Does a trained run drive? Its checkpoints and final policy on town-a's evaluation routes, written
 # under reports/learning/<run>/ ready to commit (services/learning.py).
