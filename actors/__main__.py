@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
 import threading
+from pathlib import Path
 
 import torch
 
@@ -15,6 +17,20 @@ from proto.bus import open_bus
 from proto.logs import setup_logging
 
 log = logging.getLogger("actors")
+AUTOGROUP = Path("/proc/self/autogroup")
+
+
+def yield_cpu(nice: int) -> None:
+    """Lower this process's priority by ``nice``, against other sessions too.
+
+    Linux's autogroup scheduling (on by default) shares the CPU between *sessions* first and applies
+    a process's nice only inside its own; the launcher starts each service in a session of its own,
+    so ``os.nice`` alone left the actors an equal share with the learner. The autogroup's nice
+    (``/proc/self/autogroup``; raising it needs no privilege) makes the yield real.
+    """
+    os.nice(nice)
+    with contextlib.suppress(OSError):  # not Linux, or no autogroups: os.nice is all there is
+        AUTOGROUP.write_text(str(nice))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = ActorSettings()
     torch.set_num_threads(settings.torch_threads)
     if settings.nice:
-        os.nice(settings.nice)
+        yield_cpu(settings.nice)
     bus = open_bus()  # waits for the router; a signal meanwhile ends the process at once
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
