@@ -24,6 +24,7 @@ import actors  # noqa: F401  (registers vilta/Town-v0)
 from benchmarks.sac_reference import PlainSACStep
 from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
+from learner.networks import make_actor
 from learner.replay import FrameReplay
 from proto.bus import open_bus
 from proto.chunks import TransitionChunk
@@ -175,6 +176,7 @@ def sac_single_process(obs: str = "vector", steps: int = 1_000, learning_starts:
         buffer_size=max(steps, 1_000), progress=False,
     )  # fmt: skip
     learner = Learner(settings, policy_spec(settings), device=torch.device("cpu"))
+    actor = make_actor(learner.spec, learner.policy)  # torchrl's actor module over the trained net
     env = gymnasium.make("vilta/Town-v0", config={"map": "town-a", "obs": obs})
     o, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
@@ -189,7 +191,7 @@ def sac_single_process(obs: str = "vector", steps: int = 1_000, learning_starts:
             for key, value in frame.items():
                 td["observation", key] = torch.as_tensor(value)[None]
             with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-                action = learner.loss.actor_network(td.select("observation"))["action"][0].numpy()
+                action = actor(td.select("observation"))["action"][0].numpy()
         else:
             action = rng.uniform(-1, 1, 2).astype(np.float32)
         o, r, term, trunc, _ = env.step(action)

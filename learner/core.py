@@ -38,7 +38,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchrl.objectives import SoftUpdate
 
 from learner.config import LearnerSettings
 from learner.networks import make_loss
@@ -46,7 +45,7 @@ from learner.replay import FrameReplay
 from proto.chunks import EpisodeSummary, TransitionChunk
 from proto.policy import PolicySpec, WeightsHeader, encode_weights
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: the loss is learner.networks.TwinSAC (1 held torchrl's SACLoss parameter stacks)
 EPISODE_WINDOW = 20  # episodes behind the windowed means of metrics rows (~6k steps: a curve, not a blur)
 
 
@@ -85,13 +84,12 @@ class Learner:
         torch.manual_seed(settings.seed)
         self.loss, self.policy = make_loss(spec, gamma=settings.gamma, alpha_init=settings.alpha_init)
         self.loss.to(self.device)
-        self.target_update = SoftUpdate(self.loss, tau=settings.tau)
         self.dtype = settings.torch_precision(self.device)
         """``torch.bfloat16``: forward passes under autocast; ``torch.float32``: plain fp32."""
         # One Adam per loss part, as torchrl's SAC recipe and SB3 do; fused: one kernel per step.
         groups = {
-            "actor": self.loss.actor_network_params.flatten_keys().values(),
-            "critic": self.loss.qvalue_network_params.flatten_keys().values(),
+            "actor": list(self.loss.actor.parameters()),
+            "critic": list(self.loss.critic.parameters()),
             "alpha": [self.loss.log_alpha],
         }
         self.optimizers = {
@@ -210,18 +208,18 @@ class Learner:
         total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
-        # One backward is exact: SACLoss detaches the critic in the actor loss and the log-prob in
-        # the alpha loss, so each part's gradient reaches only its own parameters.
+        # One backward is exact: the actor loss sees the critic detached and the alpha loss the
+        # log-prob detached, so each part's gradient reaches only its own parameters.
         total.backward()
         for opt in self.optimizers.values():
             opt.step()
         for sched in self.schedulers.values():
             sched.step()
-        self.target_update.step()
+        self.loss.soft_update(self.settings.tau)
         self.updates += 1
-        return {
-            k: float(out[k].detach()) for k in ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
-        }
+        keys = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
+        values = torch.stack([out[k].detach().float() for k in keys]).tolist()  # one device sync
+        return dict(zip(keys, values, strict=True))
 
     def train_phase(self) -> dict[str, float]:
         """``gradient_steps`` updates (fewer if the budget ends), then a new policy version."""

@@ -1,42 +1,51 @@
-"""torchrl modules around ``proto.policy.PolicyNet``, the twin critic, and the SAC loss.
+"""The learner's networks and its SAC loss: plain tensors at run time, torchrl's ``SACLoss`` as the
+reference they are checked against.
 
-Critic design (why :class:`TwinSACLoss`). torchrl's ``SACLoss(num_qvalue_nets=2)`` turns one Q
-module into a *stack* of two parameter sets and ``vmap``s the module over them: every parameter,
-an encoder's included, is duplicated, so two Q heads can never share a CNN that way (and it
-re-samples the copies' init uniformly between each tensor's min and max). For ``bev`` the critic
-passes dominate a CNN learner (docs/learning.md), so we share one encoder between both heads, as
-SB3's ``ContinuousCritic`` does:
+Critic design. torchrl's ``SACLoss(num_qvalue_nets=2)`` turns one Q module into a *stack* of two
+parameter sets and ``vmap``s the module over them: every parameter, an encoder's included, is
+duplicated, so two Q heads can never share a CNN that way. For ``bev`` the critic passes dominate a
+CNN learner (docs/learning.md), so we share one encoder between both heads, as SB3's
+``ContinuousCritic`` does: :class:`TwinQNet` is *one* module, ``(obs, action) -> (..., 2)``, both Q
+values; for ``bev`` one :class:`~proto.policy.BevEncoder` feeds both MLP heads (the encoder learns
+from both Q losses; the actor keeps its own, SB3's ``share_features_extractor=False``), for
+``vector`` the "encoder" is the identity and the heads are the usual two independent MLPs.
 
-- :class:`TwinQNet` is *one* module: ``(obs, action) -> (..., 2)``, both Q values; for ``bev`` one
-  :class:`~proto.policy.BevEncoder` feeds both MLP heads (the encoder learns from both Q losses;
-  the actor keeps its own encoder, SB3's ``share_features_extractor=False``), for ``vector`` the
-  "encoder" is the identity and the heads are the usual two independent MLPs.
-- :class:`TwinSACLoss` is ``SACLoss`` with ``num_qvalue_nets=1`` (one parameter set; we put back
-  PyTorch's init, which torchrl re-samples for stacked copies) whose Q evaluator (the
-  ``_vmap_qnetworkN0`` hook every SACLoss v2 term goes through) runs the twin module once and moves
-  its two outputs onto the leading "Q net" dimension that SACLoss reduces with ``min(0)`` and sums in
-  the Q loss. The target critic is SACLoss's own detached copy (``delay_qvalue=True``), moved by
-  ``SoftUpdate``. Everything else (actor loss, auto entropy, TD(0) target) is torchrl's.
+Why the loss is plain tensors (:class:`TwinSAC`). torchrl's ``SACLoss`` spends most of a vector
+update in tensordict and functional-parameter bookkeeping (swapping parameter sets into modules,
+copying and selecting tensordicts, building distributions), not in arithmetic: measured in
+docs/learning.md, "One gradient step". :class:`TwinSAC` computes the same three losses over the same
+networks in one function, using torchrl's own pieces where they are plain functions (its TD(0)
+estimator, its l2 distance, its numerically safe tanh). :class:`TwinSACLoss` (``SACLoss`` over the
+twin critic) stays here as the definition of that math: ``tests/learner/test_networks.py`` checks
+that both give the same losses and gradients on the same batch and weights.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import itertools
 import math
 import warnings
+from collections.abc import Iterator
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import ProbabilisticActor, TanhNormal
+from torchrl.modules.distributions.utils import safetanh_noeps
 from torchrl.objectives import SACLoss
+from torchrl.objectives.utils import distance_loss
+from torchrl.objectives.value.functional import td0_return_estimate
 
 from proto.policy import BevEncoder, PolicyNet, PolicySpec, fp32_layer, make_encoder
 
 OBS_VECTOR = ("observation", "vector")
 OBS_BEV = ("observation", "bev")
+LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 def obs_keys(spec: PolicySpec) -> list[tuple[str, str]]:
@@ -80,7 +89,9 @@ class TwinQNet(nn.Module):
     """Both Q values of SAC from one module: ``(vector[, bev], action) -> (..., 2)``.
 
     The two heads are independent MLPs (their own parameters, their own init), stored as
-    :class:`TwinLinear` layers so each layer of both heads is one batched matmul."""
+    :class:`TwinLinear` layers so each layer of both heads is one batched matmul. ``features`` and
+    ``q`` are the two halves of ``forward``, so a caller can encode an observation once for several
+    actions."""
 
     def __init__(self, spec: PolicySpec) -> None:
         super().__init__()
@@ -89,9 +100,12 @@ class TwinQNet(nn.Module):
         sizes = [in_dim + spec.action_dim, *spec.hidden, 1]
         self.heads = nn.ModuleList(TwinLinear(a, b) for a, b in itertools.pairwise(sizes))
 
-    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        *obs, action = inputs
-        x = obs[0] if self.encoder is None else self.encoder(obs[0], obs[1])
+    def features(self, *obs: torch.Tensor) -> torch.Tensor:
+        """The observation as both heads see it (the raw vector, or the CNN's features and it)."""
+        return obs[0] if self.encoder is None else self.encoder(obs[0], obs[1])
+
+    def q(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Both heads on ``features`` and an action: ``(..., 2)``."""
         # torchrl expands the observation's batch dims for sampled actions: broadcast them.
         if x.shape[:-1] != action.shape[:-1]:
             x = x.expand(*action.shape[:-1], x.shape[-1])
@@ -104,15 +118,123 @@ class TwinQNet(nn.Module):
         h = fp32_layer(out, h)
         return h.squeeze(-1).movedim(0, -1).reshape(*batch, 2)  # (..., 2): q1, q2
 
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        *obs, action = inputs
+        return self.q(self.features(*obs), action)
 
-def make_critic(spec: PolicySpec) -> TensorDictModule:
+
+def make_critic(spec: PolicySpec, net: TwinQNet | None = None) -> TensorDictModule:
     return TensorDictModule(
-        TwinQNet(spec), in_keys=[*obs_keys(spec), "action"], out_keys=["state_action_value"]
+        net or TwinQNet(spec), in_keys=[*obs_keys(spec), "action"], out_keys=["state_action_value"]
     )
 
 
+def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A reparameterised sample of torchrl's ``TanhNormal(loc, scale, -1, 1, tanh_loc=False)`` and
+    its log-probability, as its ``rsample_and_log_prob`` computes them: the Normal's log-density of
+    the pre-tanh value minus tanh's log-Jacobian at it, the action through torchrl's safe tanh (kept
+    strictly inside (-1, 1)). Draws the same normal noise from the same generator as torchrl."""
+    eps = torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_()
+    u = loc + eps * scale
+    action = safetanh_noeps(u)
+    normal = -((u - loc) ** 2) / (2 * scale**2) - scale.log() - LOG_SQRT_2PI
+    log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))  # torch's TanhTransform
+    return action, normal.sum(-1) - log_det.sum(-1)
+
+
+@contextlib.contextmanager
+def frozen(module: nn.Module) -> Iterator[None]:
+    """Evaluate ``module`` without recording gradients for its parameters (gradients still flow
+    through it to its inputs): SACLoss's detached critic in the actor loss, without a copy."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
+class TwinSAC(nn.Module):
+    """SAC's networks and its three losses over a :class:`TwinQNet` critic, in plain tensors.
+
+    The math is torchrl's ``SACLoss`` as :func:`torchrl_reference` configures it (no value network,
+    l2 critic loss, automatic entropy with target ``-action_dim``, TD(0) target on ``terminated``,
+    so a time-limit truncation bootstraps, the target critic a Polyak copy of the critic):
+
+    - target ``y = r + gamma * (1 - terminated) * min_k (Q'_k(s', a') - alpha * log pi(a'|s'))``,
+      ``a' ~ pi(.|s')`` with the current actor, no gradient;
+    - ``loss_qvalue = mean(sum_k (Q_k(s, a) - y)^2)``;
+    - ``loss_actor = mean(alpha * log pi(a~|s) - min_k Q_k(s, a~))``, ``a~ ~ pi(.|s)``
+      reparameterised, the critic's parameters detached;
+    - ``loss_alpha = mean(-log_alpha * (log pi(a~|s) + target_entropy))``, the log-prob detached.
+
+    Each part's gradient reaches only its own parameters, so one ``backward`` of the sum is exact.
+    """
+
+    def __init__(self, spec: PolicySpec, gamma: float, alpha_init: float = 1.0) -> None:
+        super().__init__()
+        self.spec, self.gamma = spec, gamma
+        self.keys = obs_keys(spec)
+        self.actor = PolicyNet(spec)
+        self.critic = TwinQNet(spec)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
+        self.target_entropy = -float(spec.action_dim)
+
+    def forward(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
+        """The losses on a replay batch (``FrameReplay.sample``'s layout), and ``alpha`` and the
+        policy's ``entropy`` estimate; the same keys as ``SACLoss``'s output."""
+        obs = [batch.get(k) for k in self.keys]
+        next_obs = [batch.get(("next", *k)) for k in self.keys]
+        action = batch.get("action")
+        reward, terminated = batch.get(("next", "reward")), batch.get(("next", "terminated"))
+        alpha = self.log_alpha.detach().exp()
+        with torch.no_grad():
+            next_action, next_log_prob = tanh_normal_rsample(*self.actor(*next_obs))
+            q_next = self.critic_target(*next_obs, next_action)  # (B, 2)
+            next_value = (q_next - alpha * next_log_prob.unsqueeze(-1)).min(-1).values.unsqueeze(-1)
+            target = td0_return_estimate(self.gamma, next_value, reward, terminated)  # (B, 1)
+        features = self.critic.features(*obs)
+        q = self.critic.q(features, action)
+        loss_qvalue = distance_loss(q, target.expand_as(q), loss_function="l2").sum(-1).mean()
+        action_pi, log_prob = tanh_normal_rsample(*self.actor(*obs))
+        # The actor loss sees the critic detached; the features of `obs` are the Q loss's (no second
+        # CNN pass for bev: the actor's gradient flows through the action only).
+        with frozen(self.critic):
+            q_pi = self.critic.q(features.detach(), action_pi).min(-1).values
+        loss_actor = (alpha * log_prob - q_pi).mean()
+        log_prob = log_prob.detach()
+        loss_alpha = (-self.log_alpha * (log_prob + self.target_entropy)).mean()
+        return {
+            "loss_qvalue": loss_qvalue,
+            "loss_actor": loss_actor,
+            "loss_alpha": loss_alpha,
+            "alpha": alpha,
+            "entropy": -log_prob.mean(),
+        }
+
+    @torch.no_grad()
+    def soft_update(self, tau: float) -> None:
+        """Polyak target update ``target <- (1 - tau) * target + tau * critic``, one fused call."""
+        torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), tau)
+
+
+def make_loss(spec: PolicySpec, gamma: float, alpha_init: float = 1.0) -> tuple[TwinSAC, PolicyNet]:
+    """The SAC loss and the policy net it trains in place."""
+    loss = TwinSAC(spec, gamma, alpha_init)
+    return loss, loss.actor
+
+
 class TwinSACLoss(SACLoss):
-    """``SACLoss`` over a :class:`TwinQNet` critic (see the module docstring for why and how)."""
+    """torchrl's ``SACLoss`` over a :class:`TwinQNet` critic: the reference :class:`TwinSAC` is
+    checked against.
+
+    ``num_qvalue_nets=1`` (one parameter set; we put back PyTorch's init, which torchrl re-samples
+    for stacked copies) and a Q evaluator (the ``_vmap_qnetworkN0`` hook every SACLoss v2 term goes
+    through) that runs the twin module once and moves its two outputs onto the leading "Q net"
+    dimension that SACLoss reduces with ``min(0)`` and sums in the Q loss."""
 
     def __init__(self, actor: ProbabilisticActor, critic: TensorDictModule, **kwargs: object) -> None:
         init = {k: v.detach().clone() for k, v in TensorDict.from_module(critic).flatten_keys().items()}
@@ -120,7 +242,7 @@ class TwinSACLoss(SACLoss):
         # SACLoss re-samples stacked copies uniformly in [min, max] of each tensor; with one copy
         # there is nothing to decorrelate, so put PyTorch's init back (target net included).
         with torch.no_grad(), warnings.catch_warnings():
-            # reading the target params before SoftUpdate is attached warns; it is attached next
+            # reading the target params without a target updater attached warns
             warnings.filterwarnings("ignore", message="No target network updater")
             for params in (self.qvalue_network_params, self.target_qvalue_network_params):
                 flat = params.flatten_keys()
@@ -140,18 +262,23 @@ class TwinSACLoss(SACLoss):
         return TensorDict({key: q.movedim(-1, 0).unsqueeze(-1)}, batch_size=[2, *tensordict.batch_size])
 
 
-def make_loss(spec: PolicySpec, gamma: float, alpha_init: float = 1.0) -> tuple[TwinSACLoss, PolicyNet]:
-    """The SAC loss (no value network, l2, auto entropy) and the policy net it trains in place."""
-    net = PolicyNet(spec)
-    actor = make_actor(spec, net)
+def torchrl_reference(sac: TwinSAC) -> TwinSACLoss:
+    """torchrl's ``SACLoss`` configured as :class:`TwinSAC` computes it, over the same actor (shared
+    parameters) and copies of its critic and target critic and entropy coefficient."""
+    actor = make_actor(sac.spec, sac.actor)
     loss = TwinSACLoss(
         actor,
-        make_critic(spec),
+        make_critic(sac.spec, copy.deepcopy(sac.critic)),
         loss_function="l2",
         target_entropy="auto",
-        alpha_init=alpha_init,
         action_spec=actor.spec,
         delay_qvalue=True,
     )
-    loss.make_value_estimator(gamma=gamma)
-    return loss, net
+    loss.make_value_estimator(gamma=sac.gamma)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="No target network updater")
+        target = loss.target_qvalue_network_params.flatten_keys()
+        for name, value in sac.critic_target.named_parameters():
+            target[f"module.{name}"].copy_(value.unsqueeze(0))
+        loss.log_alpha.copy_(sac.log_alpha)
+    return loss

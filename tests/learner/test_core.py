@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
+from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from learner.core import Learner
+from learner.networks import make_actor
 from proto.chunks import TransitionChunk
 from proto.policy import PolicyRunner, PolicySpec
 from tests.learner.conftest import small_settings, spec_for
@@ -22,26 +23,27 @@ def _learner(**overrides: object) -> Learner:
     return Learner(settings, spec_for(settings), device=torch.device("cpu"))
 
 
-def _flat(params: TensorDict) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in params.flatten_keys().items()}
+def _flat(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.named_parameters()}
 
 
 def test_sac_update_moves_params_and_targets_by_tau(vector_chunks: list[TransitionChunk]) -> None:
     learner = _learner(learning_starts=0)
     for chunk in vector_chunks:
         learner.ingest(chunk)
-    actor0 = _flat(learner.loss.actor_network_params)
-    critic0 = _flat(learner.loss.qvalue_network_params)
-    target0 = _flat(learner.loss.target_qvalue_network_params)
+    actor0 = _flat(learner.loss.actor)
+    critic0 = _flat(learner.loss.critic)
+    target0 = _flat(learner.loss.critic_target)
     assert all(torch.equal(critic0[k], target0[k]) for k in critic0)  # target starts as a copy
     learner.update()
-    actor1 = _flat(learner.loss.actor_network_params)
-    critic1 = _flat(learner.loss.qvalue_network_params)
-    target1 = _flat(learner.loss.target_qvalue_network_params)
+    actor1 = _flat(learner.loss.actor)
+    critic1 = _flat(learner.loss.critic)
+    target1 = _flat(learner.loss.critic_target)
     assert any(not torch.equal(actor0[k], actor1[k]) for k in actor0)
     assert any(not torch.equal(critic0[k], critic1[k]) for k in critic0)
     tau = learner.settings.tau
-    for k in target0:  # SoftUpdate: target <- (1 - tau) * target + tau * online
+    assert learner.policy is learner.loss.actor  # the broadcast net is the trained one
+    for k in target0:  # Polyak: target <- (1 - tau) * target + tau * online
         assert torch.allclose(target1[k], (1 - tau) * target0[k] + tau * critic1[k], atol=1e-6)
 
 
@@ -63,10 +65,10 @@ def test_critic_loss_falls_on_a_fixed_batch(vector_chunks: list[TransitionChunk]
 
 def test_bev_shares_one_encoder_between_both_q_heads(bev_chunks: list[TransitionChunk]) -> None:
     learner = _learner(obs="bev", learning_starts=0, batch_size=8)
-    names = list(learner.loss.qvalue_network_params.flatten_keys().keys())
-    assert sum("encoder.cnn.0.weight" in n for n in names) == 1
-    heads = [n for n in names if n.startswith("module.heads.") or ".heads." in n]
-    assert heads and all(learner.loss.qvalue_network_params.flatten_keys()[n].shape[1] == 2 for n in heads)
+    params = dict(learner.loss.critic.named_parameters())
+    assert sum("encoder.cnn.0.weight" in n for n in params) == 1
+    heads = [n for n in params if n.startswith("heads.")]
+    assert heads and all(params[n].shape[0] == 2 for n in heads)
     for chunk in bev_chunks:
         learner.ingest(chunk)
     stats = learner.update()
@@ -127,7 +129,7 @@ def test_checkpoint_restore_gives_the_identical_next_update(
     torch.set_rng_state(restored)
     stats_b = b.update()
     assert stats_a == stats_b
-    pa, pb = _flat(a.loss.actor_network_params), _flat(b.loss.actor_network_params)
+    pa, pb = _flat(a.loss.actor), _flat(b.loss.actor)
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
     assert a.optimizers["actor"].param_groups[0]["lr"] == b.optimizers["actor"].param_groups[0]["lr"]
 
@@ -144,7 +146,7 @@ def test_broadcast_weights_give_the_learners_deterministic_actions(
     assert header.version == learner.version == runner.version and header.learning
     batch = learner.replay.sample(32)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        expected = learner.loss.actor_network(batch.select("observation"))["action"].numpy()
+        expected = make_actor(learner.spec, learner.policy)(batch.select("observation"))["action"].numpy()
     got = runner.act({"vector": batch["observation", "vector"].numpy()}, deterministic=True)
     np.testing.assert_allclose(got, expected, atol=1e-6)
     metrics = learner.metrics()
@@ -175,22 +177,23 @@ def test_twin_heads_are_two_independent_mlps() -> None:
 
 
 def test_torchrl_still_has_the_hooks_twin_sac_loss_overrides() -> None:
-    """TwinSACLoss replaces SACLoss's private Q evaluator (``_make_vmap`` sets
-    ``_vmap_qnetworkN0``, which every v2 loss term calls). This fails loudly the day torchrl
-    renames or stops using them, instead of training silently on the stock vmapped critic."""
+    """TwinSACLoss (the reference the plain-tensor loss is checked against) replaces SACLoss's
+    private Q evaluator (``_make_vmap`` sets ``_vmap_qnetworkN0``, which every v2 loss term calls).
+    This fails loudly the day torchrl renames or stops using them, instead of comparing against the
+    stock vmapped critic."""
     import inspect
 
     from torchrl.objectives import SACLoss
 
-    from learner.networks import TwinSACLoss
+    from learner.networks import TwinSACLoss, torchrl_reference
 
     assert "_make_vmap" in vars(SACLoss), "torchrl's SACLoss lost _make_vmap: update TwinSACLoss"
     source = inspect.getsource(SACLoss)
     for term in ("_compute_target_v2", "actor_loss", "qvalue_v2_loss"):
         assert term in source and "_vmap_qnetworkN0" in inspect.getsource(getattr(SACLoss, term)), term
-    learner = _learner(learning_starts=0, batch_size=8)
-    assert isinstance(learner.loss, TwinSACLoss)
-    assert learner.loss._vmap_qnetworkN0 == learner.loss._twin_q
+    reference = torchrl_reference(_learner(learning_starts=0, batch_size=8).loss)
+    assert isinstance(reference, TwinSACLoss)
+    assert reference._vmap_qnetworkN0 == reference._twin_q
 
 
 def test_precision_switches_the_arithmetic_not_the_weights(vector_chunks: list[TransitionChunk]) -> None:
@@ -201,16 +204,14 @@ def test_precision_switches_the_arithmetic_not_the_weights(vector_chunks: list[T
         for chunk in vector_chunks:
             learner.ingest(chunk)
         seen: list[torch.dtype] = []
-        hook = (
-            learner.loss.actor_network.module[0]
-            .module.mlp[0]
-            .register_forward_hook(lambda _m, _i, out, seen=seen: seen.append(out.dtype))
+        hook = learner.policy.mlp[0].register_forward_hook(
+            lambda _m, _i, out, seen=seen: seen.append(out.dtype)
         )
         stats = learner.update()
         hook.remove()
         assert seen and set(seen) == {dtype}, (precision, seen)
         assert np.isfinite(stats["loss_qvalue"]) and np.isfinite(stats["loss_actor"])
-        params = _flat(learner.loss.actor_network_params)
+        params = _flat(learner.loss.actor)
         assert all(p.dtype == torch.float32 for p in params.values())
         loc, _ = learner.policy(torch.zeros(1, learner.spec.vector_dim))
         assert loc.dtype == torch.float32

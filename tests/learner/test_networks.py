@@ -1,0 +1,96 @@
+"""The plain-tensor SAC loss (``TwinSAC``) against torchrl's ``SACLoss`` on the same batch and weights."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDictBase
+
+from learner.core import Learner
+from learner.networks import TwinSAC, torchrl_reference
+from proto.chunks import TransitionChunk
+from tests.learner.conftest import small_settings, spec_for
+
+KEYS = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
+
+
+def _trained(obs: str, chunks: list[TransitionChunk]) -> Learner:
+    """A learner one phase in: weights off their init, target critic != critic, alpha != 1."""
+    settings = small_settings(obs=obs, learning_starts=0, batch_size=16, train_every=8, gradient_steps=8)
+    learner = Learner(settings, spec_for(settings), device=torch.device("cpu"))
+    for chunk in chunks:
+        learner.ingest(chunk)
+    learner.train_phase()
+    return learner
+
+
+def _batch(learner: Learner) -> TensorDictBase:
+    """A batch where terminated and truncated differ: a TD target on `done` would not pass."""
+    batch = learner.replay.sample(16)
+    n = batch.batch_size[0]
+    nxt = batch["next"]
+    nxt["terminated"] = (torch.arange(n) % 4 == 0).unsqueeze(-1)
+    nxt["truncated"] = (torch.arange(n) % 4 == 1).unsqueeze(-1)
+    nxt["done"] = nxt["terminated"] | nxt["truncated"]
+    return batch
+
+
+def _losses_and_grads(loss: torch.nn.Module, batch: TensorDictBase, seed: int) -> tuple[dict, dict]:
+    for p in loss.parameters():
+        p.grad = None
+    torch.manual_seed(seed)  # the same noise for both: torchrl samples a' first, then a~
+    out = loss(batch.clone())
+    (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    values = {k: out[k].detach().clone() for k in KEYS}
+    grads = {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}
+    return values, grads
+
+
+def _as_twin_sac_names(name: str) -> str:
+    """torchrl's parameter names -> TwinSAC's (the actor's are shared, the critic's stacked)."""
+    return name.replace("actor_network_params.module.0.module.", "actor.").replace(
+        "qvalue_network_params.module.", "critic."
+    )
+
+
+@pytest.mark.parametrize("obs", ["vector", "bev"])
+def test_plain_losses_and_gradients_are_torchrls_sac_loss(
+    obs: str, vector_chunks: list[TransitionChunk], bev_chunks: list[TransitionChunk]
+) -> None:
+    learner = _trained(obs, vector_chunks if obs == "vector" else bev_chunks)
+    sac: TwinSAC = learner.loss
+    assert not torch.equal(sac.critic.heads[0].weight, sac.critic_target.heads[0].weight)
+    assert sac.log_alpha.item() != 0.0
+    reference = torchrl_reference(sac)
+    batch = _batch(learner)
+    ref_values, ref_grads = _losses_and_grads(reference, batch, seed=11)
+    values, grads = _losses_and_grads(sac, batch, seed=11)
+    for key in KEYS:
+        torch.testing.assert_close(values[key], ref_values[key], rtol=1e-5, atol=1e-6, msg=key)
+    ref_grads = {_as_twin_sac_names(n): g.squeeze(0) if "critic" in _as_twin_sac_names(n) else g
+                 for n, g in ref_grads.items()}  # fmt: skip
+    assert set(grads) == set(ref_grads), set(grads) ^ set(ref_grads)
+    for name, grad in grads.items():
+        torch.testing.assert_close(grad, ref_grads[name], rtol=1e-4, atol=1e-6, msg=name)
+    # The comparison is sensitive: bootstrapping on `done` instead of `terminated` is caught.
+    wrong = batch.clone()
+    wrong["next", "terminated"] = wrong["next", "done"]
+    wrong_values, _ = _losses_and_grads(sac, wrong, seed=11)
+    assert not torch.allclose(wrong_values["loss_qvalue"], ref_values["loss_qvalue"], rtol=1e-5)
+
+
+def test_the_actor_loss_leaves_the_critic_alone(vector_chunks: list[TransitionChunk]) -> None:
+    """The critic's gradient is the Q loss's only, and the critic is trainable again afterwards."""
+    learner = _trained("vector", vector_chunks)
+    sac, batch = learner.loss, _batch(learner)
+    for p in sac.parameters():
+        p.grad = None
+    torch.manual_seed(0)
+    out = sac(batch)
+    (q_only,) = torch.autograd.grad(out["loss_qvalue"], [sac.critic.heads[0].weight], retain_graph=True)
+    out["loss_actor"].backward(retain_graph=True)
+    assert sac.critic.heads[0].weight.grad is None  # the actor loss reached no critic parameter
+    assert all(p.grad is not None for p in sac.actor.parameters())
+    out["loss_qvalue"].backward()
+    torch.testing.assert_close(sac.critic.heads[0].weight.grad, q_only)
+    assert all(p.requires_grad for p in sac.critic.parameters())
