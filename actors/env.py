@@ -82,7 +82,6 @@ class TownEnv(AbstractEnv):
                 "max_steering_deg": 35.0,  # steer = 1 commands this front-wheel angle
                 "max_acceleration": 3.0,  # throttle_brake = +1 [m/s^2]
                 "max_deceleration": 7.0,  # throttle_brake = -1 [m/s^2]
-                "ego_initial_speed_kmh": 0.0,  # ego speed at the start
                 **ROUTE_DEFAULTS,  # random episodes' route lengths (the scheduler reads the same keys)
                 "route_waypoints": OBSERVATION_DEFAULTS["route_waypoints"],  # waypoints in the observation
                 "waypoint_spacing_m": 3.0,  # between observed waypoints
@@ -216,9 +215,7 @@ class TownEnv(AbstractEnv):
         self.road: TownRoad = classes.road(network, np_random=traffic_rng)
         lane = network.get_lane(start)
         s = min(spec.start_s, lane.length - 1.0)
-        ego = classes.ego(
-            self.road, lane.position(s, 0), lane.heading_at(s), c["ego_initial_speed_kmh"] / 3.6
-        )
+        ego = classes.ego(self.road, lane.position(s, 0), lane.heading_at(s), spec.start_speed_kmh / 3.6)
         self.road.vehicles.append(ego)
         self.vehicle = ego
         spawn_traffic(self.road, classes.car, c["vehicles_count"], traffic_rng, [ego.position.copy()])

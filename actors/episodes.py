@@ -34,10 +34,13 @@ def random_episode(
     min_route_m: float = ROUTE_DEFAULTS["min_route_m"],
     max_route_m: float = ROUTE_DEFAULTS["max_route_m"],
     implementation: str = "fast",
+    start_speed_max_kmh: float = 0.0,
 ) -> EpisodeSpec:
     """A random (start, destination, traffic seed) whose shortest route length lies in the range.
 
     Deterministic in ``rng``: the scheduler draws episode ``k`` from ``default_rng([seed, k])``.
+    With ``start_speed_max_kmh`` > 0 the ego starts at a speed drawn uniformly below it, drawn last
+    so that the route and traffic are those of the same ``rng`` without it.
     """
     network = network_of(map_name, implementation)
     roads = network.road_lane_keys
@@ -61,4 +64,5 @@ def random_episode(
         start_s=start_s,
         destination=destination,
         traffic_seed=int(rng.integers(1 << 31)),
+        start_speed_kmh=float(rng.uniform(0.0, start_speed_max_kmh)) if start_speed_max_kmh > 0 else 0.0,
     )

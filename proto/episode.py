@@ -46,3 +46,10 @@ class EpisodeSpec(BaseModel):
     start_s: float = Field(ge=0.0, description="Distance along the start lane [m].")
     destination: LaneId = Field(description="Road lane whose end is the ego's destination.")
     traffic_seed: int = Field(ge=0, description="Seed of the background traffic.")
+    start_speed_kmh: float = Field(
+        0.0,
+        ge=0.0,
+        le=100.0,
+        description="Ego speed at the start [km/h]: 0 in evaluation; drawn for training episodes "
+        "(exploring starts, the scheduler's START_SPEED_MAX_KMH).",
+    )

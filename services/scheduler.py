@@ -47,6 +47,10 @@ class SchedulerSettings(BaseSettings):
     """Training maps, comma-separated, used in turn (the paper trains on one town)."""
     config: str = Field("", validation_alias="CONFIG")
     """A named run configuration (``configs/<name>.yaml``)."""
+    start_speed_max_kmh: float = Field(25.0, ge=0.0, le=100.0, validation_alias="START_SPEED_MAX_KMH")
+    """Training episodes start the ego at a speed drawn uniformly in ``[0, this]`` km/h (exploring
+    starts; 25 = the top of R_style's speed band); evaluation episodes start at rest. From rest only,
+    SAC found standing still and never learnt to steer at speed (docs/learning.md); 0 = from rest."""
 
     @field_validator("maps", mode="before")
     @classmethod
@@ -102,6 +106,7 @@ class Schedule:
             episode_id=f"s{s.seed}-e{k}",
             min_route_m=self.min_route_m,
             max_route_m=self.max_route_m,
+            start_speed_max_kmh=s.start_speed_max_kmh,
         )
 
     def next(self, actor_id: str = "?") -> EpisodeSpec:

@@ -81,3 +81,22 @@ def test_route_bounds_come_from_the_env_config_the_actors_use() -> None:
         spec = schedule.next("x")
         length = Route(network, tuple(spec.start), spec.start_s, tuple(spec.destination)).length
         assert 300.0 <= length <= 350.0
+
+
+def test_training_episodes_start_in_motion_on_the_routes_they_would_have_from_rest() -> None:
+    """Exploring starts: a drawn start speed, drawn last, so route and traffic are unchanged."""
+    import gymnasium
+
+    import actors  # noqa: F401 - registers the env
+
+    moving = [Schedule(SchedulerSettings(RATIO=0, SEED=3)).episode(k) for k in range(20)]
+    resting = [
+        Schedule(SchedulerSettings(RATIO=0, SEED=3, START_SPEED_MAX_KMH=0)).episode(k) for k in range(20)
+    ]
+    speeds = [e.start_speed_kmh for e in moving]
+    assert all(0.0 <= v <= 25.0 for v in speeds) and len(set(speeds)) == 20
+    assert all(e.start_speed_kmh == 0.0 for e in resting)
+    assert [e.model_copy(update={"start_speed_kmh": 0.0}) for e in moving] == resting
+    env = gymnasium.make("vilta/Town-v0", config={"map": "town-a"}, disable_env_checker=True)
+    env.reset(seed=0, options={"episode": moving[0]})
+    assert env.unwrapped.vehicle.speed == pytest.approx(speeds[0] / 3.6)
