@@ -13,9 +13,9 @@ inside the hazard circle whose maneuver fits.
 At the trigger the scene goes to the edit source and the env *pauses at that frame* (simulation time
 frozen) until the answer comes or the wall-clock deadline passes; then the encounter falls back to
 ``T_base`` with reason ``late``. The risky car replays ``T_final``'s states frame by frame and then
-drives itself again. Without an answer (late, no editor) there is no ``T_final``: the car drives
-``T_base`` through the editor's LQR inside the motion limits (:func:`fallback_trajectory`), as the
-editor's own fallbacks do, never raw ``T_base``.
+drives itself again. Without an answer (late, no editor) there is no ``T_final`` and nothing to
+replay: the car drives itself on, which is a car's motion by construction (the editor's own
+fallbacks, which do answer, drive ``T_base`` through its LQR), and the agent may try again later.
 
 ``info["adversary_events"]`` lists, per encounter, the maneuver, the planned and read relative modes,
 backend, status, reason, latency, trigger time, the closest the risky car came to the ego (centres
@@ -47,8 +47,7 @@ from actors.adversary.scene import build_request
 from actors.adversary.tbase import lane_path, route_lanes
 from actors.adversary.threat import Footprints, footprint_gap
 from actors.town.layout import ROAD_SPEED_LIMIT
-from editor_service.postprocess import lqr_track, steering_now, to_trajectory
-from proto.edit import EditRequest, EditResponse, EditSource, PostprocessStages, Trajectory
+from proto.edit import EditResponse, EditSource, PostprocessStages, Trajectory
 
 ADVERSARY_DEFAULTS = {
     "hazard_radius_m": 25.0,  # a car inside this circle around the ego can become the risky agent
@@ -104,31 +103,6 @@ def positions_to_states(trajectory: Trajectory) -> list[tuple[float, float, floa
         heading = np.arctan2(dy, dx)
         speed = np.hypot(dx, dy) * trajectory.fps
     return list(zip(x.tolist(), y.tolist(), heading.tolist(), speed.tolist(), strict=True))
-
-
-def fallback_trajectory(request: EditRequest) -> Trajectory:
-    """What the risky car drives when no answer came (``late``, no editor, editor unavailable).
-
-    The same as the editor's own fallbacks (``editor_service.pipeline.fallback_final``): ``T_base``
-    driven by the LQR inside the motion limits when the request's LQR stage is on, so every
-    script the car replays is a car's motion; replayed as it is with the stage off (w/o PP) or
-    should the LQR fail on it. The LQR is imported from the editor's pure numpy/scipy
-    post-processing module (one definition of the limits), not re-implemented here.
-    """
-    if request.postprocess.lqr:
-        try:
-            xy = np.stack([np.asarray(request.t_base.x, float), np.asarray(request.t_base.y, float)], axis=1)
-            arrays = lqr_track(
-                xy,
-                request.risky,
-                request.risky_spec,
-                request.fps,
-                initial_steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
-            )
-            return to_trajectory(arrays, request.fps)
-        except (ValueError, ArithmeticError):
-            pass  # replayed as it is, below
-    return request.t_base
 
 
 PLACEMENT_CLEARANCE = 8.0
@@ -239,9 +213,8 @@ class Adversary:
             seed=int(self.rng.integers(1 << 31)),
         )
         response, latency_ms = self._ask(request)
-        final = response.t_final if response is not None else fallback_trajectory(request)
-        states = positions_to_states(final)[1:]  # frame 0 is now
-        agent.drive_script(states)
+        if response is not None:
+            agent.drive_script(positions_to_states(response.t_final)[1:])  # frame 0 is now
         self.risky = agent
         env.risky_vehicle = agent
         self.active = EncounterEvent(
