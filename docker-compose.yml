@@ -49,6 +49,8 @@ services:
     environment:
       <<: *user
       ZENOH_LISTEN: tcp/0.0.0.0:${ZENOH_PORT:-7447}
+      # Exit 0 on the learner's `stop` after a finished run: `docker compose up` ends with the run.
+      VILTA_EXIT_ON_STOP: "1"
       # Where the healthcheck looks for the router (the router itself dials nobody).
       ZENOH_CONNECT: tcp/127.0.0.1:${ZENOH_PORT:-7447}
     ports:
@@ -82,6 +84,7 @@ services:
       VILTA_API_TOKEN:
       VILTA_EDIT_LOG: ${VILTA_EDIT_LOG:-${RUNS_DIR:-runs}/${RUN_ID:-local}/edits.jsonl}
       ZENOH_CONNECT: tcp/router:${ZENOH_PORT:-7447}
+      VILTA_EXIT_ON_STOP: "1"
     ports:
       - "${EDITOR_PORT:-8080}:${EDITOR_PORT:-8080}"
     volumes:

@@ -15,8 +15,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--port", type=int, default=8080)
     args = parser.parse_args(argv)
     setup_logging()
+    from editor_service.app import create_app
+
+    server: uvicorn.Server | None = None
+
+    def shutdown() -> None:  # a graceful exit with code 0 (a SIGTERM would end in 143 under uvicorn)
+        if server is not None:
+            server.should_exit = True
+
     # log_config=None: uvicorn's own loggers (server, access) go through the process's one setup too.
-    uvicorn.run("editor_service.app:app", host=args.host, port=args.port, log_config=None)
+    config = uvicorn.Config(create_app(shutdown=shutdown), host=args.host, port=args.port, log_config=None)
+    server = uvicorn.Server(config)
+    server.run()
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 import httpx
@@ -115,8 +115,15 @@ async def _validation_error(request: Request, error: Exception) -> JSONResponse:
     return await request_validation_exception_handler(request, RequestValidationError(errors))
 
 
-def create_app(settings: EditorSettings | None = None, zenoh: ZenohSettings | None = None) -> FastAPI:
-    """The app; ``zenoh`` overrides the ``ZENOH_*`` environment (read at start-up) for tests."""
+def create_app(
+    settings: EditorSettings | None = None,
+    zenoh: ZenohSettings | None = None,
+    shutdown: Callable[[], None] | None = None,
+) -> FastAPI:
+    """The app; ``zenoh`` overrides the ``ZENOH_*`` environment (read at start-up) for tests.
+
+    ``shutdown`` ends the server it runs in (``python -m editor_service`` passes uvicorn's): with
+    ``VILTA_EXIT_ON_STOP`` the app calls it on the learner's ``stop`` after a finished run."""
     settings = settings or EditorSettings.load()
 
     @asynccontextmanager
@@ -136,6 +143,7 @@ def create_app(settings: EditorSettings | None = None, zenoh: ZenohSettings | No
                     query_handler(state),
                     editor_id=settings.editor_id,
                     loop=asyncio.get_running_loop(),
+                    on_stop=shutdown if settings.exit_on_stop else None,
                 )
                 state.zenoh.start()
             try:

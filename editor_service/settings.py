@@ -71,6 +71,9 @@ class EditorSettings(BaseSettings):
     """This editor's name in its liveliness token ``vilta/alive/editor/{id}`` (default host-pid)."""
     zenoh_drain_s: float = Field(10.0, ge=0.0, validation_alias="VILTA_ZENOH_DRAIN_S")
     """[s] at shutdown, how long queries already being edited may take to get their replies."""
+    exit_on_stop: bool = Field(False, validation_alias="VILTA_EXIT_ON_STOP")
+    """Shut down (exit 0) on a ``stop`` on ``vilta/control``, which the learner sends when its run has
+    finished: the compose files set it, so that ``docker compose up`` ends with the run."""
 
     config: str = Field("", validation_alias="CONFIG")
     """A named run configuration (``configs/<name>.yaml``): its ``editor:`` section fills what the

@@ -12,6 +12,9 @@ queryable (declared complete: queriers pick one best-matching editor) and the to
     ...
     await link.close(drain_s=10)   # no new queries; in-flight ones get their replies; session closed
 
+With ``on_stop`` it also listens on ``vilta/control`` and calls it (on the loop) when a ``stop``
+comes: the learner's word that the run has finished.
+
 ``handler(key, payload) -> bytes`` raises ``ValueError`` for a bad payload, which becomes an error
 reply with its message (``proto.bus.AsyncQueryable``).
 """
@@ -22,13 +25,15 @@ import asyncio
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import zenoh
 
 from proto.bus import AsyncQueryable, QueryHandler
-from proto.keys import EDIT_ALL, alive_key
+from proto.chunks import ControlMessage
+from proto.keys import CONTROL, EDIT_ALL, alive_key
 from proto.zenoh_session import ZenohSettings, open_session
 
 log = logging.getLogger(__name__)
@@ -60,8 +65,11 @@ class ZenohLink:
         editor_id: str,
         loop: asyncio.AbstractEventLoop,
         retry_s: float = 2.0,
+        on_stop: Callable[[], None] | None = None,
     ) -> None:
         self.settings, self.handler, self.editor_id, self.retry_s = settings, handler, editor_id, retry_s
+        self.on_stop = on_stop
+        self._control: zenoh.Subscriber | None = None
         self._loop = loop
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -104,6 +112,8 @@ class ZenohLink:
         try:
             queryable = AsyncQueryable(session, EDIT_ALL, self.handler, loop=self._loop, complete=True)
             token = session.liveliness().declare_token(alive_key("editor", self.editor_id))
+            if self.on_stop is not None:
+                self._control = session.declare_subscriber(CONTROL, self._on_control)
         except Exception as err:
             with self._lock:
                 self._error = f"declaring the queryable failed: {type(err).__name__}: {err}"
@@ -113,6 +123,16 @@ class ZenohLink:
         with self._lock:
             self._session, self._queryable, self._token, self._error = session, queryable, token, None
         log.info("serving %s over Zenoh (%s) as editor %s", EDIT_ALL, self.endpoints, self.editor_id)
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        """On Zenoh's thread: a ``stop`` hands over to ``on_stop`` on the loop."""
+        try:
+            message = ControlMessage.model_validate_json(sample.payload.to_bytes())
+        except ValueError:
+            return  # not ours to judge
+        if message.command == "stop" and self.on_stop is not None and not self._stop.is_set():
+            log.info("stop on %s (%s): shutting down", CONTROL, message.reason or "no reason given")
+            self._loop.call_soon_threadsafe(self.on_stop)
 
     def status(self) -> ZenohStatus:
         """Ready when the queryable is declared and, in client mode, a router is connected."""
@@ -150,5 +170,7 @@ class ZenohLink:
                 log.warning("%d Zenoh queries still being edited at shutdown", queryable.in_flight)
         if token is not None:
             token.undeclare()
+        if self._control is not None:
+            self._control.undeclare()
         if session is not None:
             await asyncio.to_thread(session.close)

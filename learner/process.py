@@ -217,6 +217,11 @@ class LearnerProcess:
             self._checkpoint()
             summary = self._summary(time.monotonic() - started)
             _write_json(self.run_dir / "summary.json", summary)
+            if self.stop_reason.startswith("finished"):
+                # The run is over for everyone: the scheduler, the editor and the router exit 0 on
+                # it (the actors have drained), so a plain `docker compose up` ends as make train does.
+                stop = ControlMessage(command="stop", reason=f"run {s.run_id} finished")
+                self.bus.put(CONTROL, stop.model_dump_json().encode())
             self.bar.close()  # the summary goes on a line of its own
             self._print_summary(summary)
             return 0

@@ -15,8 +15,12 @@ Settings (environment):
     user/password authentication and access control). It is loaded first; mode, listen endpoints and
     multicast-off are then applied on top, so the endpoints stay in one place (``ZENOH_LISTEN``).
 
+``VILTA_EXIT_ON_STOP``
+    ``1`` (the compose files set it): also exit 0 on a ``stop`` on ``vilta/control``, which the learner
+    sends when its run has finished, so that a plain ``docker compose up`` ends with the run.
+
 The process prints ``router ready`` (with its id and endpoints) once the session is open, runs until
-SIGTERM or SIGINT, closes the session and exits 0.
+SIGTERM or SIGINT (or that ``stop``), closes the session and exits 0.
 """
 
 from __future__ import annotations
@@ -28,10 +32,13 @@ import os
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 import zenoh
 
+from proto.chunks import ControlMessage
+from proto.keys import CONTROL
 from proto.logs import setup_logging
 from proto.zenoh_session import ZenohSettings, open_session, zenoh_config
 
@@ -76,9 +83,20 @@ def describe(session: zenoh.Session, listen: list[str]) -> str:
     return f"router ready zid={session.zid()} listen={','.join(listen)}"
 
 
-def wait_for_stop() -> int:
-    """Block until SIGTERM or SIGINT; return the signal number (so the caller can log it)."""
-    stop = threading.Event()
+STOP_SETTLE_S = 2.0
+"""After a ``stop`` message, how long the router keeps routing: the other services' last messages
+(their own exits, the learner's final puts) still pass through it."""
+
+
+def exit_on_stop(environ: dict[str, str] | None = None) -> bool:
+    environ = os.environ if environ is None else environ
+    return environ.get("VILTA_EXIT_ON_STOP", "").strip().lower() in ("1", "true", "yes")
+
+
+def wait_for_stop(stop: threading.Event | None = None) -> int:
+    """Block until SIGTERM or SIGINT, or until ``stop`` is set; return the signal number (0 for
+    ``stop``), so the caller can log it."""
+    stop = stop or threading.Event()
     received: list[int] = []
 
     def _on_signal(signum: int, _frame: object) -> None:
@@ -90,6 +108,15 @@ def wait_for_stop() -> int:
     while not stop.wait(0.5):
         pass
     return received[0] if received else 0
+
+
+def _on_control(sample: zenoh.Sample, finished: threading.Event) -> None:
+    try:
+        message = ControlMessage.model_validate_json(sample.payload.to_bytes())
+    except ValueError:
+        return  # not ours to judge
+    if message.command == "stop":
+        finished.set()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,8 +147,20 @@ def main(argv: list[str] | None = None) -> int:
         if config_path:
             log.info("config from ZENOH_CONFIG=%s", config_path)
         print(describe(session, listen), flush=True)  # the readiness line
-        signum = wait_for_stop()
-        log.info("stopping on signal %s", signal.Signals(signum).name if signum else "?")
+        finished = threading.Event()
+        subscriber = (  # kept referenced: a dropped subscriber is undeclared
+            session.declare_subscriber(CONTROL, lambda sample: _on_control(sample, finished))
+            if exit_on_stop()
+            else None
+        )
+        signum = wait_for_stop(finished)
+        if signum:
+            log.info("stopping on signal %s", signal.Signals(signum).name)
+        else:
+            log.info("stopping: the run has finished (stop on %s)", CONTROL)
+            time.sleep(STOP_SETTLE_S)
+        if subscriber is not None:
+            subscriber.undeclare()
     finally:
         session.close()
     log.info("router closed")

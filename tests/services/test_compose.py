@@ -217,6 +217,53 @@ def test_router_runs_until_sigterm_and_is_healthy() -> None:
             router.wait()
 
 
+def test_router_and_editor_exit_0_on_the_learners_stop_after_a_finished_run() -> None:
+    """What makes a plain `docker compose up` end: the learner's `stop` on vilta/control."""
+    from proto.chunks import ControlMessage
+    from proto.keys import CONTROL
+
+    zport, hport = free_port(), free_port()
+    env = {
+        **os.environ,
+        "ZENOH_LISTEN": f"tcp/127.0.0.1:{zport}",
+        "ZENOH_CONNECT": f"tcp/127.0.0.1:{zport}",
+        "VILTA_EXIT_ON_STOP": "1",
+        "VILTA_EDIT_LOG": "",
+    }
+    router = subprocess.Popen(
+        [sys.executable, "-m", "services.router"], cwd=REPO, env=env, stdout=subprocess.PIPE, text=True
+    )
+    editor = None
+    try:
+        assert router.stdout is not None and router.stdout.readline().startswith("router ready")
+        editor = subprocess.Popen(
+            [sys.executable, "-m", "editor_service", "--host", "127.0.0.1", "--port", str(hport)],
+            cwd=REPO,
+            env={k: v for k, v in env.items() if k != "ZENOH_LISTEN"},  # the router's, not its own
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        deadline = time.monotonic() + 90
+        while run_health("http", "--quiet", f"http://127.0.0.1:{hport}/readyz").returncode != 0:
+            assert time.monotonic() < deadline and editor.poll() is None, "the editor never became ready"
+            time.sleep(0.5)
+        session = open_session(mode="client", connect=[f"tcp/127.0.0.1:{zport}"])
+        try:
+            session.put(CONTROL, ControlMessage(command="drain", reason="not the end").model_dump_json())
+            time.sleep(1.0)
+            assert router.poll() is None and editor.poll() is None  # a drain is not a stop
+            session.put(CONTROL, ControlMessage(command="stop", reason="run t finished").model_dump_json())
+            assert editor.wait(timeout=60) == 0
+        finally:
+            session.close()
+        assert router.wait(timeout=30) == 0
+    finally:
+        for proc in (editor, router):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
 def test_zenoh_healthcheck_fails_without_a_router() -> None:
     result = run_health("zenoh", "--timeout", "0.5", f"tcp/127.0.0.1:{free_port()}")
     assert result.returncode == 1 and "unhealthy" in result.stderr
