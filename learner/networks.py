@@ -22,12 +22,10 @@ that both give the same losses and gradients on the same batch and weights.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import itertools
 import math
 import warnings
-from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -41,7 +39,7 @@ from torchrl.objectives import SACLoss
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 
-from proto.policy import BevEncoder, PolicyNet, PolicySpec, fp32_layer, make_encoder
+from proto.policy import BevEncoder, PolicyNet, PolicySpec, make_encoder
 
 OBS_VECTOR = ("observation", "vector")
 OBS_BEV = ("observation", "bev")
@@ -104,18 +102,34 @@ class TwinQNet(nn.Module):
         """The observation as both heads see it (the raw vector, or the CNN's features and it)."""
         return obs[0] if self.encoder is None else self.encoder(obs[0], obs[1])
 
-    def q(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Both heads on ``features`` and an action: ``(..., 2)``."""
+    def head_params(self, dtype: torch.dtype | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The heads' ``(weight, bias)`` per layer, the hidden layers' cast to ``dtype`` (None: as
+        stored), the output layer's always fp32 (``proto.policy.fp32_layer``'s rule). Cast once per
+        update, they serve several :meth:`q` calls (and, detached, a critic without gradients)."""
+        *body, out = self.heads
+        cast = [(layer.weight.to(dtype), layer.bias.to(dtype)) if dtype else (layer.weight, layer.bias)
+                for layer in body]  # fmt: skip
+        return [*cast, (out.weight, out.bias)]
+
+    def q(
+        self,
+        x: torch.Tensor,
+        action: torch.Tensor,
+        params: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> torch.Tensor:
+        """Both heads on ``features`` and an action: ``(..., 2)``; ``params`` (from
+        :meth:`head_params`) in place of the heads' own parameters."""
         # torchrl expands the observation's batch dims for sampled actions: broadcast them.
         if x.shape[:-1] != action.shape[:-1]:
             x = x.expand(*action.shape[:-1], x.shape[-1])
         xa = torch.cat([x, action], dim=-1)
         batch = xa.shape[:-1]
         h = xa.reshape(1, -1, xa.shape[-1]).expand(2, -1, -1)
-        *body, out = self.heads
-        for layer in body:
-            h = torch.relu(layer(h))
-        h = fp32_layer(out, h)
+        *body, (weight, bias) = params or [(layer.weight, layer.bias) for layer in self.heads]
+        for w, b in body:
+            h = torch.baddbmm(b, h, w).relu_()  # in place: baddbmm's backward does not need it
+        with torch.autocast(h.device.type, enabled=False):  # the output layer in fp32 (fp32_layer)
+            h = torch.baddbmm(bias, h.float(), weight)
         return h.squeeze(-1).movedim(0, -1).reshape(*batch, 2)  # (..., 2): q1, q2
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
@@ -142,18 +156,9 @@ def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.T
     return action, normal.sum(-1) - log_det.sum(-1)
 
 
-@contextlib.contextmanager
-def frozen(module: nn.Module) -> Iterator[None]:
-    """Evaluate ``module`` without recording gradients for its parameters (gradients still flow
-    through it to its inputs): SACLoss's detached critic in the actor loss, without a copy."""
-    params = [p for p in module.parameters() if p.requires_grad]
-    for p in params:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p in params:
-            p.requires_grad_(True)
+def _autocast_dtype(device: torch.device) -> torch.dtype | None:
+    """The dtype autocast runs matmuls in on ``device`` now; None outside autocast."""
+    return torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else None
 
 
 class TwinSAC(nn.Module):
@@ -197,13 +202,14 @@ class TwinSAC(nn.Module):
             next_value = (q_next - alpha * next_log_prob.unsqueeze(-1)).min(-1).values.unsqueeze(-1)
             target = td0_return_estimate(self.gamma, next_value, reward, terminated)  # (B, 1)
         features = self.critic.features(*obs)
-        q = self.critic.q(features, action)
+        heads = self.critic.head_params(_autocast_dtype(action.device))  # cast once for both uses
+        q = self.critic.q(features, action, heads)
         loss_qvalue = distance_loss(q, target.expand_as(q), loss_function="l2").sum(-1).mean()
         action_pi, log_prob = tanh_normal_rsample(*self.actor(*obs))
-        # The actor loss sees the critic detached; the features of `obs` are the Q loss's (no second
-        # CNN pass for bev: the actor's gradient flows through the action only).
-        with frozen(self.critic):
-            q_pi = self.critic.q(features.detach(), action_pi).min(-1).values
+        # The actor loss sees the critic detached (its gradient flows through the action only), so
+        # it reuses the Q loss's features (no second CNN pass for bev) and cast weights, detached.
+        detached = [(w.detach(), b.detach()) for w, b in heads]
+        q_pi = self.critic.q(features.detach(), action_pi, detached).min(-1).values
         loss_actor = (alpha * log_prob - q_pi).mean()
         log_prob = log_prob.detach()
         loss_alpha = (-self.log_alpha * (log_prob + self.target_entropy)).mean()
