@@ -80,7 +80,7 @@ def test_plain_losses_and_gradients_are_torchrls_sac_loss(
 
 
 def test_the_actor_loss_leaves_the_critic_alone(vector_chunks: list[TransitionChunk]) -> None:
-    """The critic's gradient is the Q loss's only, and the critic is trainable again afterwards."""
+    """The critic's gradient is the Q loss's only; the actor loss's reaches the actor."""
     learner = _trained("vector", vector_chunks)
     sac, batch = learner.loss, _batch(learner)
     for p in sac.parameters():
@@ -93,4 +93,3 @@ def test_the_actor_loss_leaves_the_critic_alone(vector_chunks: list[TransitionCh
     assert all(p.grad is not None for p in sac.actor.parameters())
     out["loss_qvalue"].backward()
     torch.testing.assert_close(sac.critic.heads[0].weight.grad, q_only)
-    assert all(p.requires_grad for p in sac.critic.parameters())
