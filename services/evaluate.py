@@ -220,28 +220,10 @@ def tasks_for(
     return tasks
 
 
-def evaluate(
-    runs: list[str],
-    maps: list[str],
-    episodes: int,
-    *,
-    workers: int = 2,
-    video_dir: Path | None = None,
-    progress: bool = True,
-    env: dict[str, Any] | None = None,
-    traffic_kinds: tuple[str, ...] = TRAFFIC,
-) -> list[EpisodeResult]:
-    """Evaluate every run on the same episodes; every input is checked before any episode runs."""
-    return evaluate_models(
-        [load_model(run) for run in runs],
-        maps,
-        episodes,
-        workers=workers,
-        video_dir=video_dir,
-        progress=progress,
-        env=env,
-        traffic_kinds=traffic_kinds,
-    )
+def evaluate(runs: list[str], maps: list[str], episodes: int, **options: Any) -> list[EpisodeResult]:
+    """Evaluate every run on the same episodes; every input is checked before any episode runs.
+    ``options`` are :func:`evaluate_models`' (workers, video_dir, progress, env, traffic_kinds)."""
+    return evaluate_models([load_model(run) for run in runs], maps, episodes, **options)
 
 
 def evaluate_models(
@@ -255,7 +237,7 @@ def evaluate_models(
     env: dict[str, Any] | None = None,
     traffic_kinds: tuple[str, ...] = TRAFFIC,
 ) -> list[EpisodeResult]:
-    """:func:`evaluate` for loaded models (e.g. a run's intermediate checkpoints)."""
+    """Evaluate loaded models (runs, or a run's intermediate checkpoints) on the same episodes."""
     if episodes < 1:
         raise ValueError(f"EPISODES must be >= 1, not {episodes}")
     unknown = [m for m in maps if m not in MAPS]
