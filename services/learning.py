@@ -198,6 +198,12 @@ def report(
             f"({first['updates']} updates)."
             if first
             else "No evaluated policy meets the goal yet."
+        )
+        + (
+            ""
+            if first is None or drives(final)
+            else f" The final policy does not (RC {final['RC']:.2f}, CR {final['CR']:.2f}): the policy"
+            " does not hold the goal yet, and the run's own `policy.bin` is what `make train` hands over."
         ),
         "",
         "The final policy in both traffic kinds: [eval/results.md](eval/results.md).",
