@@ -58,6 +58,14 @@ def quoted_pairs(text: str) -> set[str]:
     return {json.dumps([float(a), float(b)]) for a, b in re.findall(r"\[(-?[\d.]+), (-?[\d.]+)\]", text)}
 
 
+def leaked_t_base(request: EditRequest, text: str) -> set[str]:
+    """T_base's points quoted in ``text``, but for those that are also points of a lane centre line
+    the prompt lists in both modes (a lane sampled every few metres can share one point with T_base
+    by chance, e.g. [0.0, 5.0] on a straight lane)."""
+    lanes = "\n".join(line for line in text.splitlines() if line.startswith("- [["))
+    return (set(t_base_pairs(request)) & quoted_pairs(text)) - quoted_pairs(lanes)
+
+
 def answer_for(request: EditRequest) -> str:
     """A plausible answer: straight on along the agent's heading at its speed."""
     step = max(request.risky.speed, 3.0) / request.fps
@@ -106,7 +114,8 @@ def test_the_prompt_quotes_t_base_in_edit_mode_only(requests):
     edit_text, generate_text = build_prompt(requests["edit"]), build_prompt(requests["generate"])
     pairs = set(t_base_pairs(requests["generate"]))
     assert len(pairs & quoted_pairs(edit_text)) >= 10  # the edit prompt lists T_base (subsampled)
-    assert not pairs & quoted_pairs(generate_text)
+    assert not leaked_t_base(requests["generate"], generate_text)
+    assert len(leaked_t_base(requests["edit"], edit_text)) >= 10  # the check would see a leak
     assert "t_base" in edit_text.lower() and "base trajectory" in edit_text.lower()
     assert "t_base" not in generate_text.lower() and "base trajectory" not in generate_text.lower()
 
@@ -118,7 +127,7 @@ def test_what_the_vlm_receives_carries_t_base_in_edit_mode_only(requests, mode):
     assert outcome.response.status == "edited", outcome.response.reason
     text, image = parts_of(body)
     raw = json.dumps(body).lower()
-    found = set(t_base_pairs(request)) & quoted_pairs(text)
+    found = leaked_t_base(request, text)
     if mode == "edit":
         assert found and cyan_pixels(image) > 20 and "t_base" in raw
     else:
