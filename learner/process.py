@@ -42,6 +42,7 @@ from proto.bus import Bus
 from proto.chunks import ControlMessage, TransitionChunk
 from proto.keys import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, stats_key
 from proto.runconfig import RunConfig
+from proto.source import source_commit
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +116,7 @@ class LearnerProcess:
                 "settings": s.model_dump(mode="json"),
                 "torch_threads": torch.get_num_threads(),
                 "device": str(self.learner.device),
+                "commit": source_commit(),
             }
             _write_json(self.run_dir / "config.json", config)
         from torch.utils.tensorboard import SummaryWriter  # heavy import: only in the process

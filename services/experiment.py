@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from proto.runconfig import available_configs, load_run_config
+from proto.source import source_commit
 from services.evaluate import eval_settings, evaluate, read_results, write_results
 from services.metrics_table import (
     ABLATION_METRICS,
@@ -153,16 +154,6 @@ def hardware() -> str:
     )
 
 
-def git_commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-    return out.stdout.strip() or None
-
-
 def edit_log_digest(log: Path) -> dict[str, Any]:
     """Counts and tokens of a run's edit log (``edits.jsonl``; each line holds the request sent).
 
@@ -256,7 +247,8 @@ def collect(work: Path, art: Path, run: PlannedRun, train_maps: str) -> None:
         or (run_config.get("editor") or {}).get("backend")
         or EditorSettings().backend,
         "train_maps": train_maps,
-        "commit": git_commit(),
+        # The commit the learner recorded when it started (the one that trained), else today's.
+        "commit": config.get("commit") or source_commit(),
         "collected": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     (art / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")

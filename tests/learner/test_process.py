@@ -13,6 +13,7 @@ from proto.chunks import ControlMessage, TransitionChunk
 from proto.keys import CONTROL, POLICY, drained_key, transitions_key
 from proto.policy import decode_weights
 from proto.runconfig import RunConfig
+from proto.source import source_commit
 from tests.learner.conftest import small_settings
 
 
@@ -109,6 +110,7 @@ def test_process_trains_broadcasts_drains_and_resumes(
     assert max(actor.versions) > 0  # the actor acted with a broadcast policy version
     config = json.loads((run / "config.json").read_text())
     assert config["policy_spec"]["obs_type"] == "vector" and config["settings"]["steps"] == 300
+    assert config["commit"] == source_commit()  # the source that trained it, recorded at the start
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert (rows and "loss_qvalue" in rows[-1]) or any("loss_qvalue" in r for r in rows)
     assert (run / "checkpoints" / "latest.pt").is_file() and any((run / "tb").iterdir())
