@@ -21,6 +21,8 @@ import contextlib
 import json
 import threading
 from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -207,14 +209,23 @@ def open_bus(settings: ZenohSettings | None = None, **overrides: object) -> Zeno
     return ZenohBus(open_session(settings, **overrides))
 
 
+TIMEOUT_REPLY = Reply(ok=False, payload=b"Timeout")
+"""What a query gets when its replier is late: Zenoh's own error reply, which MemoryBus gives too."""
+
+
 class MemoryBus:
-    """A :class:`Bus` inside one process (serial mode and tests): callbacks run on the caller's thread."""
+    """A :class:`Bus` inside one process (serial mode and tests).
+
+    Subscribers run on the publisher's thread; a query handler runs on a worker thread that the
+    query waits on for at most its timeout."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._subscribers: list[tuple[str, Callable[[str, bytes], None]]] = []
         self._servers: list[tuple[str, Handler]] = []
         self._alive: dict[str, set[str]] = {}
+        # Queries wait on their replier with a timeout, as Zenoh's do; up to 8 run at once.
+        self._queries = ThreadPoolExecutor(8, thread_name_prefix="memorybus-query")
 
     def _remover(self, entries: list, entry: object) -> Closeable:
         bus = self
@@ -239,10 +250,19 @@ class MemoryBus:
         return self._remover(self._subscribers, entry)
 
     def query(self, key: str, payload: bytes, timeout_s: float) -> list[Reply]:
+        """The best-matching replier's answer, or :data:`TIMEOUT_REPLY` past ``timeout_s``.
+
+        As over Zenoh, a late reply is dropped: the handler runs on a worker thread and finishes
+        unseen, so a slow server in serial mode times out exactly as it would in the distributed one."""
         with self._lock:
             handlers = [h for expr, h in self._servers if key_matches(expr, key)]
-        # one best-matching replier, as over Zenoh
-        return [answer_query(handler, key, bytes(payload)) for handler in handlers[:1]]
+        if not handlers:
+            return []
+        future = self._queries.submit(answer_query, handlers[0], key, bytes(payload))
+        try:
+            return [future.result(timeout=timeout_s)]
+        except FutureTimeout:
+            return [TIMEOUT_REPLY]
 
     def serve(self, key_expr: str, handler: Handler) -> Closeable:
         entry = (key_expr, handler)
@@ -270,6 +290,7 @@ class MemoryBus:
         with self._lock:
             self._subscribers.clear()
             self._servers.clear()
+        self._queries.shutdown(wait=False, cancel_futures=True)
 
 
 class AsyncQueryable:

@@ -94,6 +94,26 @@ def test_query_answers_errors_and_nobody(buses: tuple[Bus, Bus]) -> None:
     server.close()
 
 
+def test_a_reply_later_than_the_timeout_is_dropped(buses: tuple[Bus, Bus]) -> None:
+    """A slow server times out alike on every bus (serial mode must not wait where Zenoh would not)."""
+    a, b = buses
+    release = threading.Event()
+
+    def slow(key: str, payload: bytes) -> bytes:
+        release.wait(10.0)
+        return b"late"
+
+    server = b.serve("vilta/schedule", slow)
+    time.sleep(0.3)
+    started = time.monotonic()
+    [late] = a.query("vilta/schedule", b"{}", timeout_s=0.5)
+    waited = time.monotonic() - started
+    release.set()
+    assert not late.ok and late.payload == b"Timeout"  # Zenoh's error reply, on both buses
+    assert waited < 5.0  # it gave up at its timeout, not when the handler finished
+    server.close()
+
+
 def test_liveliness_tokens_come_and_go(buses: tuple[Bus, Bus]) -> None:
     a, b = buses
     token = a.declare_alive("learner", "run-1")
