@@ -30,6 +30,7 @@ from actors.env import episode_metrics
 from actors.episodes import random_episode
 from actors.town.layout import MAPS
 from proto.episode import EpisodeSpec
+from proto.logs import setup_logging
 from proto.observation import OBSERVATION_DEFAULTS
 from proto.policy import PolicySpec, decode_weights
 from proto.runconfig import load_run_config
@@ -312,6 +313,7 @@ def read_results(path: Path) -> tuple[list[EpisodeResult], dict[str, Any]]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    setup_logging()  # diagnostics (env, editor backends) as one-line log records, as the services log
     parser = argparse.ArgumentParser(prog="python -m services.evaluate", description=__doc__.split("\n")[0])
     parser.add_argument(
         "--run", required=True, help="run folders, comma-separated (several = training seeds)"

@@ -36,6 +36,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from proto.logs import setup_logging
 from proto.runconfig import available_configs, load_run_config
 from proto.source import source_commit
 from services.evaluate import eval_settings, evaluate, read_results, write_results
@@ -579,6 +580,7 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    setup_logging()  # diagnostics (env, editor backends) as one-line log records, as the services log
     parser = argparse.ArgumentParser(prog="python -m services.experiment", description=__doc__.split("\n")[0])
     parser.add_argument("--configs", default="sac,vilta")
     parser.add_argument("--seeds", type=int, default=1)

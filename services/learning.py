@@ -28,9 +28,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from proto.logs import setup_logging
 from services.evaluate import eval_settings, evaluate_models, load_model
 from services.experiment import PlannedRun, collect, evaluate_run, evaluated, finished, hardware
-from services.metrics_table import cell_metrics
+from services.metrics_table import EpisodeResult, cell_metrics
 
 RC_GOAL = 0.8
 """Route completion a driving policy reaches (the learning issue's goal)."""
@@ -215,6 +216,7 @@ def report(
 
 
 def main(argv: list[str] | None = None) -> int:
+    setup_logging()  # diagnostics (env, editor backends) as one-line log records, as the services log
     parser = argparse.ArgumentParser(prog="python -m services.learning", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True, help="a finished training folder, e.g. runs/sac-s0")
     parser.add_argument(
@@ -251,8 +253,6 @@ def main(argv: list[str] | None = None) -> int:
         evaluate_run(art, eval_config, args.workers)
     final_results = json.loads((art / "eval" / "results.json").read_text())["episodes"]
     normal = [r for r in final_results if r["traffic"] == "normal"]
-    from services.metrics_table import EpisodeResult
-
     figures = cell_metrics([EpisodeResult(**r) for r in normal])
     summary = json.loads((art / "summary.json").read_text())
     final = {
