@@ -1,10 +1,20 @@
 """Editor service figures: the service in its own process (uvicorn), the clients here.
 
-- ``edit_rest_per_s``: scripted backend, 32 concurrent REST clients (closed loop).
-- ``edit_rest_ms.p50`` / ``.p99``: REST latency at an open-loop 100 requests/s, 1000 requests (10 s: one
-  hiccup of a shared host moves the p99 of 500 samples, its 5th-worst, past the target).
-- ``edit_zenoh_per_s``: the same edits as queries on ``vilta/edit/...``, 32 concurrent queriers,
-  through a router session in this process (the service is a Zenoh client of it, as in a run).
+The throughput and latency rows measure the service (FastAPI, queueing, Zenoh, the pipeline's
+validation and post-processing), so their backend costs the same every edit: the ``replay`` backend,
+answering from a one-edit log recorded here with the scripted backend (a lookup of the nearest
+recorded scene, then the normal pipeline). The scripted backend's own cost (it post-processes each
+candidate it weighs: tens of ms an edit) would otherwise be what they measure; it has rows of its own.
+
+- ``edit_rest_per_s``: ``replay`` backend, 32 concurrent REST clients (closed loop).
+- ``edit_rest_ms.p50`` / ``.p99``: ``replay`` backend, REST latency at an open-loop 100 requests/s,
+  1000 requests (10 s: one hiccup of a shared host moves the p99 of 500 samples, its 5th-worst, past
+  the target).
+- ``edit_zenoh_per_s``: ``replay`` backend, the same edits as queries on ``vilta/edit/...``, 32
+  concurrent queriers, through a router session in this process (the service is a Zenoh client of
+  it, as in a run).
+- ``scripted_edit_ms.p50`` / ``.p99``: the ``scripted`` backend's answer to one request (its planning,
+  no pipeline), in this process, by CPU time, over requests with other ids (so other seeded draws).
 - ``edit_vlm_overlap``: the ``gemini`` backend against a local fake Gemini that answers after 2 s,
   ``VILTA_VLM_CONCURRENCY=64`` and 96 clients (more than the limit, so that a call waits at the
   service's semaphore, as in a loaded run, and no VLM slot idles while answers are post-processed):
@@ -21,16 +31,22 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import cv2
 import httpx
 import numpy as np
 import zenoh
 
+from editor_service.backends import make_backend
+from editor_service.pipeline import run_edit
+from editor_service.store import EditStore
+from proto.edit import EditRequest
 from proto.keys import edit_key
 from proto.zenoh_session import open_session, query_options
 from tests.editor_service.fake_vlm import FakeVlmServer, gemini_ok
@@ -173,12 +189,25 @@ def _wait_for_queryable(session: zenoh.Session, body: dict, timeout_s: float = 3
     raise RuntimeError("the editor's queryable did not answer within 30 s")
 
 
+def _record_log(body: dict, path: Path) -> None:
+    """A one-edit log at ``path``: the scripted backend's edit of ``body`` (what ``replay`` answers from)."""
+    request = EditRequest.model_validate(body)
+    outcome = asyncio.run(run_edit(request, make_backend("scripted")))
+    if outcome.response.status != "edited":
+        raise RuntimeError(f"the recorded edit fell back: {outcome.response.reason}")
+    EditStore(log_path=path).add(request, outcome)
+
+
 def _rest_and_zenoh(body: dict, quick: bool) -> dict[str, float]:
     zport = _free_port()
     router = open_session(mode="router", listen=[f"tcp/127.0.0.1:{zport}"], connect=[])
+    scratch = tempfile.TemporaryDirectory(prefix="vilta-bench-")
     try:
+        log_path = Path(scratch.name) / "edits.jsonl"
+        _record_log(body, log_path)
         env = {
-            "VILTA_EDITOR_BACKEND": "scripted",
+            "VILTA_EDITOR_BACKEND": "replay",
+            "VILTA_REPLAY_LOG": str(log_path),
             "VILTA_ZENOH": "1",
             "ZENOH_MODE": "client",
             "ZENOH_CONNECT": f"tcp/127.0.0.1:{zport}",
@@ -197,6 +226,7 @@ def _rest_and_zenoh(body: dict, quick: bool) -> dict[str, float]:
                 client.close()
     finally:
         router.close()
+        scratch.cleanup()
     return {
         "edit_rest_per_s": per_s,
         "edit_rest_ms.p50": float(np.percentile(latencies, 50)),
@@ -223,8 +253,25 @@ def _vlm_overlap(body: dict, quick: bool) -> float:
             return asyncio.run(_closed_loop(url, body, VLM_CLIENTS, 192 if quick else 384))
 
 
+def _scripted_rows(body: dict, quick: bool) -> dict[str, float]:
+    """The scripted backend's own cost per edit [ms of CPU time], each request with its own id."""
+    backend = make_backend("scripted")
+    count = 20 if quick else 100
+    requests = [EditRequest.model_validate(body | {"request_id": f"s-{k}"}) for k in range(count)]
+    backend.plan(requests[0])  # warm-up
+    times = []
+    for request in requests:
+        begin = time.process_time()
+        backend.plan(request)
+        times.append((time.process_time() - begin) * 1e3)
+    return {
+        "scripted_edit_ms.p50": float(np.percentile(times, 50)),
+        "scripted_edit_ms.p99": float(np.percentile(times, 99)),
+    }
+
+
 def run(quick: bool = False) -> dict[str, float]:
     body = _body()
-    results = _rest_and_zenoh(body, quick)
+    results = _rest_and_zenoh(body, quick) | _scripted_rows(body, quick)
     results["edit_vlm_overlap"] = _vlm_overlap(body, quick)
     return results
