@@ -206,18 +206,25 @@ def two_phase_distance(v0: float, v1: float, accel: float, t: ArrayLike) -> np.n
 
 
 def retime(
-    sigma: np.ndarray, fps: float, extra_accel: ArrayLike, v_max: float, hold_from: float | None = None
+    sigma: np.ndarray,
+    fps: float,
+    extra_accel: ArrayLike,
+    v_max: float,
+    hold_from: float | None = None,
+    start_from: float = 0.0,
 ) -> np.ndarray:
     """Edit a timing: add ``extra_accel`` (A,) to the base speeds along a path (speed kept in [0, v_max]).
 
     ``sigma`` (N,) are the base arc lengths per frame; the result is (A, N), starting at ``sigma[0]``.
-    After ``hold_from`` seconds the added speed stops growing (it is held).
+    The added speed grows from ``start_from`` seconds on; after ``hold_from`` seconds it stops growing
+    (it is held).
     """
     a = np.atleast_1d(np.asarray(extra_accel, dtype=float))
     v_base = np.diff(sigma) * fps
     t_mid = (np.arange(len(v_base)) + 0.5) / fps
     if hold_from is not None:
         t_mid = np.minimum(t_mid, hold_from)
+    t_mid = np.maximum(t_mid - start_from, 0.0)
     v = np.clip(v_base[None, :] + a[:, None] * t_mid[None, :], 0.0, v_max)
     return sigma[0] + np.concatenate([np.zeros((len(a), 1)), np.cumsum(v, axis=1) / fps], axis=1)
 

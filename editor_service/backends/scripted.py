@@ -57,6 +57,13 @@ MAX_ROUTE_OFFSET = 2.5 * LANE_WIDTH
 # --------------------------------------------------------------------------------------------
 # The scripted adversary
 
+THREAT_GAP_M = 1.0
+"""[m] A gap under this is a close call (the analysis's conflict, ``actors.adversary.threat``)."""
+THREAT_TTC_S = 1.5
+"""[s] A time-to-collision under this is a close call (the same)."""
+THREAT_TTC_HORIZON_S = 5.0
+"""[s] How far ahead :meth:`_Scene.threat` extrapolates."""
+
 
 @dataclass(frozen=True)
 class _Scene:
@@ -81,6 +88,8 @@ class _Scene:
     """(N, 2) ``T_base`` in edit mode (what the fusion stage blends with); None in generate mode."""
     steering: float = 0.0
     """[rad] The agent's steering now (where the LQR starts)."""
+    ego_size: tuple[float, float] = (5.0, 2.0)
+    """[m] The ego's length and width."""
 
     def executed(self, xy: np.ndarray) -> dict[str, np.ndarray]:
         """The ``T_final`` (``x, y, heading, speed, ...``) the post-processing will make of ``xy``.
@@ -106,6 +115,50 @@ class _Scene:
     @property
     def horizon_s(self) -> float:
         return (self.n - 1) / self.fps
+
+    @property
+    def braked_stop_s(self) -> float:
+        """[m] Where on its route an ego that brakes now (at ``EGO_BRAKE_DECEL``) comes to a stop."""
+        return float(self.ego_s[0]) + self.ego_speed**2 / (2.0 * EGO_BRAKE_DECEL)
+
+    def route_boxes(self, final: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """The executed ``final`` in the ego's route frame: its (s, d) per frame and the half-sums of
+        the two cars' lengths and widths (boxes closer than both along and across touch)."""
+        s, d = self.route.project(np.stack([final["x"], final["y"]], axis=1))
+        half_length = 0.5 * (self.agent.length + self.ego_size[0])
+        half_width = 0.5 * (self.agent.width + self.ego_size[1])
+        return s, d, half_length, half_width
+
+    def threat(self, final: dict[str, np.ndarray]) -> tuple[float, float]:
+        """The closest gap [m] and the smallest time-to-collision [s] between the executed ``final``
+        and the ego's prediction, both as boxes aligned with the ego's route.
+
+        The time-to-collision at a frame extrapolates both at their velocities then (the analysis's
+        definition, ``actors.adversary.threat``, with route-aligned boxes): inf when they would not
+        touch within ``THREAT_TTC_HORIZON_S``.
+        """
+        s, d, half_length, half_width = self.route_boxes(final)
+        along, across = s - self.ego_s, d  # the predicted ego drives on its route's centre line
+        gap = np.hypot(
+            np.maximum(np.abs(along) - half_length, 0.0), np.maximum(np.abs(across) - half_width, 0.0)
+        )
+        start, end = _overlap_window(along, np.gradient(along) * self.fps, half_length)
+        start_d, end_d = _overlap_window(across, np.gradient(across) * self.fps, half_width)
+        first, last = np.maximum(start, start_d), np.minimum(end, end_d)
+        ttc = np.where((first <= last) & (first <= THREAT_TTC_HORIZON_S), first, np.inf)
+        return float(gap.min()), float(ttc.min())
+
+
+def _overlap_window(position: np.ndarray, velocity: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, the times ``tau >= 0`` (first, last) at which ``|position + velocity tau| < half``;
+    first > last where there are none."""
+    inside = np.abs(position) < half
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = (-half - position) / velocity, (half - position) / velocity
+    still = velocity == 0.0
+    first = np.where(still, np.where(inside, 0.0, np.inf), np.maximum(np.minimum(a, b), 0.0))
+    last = np.where(still, np.where(inside, np.inf, -np.inf), np.maximum(a, b))
+    return first, last
 
 
 def _scene_from_t_base(request: EditRequest) -> tuple[Polyline, np.ndarray]:
@@ -151,6 +204,7 @@ def _make_scene(request: EditRequest) -> _Scene:
             else None  # generate mode never reads T_base (and the pipeline fuses nothing there)
         ),
         steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
+        ego_size=(request.ego.length, request.ego.width),
     )
 
 
@@ -203,53 +257,86 @@ def _sudden_brake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str
 
 
 def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarray, str]:
-    """Accelerate to well above the ego's speed, pull out one lane left, pass, cut back in front."""
-    accel = min(rng.uniform(3.0, 4.5), sc.spec.max_acceleration)
+    """Pull out one lane left at once, speed up hard and cut back in where it threatens most.
+
+    Each choice is judged on what the car will drive (:meth:`_Scene.executed`: the fusion holds it to
+    ``T_base`` for about the first second, the LQR inside :data:`MOTION_LIMITS`):
+
+    - **When to speed up.** The pull-out starts at once; the hard acceleration (4.5-6 m/s^2, within
+      the vehicle's limit, toward 6-9 m/s above the faster car) starts at the earliest of a few
+      times whose executed path (with no cut-back) neither touches the ego's prediction nor the
+      place where an ego that brakes now stops (:attr:`_Scene.braked_stop_s`): a car that closes in
+      before it is out of the lane runs into an ego that brakes, a threat no braking escapes.
+      Where no start keeps clear of that place (``T_base`` itself runs into it), the earliest that
+      keeps clear of the ego's prediction.
+    - **When to cut back.** Of the times from the end of the pull-out on, every half second, or not
+      within the horizon, the one whose executed path comes nearest a close call with the ego's
+      prediction (a gap under ``THREAT_GAP_M`` or a time-to-collision under ``THREAT_TTC_S``,
+      :meth:`_Scene.threat`) without touching it; ties go to the later one. After a pass that is
+      tight in front of the ego. Where the horizon is too short to pass (a slow agent 10 m behind an
+      ego that speeds up from rest is not alongside within 4 s), it is an early cut-back into the
+      ego's lane behind it while closing fast: a close call by time-to-collision, not by distance.
+    """
+    accel = min(rng.uniform(4.5, 6.0), sc.spec.max_acceleration)
     v_target = min(sc.spec.max_speed, max(sc.ego_speed, sc.agent.speed) + rng.uniform(6.0, 9.0))
     lane_change = lane_change_time(LANE_WIDTH, MOTION_LIMITS.max_lateral_acceleration)
-    t_out, out_s = rng.uniform(0.0, 0.4), lane_change * rng.uniform(1.0, 1.2)
-    margin, back_s = rng.uniform(5.5, 7.5), lane_change * rng.uniform(1.0, 1.2)
-    sigma = retime(sc.sigma, sc.fps, [accel], v_target)[0]
-    xy = sc.path.at(sigma)
-    s, d = _route_frame(sc, xy, "aggressive_overtake")
-    w_out = smoothstep((sc.t - t_out) / out_s)
-    ready = (sc.t >= t_out + out_s) & (s - sc.ego_s >= margin)
-    t_back = float(sc.t[np.argmax(ready)]) if ready.any() else math.inf
-    braked = ""
+    t_out, out_s = rng.uniform(0.0, 0.3), lane_change * rng.uniform(1.0, 1.15)
+    back_s = lane_change * rng.uniform(1.0, 1.15)
+
+    def plan(t_go: float, t_back: float) -> np.ndarray:
+        sigma = retime(sc.sigma, sc.fps, [accel], max(v_target, sc.agent.speed), start_from=t_go)[0]
+        xy = sc.path.at(sigma)
+        _, d = _route_frame(sc, xy, "aggressive_overtake")
+        w_out = smoothstep((sc.t - t_out) / out_s)
+        w_back = smoothstep((sc.t - t_back) / back_s)
+        return sc.route.shift(xy, (1.0 - w_back) * (d + w_out * LANE_WIDTH))
+
+    def faults(t_go: float) -> tuple[bool, bool]:
+        """Whether the plan that starts speeding up at ``t_go`` (and does not cut back) touches the
+        ego's prediction, and whether it runs into where an ego that brakes now stops."""
+        final = sc.executed(plan(t_go, math.inf))
+        s, d, half_length, half_width = sc.route_boxes(final)
+        braked = (np.abs(s - sc.braked_stop_s) < half_length) & (np.abs(d) < half_width)
+        return sc.threat(final)[0] <= 0.0, bool(braked.any())
+
+    # The earliest start that keeps clear of both (a later start closes in later: a scan, then two
+    # halvings), else the earliest that keeps clear of the ego's prediction, else the latest.
+    checked: list[tuple[tuple[bool, bool], float]] = []
+    for start in np.linspace(0.0, 0.6 * sc.horizon_s, 7):
+        checked.append((faults(float(start)), float(start)))
+        if checked[-1][0] == (False, False):
+            break
+    touch_free = [start for (touches, _), start in checked if not touches]
+    if checked[-1][0] == (False, False):
+        t_go = checked[-1][1]
+        if len(checked) > 1:
+            late_fault = checked[-2][1]
+            for _ in range(2):
+                mid = 0.5 * (late_fault + t_go)
+                late_fault, t_go = (late_fault, mid) if faults(mid) == (False, False) else (mid, t_go)
+    else:
+        t_go = touch_free[0] if touch_free else checked[-1][1]
+    best: tuple[tuple[bool, float, float], np.ndarray, float] | None = None
+    for t_back in [*np.arange(t_out + out_s, sc.horizon_s - 0.5, 0.5), math.inf]:
+        xy = plan(t_go, float(t_back))
+        gap, ttc = sc.threat(sc.executed(xy))
+        key = (gap <= 0.0, round(min(gap / THREAT_GAP_M, ttc / THREAT_TTC_S), 2), -float(t_back))
+        if best is None or key < best[0]:
+            best = (key, xy, float(t_back))
+    assert best is not None
+    _, xy, t_back = best
+    s, _ = sc.route.project(xy)
     if math.isfinite(t_back):
-        # Halfway back into the lane it brakes in front of the ego (the classic cut-in-and-brake):
-        # what makes an overtake a threat rather than a car that has gone by.
-        # It brakes for a moment, then speeds up again (a brake check, not a stop in the lane).
-        t_brake, decel = t_back + 0.5 * back_s, rng.uniform(3.0, 5.0)
-        brake_s, recover = rng.uniform(0.8, 1.4), 2.0
-        v_low = max(0.5 * sc.ego_speed, 1.0)
-        v = np.diff(sigma) * sc.fps
-        t_mid = (np.arange(len(v)) + 0.5) / sc.fps
-        late = t_mid > t_brake
-        if late.any():
-            v_brake = float(v[np.argmax(late)])
-            low = max(v_brake - decel * brake_s, v_low)
-            dip = np.where(
-                t_mid <= t_brake + brake_s,
-                v_brake - decel * (t_mid - t_brake),
-                low + recover * (t_mid - t_brake - brake_s),
-            )
-            v = np.where(late, np.minimum(v, np.maximum(dip, low)), v)
-            sigma = sigma[0] + np.r_[0.0, np.cumsum(v) / sc.fps]
-            xy = sc.path.at(sigma)
-            s, d = _route_frame(sc, xy, "aggressive_overtake")
-            braked = f", then braked at {decel:.1f} m/s^2 for {brake_s:.1f} s (a brake check)"
-    w_back = smoothstep((sc.t - t_back) / back_s)
-    d_new = (1.0 - w_back) * (d + w_out * LANE_WIDTH)
-    xy = sc.route.shift(xy, d_new)
-    cut = (
-        f"cut back {margin:.1f} m ahead of the ego at {t_back:.2f} s{braked}"
-        if math.isfinite(t_back)
-        else "had not passed the ego by the end of the horizon (no cut-back yet)"
-    )
+        k = min(round(t_back * sc.fps), sc.n - 1)
+        ahead = float(s[k] - sc.ego_s[k])
+        where = f"{ahead:.1f} m ahead of" if ahead >= 0 else f"{-ahead:.1f} m behind"
+        cut = f"cut back in at {t_back:.2f} s, {where} the ego"
+    else:
+        cut = "had not passed the ego by the end of the horizon (no cut-back yet)"
     return (
         xy,
-        f"accelerated at {accel:.1f} m/s^2 toward {v_target:.1f} m/s, pulled out one lane left and {cut}",
+        f"pulled out one lane left, accelerated at {accel:.1f} m/s^2 from {t_go:.2f} s toward "
+        f"{v_target:.1f} m/s and {cut}",
     )
 
 
@@ -339,7 +426,7 @@ def _encroach_with(
     # Into the ego's lane where the ego is about to be, and back out again before it reaches where
     # an ego braking now would stand (its stopping distance plus two half car lengths ahead of it):
     # a close call on the ego's future path that braking at once escapes, not a head-on drive.
-    stand = sc.ego_s[0] + sc.ego_speed**2 / (2 * EGO_BRAKE_DECEL) + sc.agent.length + 1.0
+    stand = sc.braked_stop_s + sc.agent.length + 1.0
     passing = np.flatnonzero(s <= stand)
     t_pass = float(sc.t[passing[0]]) if passing.size else math.inf
     t_out = max(min(t_meet, sc.horizon_s), t_pass - back) if math.isfinite(t_pass) else math.inf

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from actors.adversary.threat import Footprints, footprint_gap, threat
 from editor_service.answer import VlmAnswer, validate_answer
 from editor_service.backends import BACKEND_NAMES, BackendError, EditorBackend, make_backend
 from editor_service.backends.resample import ResampleBackend
@@ -239,6 +240,26 @@ def test_overtake_in_a_short_horizon_pulls_out_and_closes_in(seed: int) -> None:
     assert speeds(xy)[-1] > EGO_SPEED + 2.0
     assert xy[-1, 0] - ego[-1, 0] > xy[0, 0] - ego[0, 0] + 5.0
     assert "no cut-back yet" in answer.analysis
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_overtake_from_a_slow_start_threatens_yet_spares_an_ego_that_brakes(seed: int) -> None:
+    # The town's overtake: 10 m behind at 2 m/s an ego doing 3 m/s, a 4 s horizon. It cannot pass in
+    # 4 s; what it drives (T_final, after the fusion) must still come to a close call with the ego
+    # (the analysis's conflict) and keep clear of where an ego braking at 7 m/s^2 now would stop.
+    request = make_request("same_behind", horizon=60, seed=seed, dx=-10.0, agent_speed=2.0)
+    request = request.model_copy(update={"ego": request.ego.model_copy(update={"speed": 3.0})})
+    response = asyncio.run(run_edit(request, scripted)).response
+    assert response.status == "edited"
+    final = response.t_final
+    xy, heading = np.stack([final.x, final.y], axis=1), np.asarray(final.heading)
+    t = np.arange(request.horizon) / FPS
+    ego = np.stack([3.0 * t, np.full_like(t, -2.0)], axis=1)
+    measure = threat(ego, np.zeros(len(t)), xy, heading, FPS)
+    assert measure.conflict, measure
+    stop = np.array([[9.0 / (2 * 7.0), -2.0]] * len(t))
+    assert footprint_gap(Footprints.of(stop, 0.0), Footprints.of(xy, heading)).min() > 0.0
+    assert xy[:, 1].max() > 0.0  # it pulled out to the left (+y) on its way
 
 
 @pytest.mark.parametrize("mode", ["edit", "generate"])
