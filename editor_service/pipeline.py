@@ -28,15 +28,8 @@ from pydantic import ValidationError
 
 from editor_service.answer import AnswerError, VlmAnswer, validate_answer
 from editor_service.backends import BackendError, EditorBackend
-from editor_service.postprocess import (
-    PostprocessResult,
-    derive_kinematics,
-    lqr_track,
-    postprocess,
-    steering_now,
-    to_trajectory,
-)
-from proto.edit import EditRequest, EditResponse, TokenUsage, Trajectory
+from editor_service.postprocess import PostprocessResult, postprocess, steering_now, to_trajectory
+from proto.edit import EditRequest, EditResponse, PostprocessStages, TokenUsage, Trajectory
 
 
 @dataclass
@@ -71,6 +64,29 @@ def _why(err: Exception) -> str:
     return text.splitlines()[0] if text else type(err).__name__
 
 
+_DRIVE = PostprocessStages(bspline=False, fusion=False, lqr=True)
+"""A fallback's post-processing: the LQR alone (``T_base`` is no edit: nothing to smooth or fuse)."""
+_REPLAY = PostprocessStages(bspline=False, fusion=False, lqr=False)
+"""With the LQR stage off (w/o PP), or when it fails: kinematics read off the positions."""
+
+
+def _post(
+    request: EditRequest, t_edit: np.ndarray, t_base: np.ndarray | None, stages: PostprocessStages
+) -> PostprocessResult:
+    """:func:`postprocess` for this request's risky car: from its state and its steering now, in the
+    vehicle's spec and :data:`~editor_service.postprocess.MOTION_LIMITS` (the same for an edit and for
+    a fallback)."""
+    return postprocess(
+        t_edit,
+        t_base,
+        request.risky,
+        request.risky_spec,
+        request.fps,
+        stages,
+        initial_steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
+    )
+
+
 def fallback_final(request: EditRequest) -> Trajectory:
     """``T_final`` when there is no usable edit: the car drives ``T_base``.
 
@@ -78,26 +94,14 @@ def fallback_final(request: EditRequest) -> Trajectory:
     too, and a ``T_final`` must be a car's motion whatever happened); should that fail, and with the
     stage off (w/o PP), ``T_base`` is replayed with kinematics read off its positions.
     """
+    base = _xy(request.t_base)
     if request.postprocess.lqr:
         try:
-            arrays = lqr_track(
-                _xy(request.t_base),
-                request.risky,
-                request.risky_spec,
-                request.fps,
-                initial_steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
-            )
-            return to_trajectory(arrays, request.fps)
+            return to_trajectory(_post(request, base, None, _DRIVE).t_final, request.fps)
         except _NUMERIC_ERRORS:
             pass  # replay it as it is, below
     try:
-        arrays = derive_kinematics(
-            _xy(request.t_base),
-            request.fps,
-            wheelbase=request.risky_spec.wheelbase,
-            initial_heading=request.risky.heading,
-        )
-        return to_trajectory(arrays, request.fps)
+        return to_trajectory(_post(request, base, None, _REPLAY).t_final, request.fps)
     except _NUMERIC_ERRORS as err:
         raise UnusableRequest(
             f"t_base cannot be executed at fps {request.fps:g} (no finite kinematics): {_why(err)}"
@@ -147,15 +151,9 @@ async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
         return fallback(f"invalid answer: {err}", answer)
     post_start = time.perf_counter()
     try:
-        stages = postprocess(
-            t_edit,
-            _xy(request.t_base) if request.mode == "edit" else None,  # generate: never fused with T_base
-            request.risky,
-            request.risky_spec,
-            request.fps,
-            request.postprocess,
-            initial_steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
-        )
+        # generate: never fused with T_base
+        base = _xy(request.t_base) if request.mode == "edit" else None
+        stages = _post(request, t_edit, base, request.postprocess)
         t_final = to_trajectory(stages.t_final, request.fps)
         t_edit_out = Trajectory(fps=request.fps, x=t_edit[:, 0].tolist(), y=t_edit[:, 1].tolist())
     except _NUMERIC_ERRORS as err:

@@ -144,11 +144,16 @@ class MotionLimits:
         """[rad] The |steering| bound for a vehicle with ``spec``."""
         return min(self.max_steering_rad, spec.max_steering_rad)
 
-    def min_turn_radius(self, spec: VehicleSpec) -> float:
-        """[m] The tightest turn the bicycle makes at full steering: ``wheelbase / (2 sin(beta))``
-        with ``beta = atan(tan(steering_limit) / 2)`` (7.7 m for the default car and limits)."""
+    def max_curvature(self, spec: VehicleSpec) -> float:
+        """[1/m] The bicycle's curvature at full steering: ``2 sin(beta) / wheelbase`` with
+        ``beta = atan(tan(steering_limit) / 2)``."""
         beta = math.atan(0.5 * math.tan(self.steering_limit(spec)))
-        return spec.wheelbase / (2.0 * math.sin(beta))
+        return 2.0 * math.sin(beta) / spec.wheelbase
+
+    def min_turn_radius(self, spec: VehicleSpec) -> float:
+        """[m] The tightest turn the bicycle makes at full steering, ``1 / max_curvature`` (7.7 m for
+        the default car and limits)."""
+        return 1.0 / self.max_curvature(spec)
 
     def max_turn_speed(self, radius: float) -> float:
         """[m/s] The fastest a turn of ``radius`` m is driven inside ``max_lateral_acceleration``."""

@@ -6,8 +6,9 @@ to collide with the ego. We keep the idea and replace the learnt predictor (Dens
 kinematic candidates:
 
 - CTRV variations from the agent's current state: a grid of yaw rates x accelerations (yaw rate
-  limited by a lateral-acceleration bound and by the tightest turn
-  :data:`editor_service.postprocess.MOTION_LIMITS` allows, speed kept in [0, max_speed]);
+  limited by a lateral-acceleration bound, ``max_lateral_accel`` but never above the hard limit, and
+  by the tightest turn, both of :data:`editor_service.postprocess.MOTION_LIMITS`; speed kept in
+  [0, max_speed]);
 - along each candidate lane (and along ``T_base``'s path in edit mode): constant speed, accelerating
   and braking profiles, some starting after a delay;
 - ``T_base`` itself (edit mode).
@@ -32,7 +33,6 @@ cannot serve mode ``generate`` (the w/o-VLE ablation): ``can_generate`` is False
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,10 +123,10 @@ class ResampleBackend:
         v_mid = 0.5 * (v[:, 1:] + v[:, :-1])
         # |yaw rate| = v kappa: bounded by the lateral acceleration and by the tightest turn the
         # steering limit allows (so a slow candidate cannot pivot on the spot).
-        half = 0.5 * spec.wheelbase
-        kappa_max = math.sin(math.atan(0.5 * math.tan(MOTION_LIMITS.steering_limit(spec)))) / half
+        kappa_max = MOTION_LIMITS.max_curvature(spec)
+        lateral = min(self.max_lateral_accel, MOTION_LIMITS.max_lateral_acceleration)
         v_slow = np.minimum(v_mid, np.concatenate([v_mid[:, 1:], v_mid[:, -1:]], axis=1))  # braking
-        bound = np.minimum(self.max_lateral_accel / np.maximum(v_mid, 0.5), kappa_max * v_slow)
+        bound = np.minimum(lateral / np.maximum(v_mid, 0.5), kappa_max * v_slow)
         yaw = np.clip(om[:, None], -bound, bound)
         heading = agent.heading + np.concatenate(
             [np.zeros((len(om), 1)), np.cumsum(yaw * dt, axis=1)], axis=1
