@@ -32,9 +32,10 @@ class LearnerSettings(BaseSettings):
     )
 
     # -- the run ---------------------------------------------------------------------------------
-    steps: int = Field(40_000, ge=0, validation_alias=_alias("STEPS"))
+    steps: int = Field(100_000, ge=0, validation_alias=_alias("STEPS"))
     """Env steps to ingest before the run drains and ends; 0 = no limit (``make up``). The default
-    fits a first laptop run of ~15 min: 2 actors, the vector learner at ~50 updates/s, UTD 1."""
+    is the budget at which ``sac`` learned to drive town-a (RC 0.86, CR 0.15 on its 20 evaluation
+    routes; ``reports/learning/exp-comparison-sac-s0``): about 50 min on 2 cores at UTD 1."""
     obs: Literal["vector", "bev"] = Field("vector", validation_alias=_alias("OBS"))
     """Observation type; ``bev`` (the paper's CNN) wants a GPU learner."""
     device: Literal["auto", "cpu", "cuda"] = Field("auto", validation_alias=_alias("DEVICE"))
