@@ -23,7 +23,7 @@ import numpy as np
 
 from editor_service.postprocess import postprocess
 from proto.edit import PostprocessStages, VehicleSpec, VehicleState
-from services.analyze import GOALS, collect, engagement_runs, figure_of, reference_runs, summarise
+from services.analyze import GOALS, Scenes, collect, engagement_runs, figure_of, reference_runs, summarise
 
 TARGETS = {"postprocess_ms.p50": ("<=", 2.0), "resample_ms.p50": ("<=", 10.0)} | {
     f"threat.{key}": goal for key, goal in GOALS.items()
@@ -101,8 +101,9 @@ def _resample_rows(quick: bool) -> dict[str, float]:
 
 
 def _threat_rows(quick: bool) -> dict[str, float]:
-    rows = collect(ENCOUNTERS[quick], "town-a", 0, "scripted", progress=False)
-    summary = summarise(rows, reference_runs(ROUTES[quick], "town-a", 0, "scripted", progress=False))
+    scenes = Scenes("town-a", 0, "scripted")
+    rows = collect(ENCOUNTERS[quick], scenes, progress=False)
+    summary = summarise(rows, reference_runs(ROUTES[quick], scenes, progress=False))
     out = {f"threat.{key}": float(figure_of(summary, key)) for key in GOALS}
     engaged = engagement_runs(ENGAGEMENT_EPISODES[quick], "town-a", 0, "scripted", progress=False)
     out["threat.engagement.edited_share.random"] = float(np.mean(engaged))

@@ -31,6 +31,7 @@ import json
 import math
 import sys
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium
@@ -45,6 +46,7 @@ from editor_service.backends import make_backend
 from editor_service.pipeline import run_edit
 from editor_service.postprocess import derive_kinematics, motion_limit_report
 from proto.edit import EditRequest, EditResponse, Trajectory
+from proto.logs import setup_logging
 from services.serial import LocalEditSource
 
 KINDS = ("original", "edited", "generated")
@@ -124,38 +126,42 @@ def features(xy: np.ndarray, fps: float, heading: float) -> dict[str, float]:
     }
 
 
-def _make_env(map_name: str, horizon: int, radius: float, fusion: bool, duration: float):
-    return gymnasium.make(
-        "vilta/Town-v0",
-        config={
-            "map": map_name,
-            "edit_horizon": horizon,
-            "hazard_radius_m": radius,
-            "postprocess_fusion": fusion,
-            "duration": duration,
-        },
-    )
+@dataclass(frozen=True)
+class Scenes:
+    """Where the encounters come from: a town, a seed, the editor backend, and the env's edit horizon
+    [frames] and hazard radius [m]."""
+
+    map_name: str = "town-a"
+    seed: int = 0
+    backend: str = "scripted"
+    horizon: int = 60
+    radius: float = 25.0
+
+    def env(self, duration: float, fusion: bool = True):
+        """The town with these settings, episodes of ``duration`` s (``fusion``: the sigmoid stage)."""
+        return gymnasium.make(
+            "vilta/Town-v0",
+            config={
+                "map": self.map_name,
+                "edit_horizon": self.horizon,
+                "hazard_radius_m": self.radius,
+                "postprocess_fusion": fusion,
+                "duration": duration,
+            },
+        )
 
 
-def collect(
-    n: int,
-    map_name: str,
-    seed: int,
-    backend_name: str,
-    horizon: int = 60,
-    radius: float = 25.0,
-    fusion: bool = True,
-    progress: bool = True,
-) -> list[dict]:
+def collect(n: int, scenes: Scenes, fusion: bool = True, progress: bool = True) -> list[dict]:
     """N encounters (the first of N challenging episodes that have one), each measured three ways."""
-    env = _make_env(map_name, horizon, radius, fusion, EPISODE_DURATION_S)
+    env = scenes.env(EPISODE_DURATION_S, fusion)
     world = env.unwrapped
+    seed = scenes.seed
     fps = world.config["simulation_frequency"]
     horizon = world.config["edit_horizon"]
     frames = fps // world.config["policy_frequency"]
     rng = np.random.default_rng(seed)
     rows: list[dict] = []
-    source = _BothModes(make_backend(backend_name))
+    source = _BothModes(make_backend(scenes.backend))
     world.edit_source = source
     bar = tqdm(total=n, desc="encounters", unit="enc", disable=not progress)
     episode = 0
@@ -245,21 +251,14 @@ def _drive(
     }
 
 
-def reference_runs(
-    n: int,
-    map_name: str,
-    seed: int,
-    backend_name: str,
-    horizon: int = 60,
-    radius: float = 25.0,
-    progress: bool = True,
-) -> list[dict]:
+def reference_runs(n: int, scenes: Scenes, progress: bool = True) -> list[dict]:
     """Per route: the reference driver in the challenging episode, in the normal one, and in the
     challenging one with the risky agent replaying ``T_base`` (the control); a random policy in the
     challenging one (engagement: it stops at the first edit, which is all engagement asks)."""
-    env = _make_env(map_name, horizon, radius, True, max(REFERENCE_DURATION_S, RANDOM_DURATION_S))
+    env = scenes.env(max(REFERENCE_DURATION_S, RANDOM_DURATION_S))
     world = env.unwrapped
-    source = LocalEditSource(make_backend(backend_name))
+    seed = scenes.seed
+    source = LocalEditSource(make_backend(scenes.backend))
     rng = np.random.default_rng([seed, 1])
     policy_rng = np.random.default_rng([seed, 2])
     out = []
@@ -287,7 +286,7 @@ def engagement_runs(
 ) -> list[bool]:
     """Engagement alone: per challenging episode (``n`` routes), did ``policy`` meet an edit
     within ``RANDOM_DURATION_S``? Each episode stops at its first edit (cheap enough for large n)."""
-    env = _make_env(map_name, 60, 25.0, True, RANDOM_DURATION_S)
+    env = Scenes(map_name, seed, backend_name).env(RANDOM_DURATION_S)
     world = env.unwrapped
     world.edit_source = source = LocalEditSource(make_backend(backend_name))
     rng, policy_rng = np.random.default_rng([seed, 3]), np.random.default_rng([seed, 4])
@@ -472,6 +471,7 @@ def figure(rows: list[dict], summary: dict, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    setup_logging()  # the env's and the editor backends' diagnostics, as the services log them
     parser = argparse.ArgumentParser(prog="python -m services.analyze", description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=100, help="encounters, and reference-driver routes")
     parser.add_argument("--reference", type=int, default=None, help="reference-driver routes (default: --n)")
@@ -485,16 +485,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.n < 2:
         parser.error("--n must be at least 2")
-    rows = collect(
-        args.n, args.map, args.seed, args.backend, args.horizon, args.radius, fusion=not args.no_fusion
-    )
+    scenes = Scenes(args.map, args.seed, args.backend, args.horizon, args.radius)
+    rows = collect(args.n, scenes, fusion=not args.no_fusion)
     if len(rows) < 2:
         print("too few encounters happened; try another --seed", file=sys.stderr)
         return 1
     n_ref = args.n if args.reference is None else args.reference
-    reference = (
-        reference_runs(n_ref, args.map, args.seed, args.backend, args.horizon, args.radius) if n_ref else None
-    )
+    reference = reference_runs(n_ref, scenes) if n_ref else None
     summary = summarise(rows, reference)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
