@@ -45,7 +45,11 @@ from learner.replay import FrameReplay
 from proto.chunks import EpisodeSummary, TransitionChunk
 from proto.policy import PolicySpec, WeightsHeader, encode_weights
 
-CHECKPOINT_FORMAT = 2  # 2: the loss is learner.networks.TwinSAC (1 held torchrl's SACLoss parameter stacks)
+CHECKPOINT_FORMAT = 3
+"""3: one optimizer and one scheduler, a param group per loss part; 2 (still read): one Adam and one
+schedule per part; the loss is learner.networks.TwinSAC since 2 (1 held torchrl's parameter stacks)."""
+PARTS = ("actor", "critic", "alpha")
+"""The loss parts, each its own param group (the order of the optimizer's groups)."""
 EPISODE_WINDOW = 20  # episodes behind the windowed means of metrics rows (~6k steps: a curve, not a blur)
 
 
@@ -72,6 +76,26 @@ class Stream:
         return self.expected - self.received
 
 
+def merge_part_optimizers(
+    optimizers: dict[str, dict[str, Any]], schedulers: dict[str, dict[str, Any]], parts: tuple[str, ...]
+) -> dict[str, dict[str, Any]]:
+    """A format-2 checkpoint's one Adam and one ``LinearLR`` per loss part as the state of one Adam
+    with a param group per part (in ``parts`` order) and its one schedule: ``{"optimizer": ...,
+    "scheduler": ...}``. Adam's state is per parameter, so only the parameter indices move."""
+    state: dict[int, Any] = {}
+    groups: list[dict[str, Any]] = []
+    for part in parts:
+        old = optimizers[part]
+        (group,) = old["param_groups"]
+        offset = sum(len(g["params"]) for g in groups)
+        state |= {offset + group["params"].index(i): v for i, v in old["state"].items()}
+        groups.append(group | {"name": part, "params": [offset + j for j in range(len(group["params"]))]})
+    scheduler = dict(schedulers[parts[0]])
+    for key in ("base_lrs", "_last_lr"):
+        scheduler[key] = [lr for part in parts for lr in schedulers[part][key]]
+    return {"optimizer": {"state": state, "param_groups": groups}, "scheduler": scheduler}
+
+
 class Learner:
     """SAC over a frame replay; see the module docstring for the loop."""
 
@@ -86,23 +110,21 @@ class Learner:
         self.loss.to(self.device)
         self.dtype = settings.torch_precision(self.device)
         """``torch.bfloat16``: forward passes under autocast; ``torch.float32``: plain fp32."""
-        # One Adam per loss part, as torchrl's SAC recipe and SB3 do; fused: one kernel per step.
-        groups = {
-            "actor": list(self.loss.actor.parameters()),
-            "critic": list(self.loss.critic.parameters()),
-            "alpha": [self.loss.log_alpha],
-        }
-        self.optimizers = {
-            name: torch.optim.Adam(params, lr=settings.lr, fused=True) for name, params in groups.items()
-        }
+        # One fused Adam over every parameter, one param group per loss part (each may take its own
+        # lr). Adam is elementwise per parameter, so this is the same math as torchrl's and SB3's one
+        # Adam per part, in one step and one schedule.
+        self.optimizer = torch.optim.Adam(
+            [{"params": self.loss.parameters_of(part), "name": part} for part in PARTS],
+            lr=settings.lr,
+            fused=True,
+        )
         # Linear decay lr -> lr_end over the planned updates (the paper's "Hyperparameters" table).
-        end = settings.lr_end / settings.lr
-        self.schedulers = {
-            name: torch.optim.lr_scheduler.LinearLR(
-                opt, start_factor=1.0, end_factor=end, total_iters=settings.planned_updates
-            )
-            for name, opt in self.optimizers.items()
-        }
+        self.scheduler = torch.optim.lr_scheduler.LinearLR(
+            self.optimizer,
+            start_factor=1.0,
+            end_factor=settings.lr_end / settings.lr,
+            total_iters=settings.planned_updates,
+        )
         shapes = {"vector": (spec.vector_dim,)}
         dtypes: dict[str, Any] = {"vector": np.float32}
         binary: tuple[str, ...] = ()
@@ -206,15 +228,12 @@ class Learner:
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
             out = self.loss(batch)
         total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
-        for opt in self.optimizers.values():
-            opt.zero_grad(set_to_none=True)
+        self.optimizer.zero_grad(set_to_none=True)
         # One backward is exact: the actor loss sees the critic detached and the alpha loss the
         # log-prob detached, so each part's gradient reaches only its own parameters.
         total.backward()
-        for opt in self.optimizers.values():
-            opt.step()
-        for sched in self.schedulers.values():
-            sched.step()
+        self.optimizer.step()
+        self.scheduler.step()
         self.loss.soft_update(self.settings.tau)
         self.updates += 1
         keys = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
@@ -254,6 +273,10 @@ class Learner:
             spec=self.spec,
         )
 
+    def lr(self, part: str = "actor") -> float:
+        """The current learning rate of one loss part's param group."""
+        return next(g["lr"] for g in self.optimizer.param_groups if g["name"] == part)
+
     # -- logging ----------------------------------------------------------------------------------
     def metrics(self) -> dict[str, float | int]:
         """One metrics row; the windowed figures cover the time since the previous row."""
@@ -271,7 +294,7 @@ class Learner:
             "lost_chunks": self.lost_chunks,
             "policy_lag.mean_total": self.lag_sum / max(self.lag_count, 1),
             "policy_lag.max": self.lag_max,
-            "lr": self.optimizers["actor"].param_groups[0]["lr"],
+            "lr": self.lr("actor"),
         }
         for key, values in self._window.items():
             if values:
@@ -330,8 +353,8 @@ class Learner:
             "format": CHECKPOINT_FORMAT,
             "spec": self.spec.to_json(),
             "loss": self.loss.state_dict(),
-            "optimizers": {k: v.state_dict() for k, v in self.optimizers.items()},
-            "schedulers": {k: v.state_dict() for k, v in self.schedulers.items()},
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
             "replay": self.replay.state_dict(),
             "counters": {
                 "env_steps": self.env_steps,
@@ -354,17 +377,17 @@ class Learner:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("format") != CHECKPOINT_FORMAT:
+        if state.get("format") not in (2, CHECKPOINT_FORMAT):
             raise ValueError(
-                f"checkpoint format {state.get('format')!r}; this build reads {CHECKPOINT_FORMAT}"
+                f"checkpoint format {state.get('format')!r}; this build reads 2 and {CHECKPOINT_FORMAT}"
             )
         if PolicySpec.from_json(state["spec"]) != self.spec:
             raise ValueError("checkpoint was written for another policy spec (obs type or sizes differ)")
         self.loss.load_state_dict(state["loss"])
-        for k, opt in self.optimizers.items():
-            opt.load_state_dict(state["optimizers"][k])
-        for k, sched in self.schedulers.items():
-            sched.load_state_dict(state["schedulers"][k])
+        if state["format"] == 2:
+            state = state | merge_part_optimizers(state["optimizers"], state["schedulers"], PARTS)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
         self.replay.load_state_dict(state["replay"])
         c = state["counters"]
         self.env_steps, self.updates, self.version, self.chunks = (

@@ -143,17 +143,28 @@ def make_critic(spec: PolicySpec, net: TwinQNet | None = None) -> TensorDictModu
     )
 
 
-def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def standard_normal(like: torch.Tensor) -> torch.Tensor:
+    """Noise for :func:`tanh_normal_rsample`, drawn as torchrl's ``TanhNormal.rsample`` draws it."""
+    return torch.empty(like.shape, dtype=like.dtype, device=like.device).normal_()
+
+
+def tanh_normal_rsample(
+    loc: torch.Tensor, scale: torch.Tensor, eps: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A reparameterised sample of torchrl's ``TanhNormal(loc, scale, -1, 1, tanh_loc=False)`` and
     its log-probability, as its ``rsample_and_log_prob`` computes them: the Normal's log-density of
     the pre-tanh value minus tanh's log-Jacobian at it, the action through torchrl's safe tanh (kept
-    strictly inside (-1, 1)). Draws the same normal noise from the same generator as torchrl."""
-    eps = torch.empty(loc.shape, dtype=loc.dtype, device=loc.device).normal_()
+    strictly inside (-1, 1)). ``eps``: the standard normal noise (:func:`standard_normal` of ``loc``
+    when None, from the same generator as torchrl)."""
+    if eps is None:
+        eps = standard_normal(loc)
     u = loc + eps * scale
     action = safetanh_noeps(u)
-    normal = -((u - loc) ** 2) / (2 * scale**2) - scale.log() - LOG_SQRT_2PI
+    # The Normal's log-density at u = loc + eps * scale: its quadratic term -(u - loc)^2 / (2 scale^2)
+    # is -eps^2 / 2, a constant with no gradient (torchrl's form gives it one of 0 plus rounding).
+    const = eps.square().mul_(-0.5).sub_(LOG_SQRT_2PI)
     log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))  # torch's TanhTransform
-    return action, normal.sum(-1) - log_det.sum(-1)
+    return action, (const - scale.log() - log_det).sum(-1)
 
 
 def _autocast_dtype(device: torch.device) -> torch.dtype | None:
@@ -196,8 +207,12 @@ class TwinSAC(nn.Module):
         action = batch.get("action")
         reward, terminated = batch.get(("next", "reward")), batch.get(("next", "terminated"))
         alpha = self.log_alpha.detach().exp()
+        # The noise in torchrl's order (a' first, then a~), so both actor passes can run grad pass
+        # first: under bf16 autocast the no-grad pass then reuses the actor's cast weights.
+        eps_next, eps = standard_normal(action), standard_normal(action)
+        action_pi, log_prob = tanh_normal_rsample(*self.actor(*obs), eps)
         with torch.no_grad():
-            next_action, next_log_prob = tanh_normal_rsample(*self.actor(*next_obs))
+            next_action, next_log_prob = tanh_normal_rsample(*self.actor(*next_obs), eps_next)
             q_next = self.critic_target(*next_obs, next_action)  # (B, 2)
             next_value = (q_next - alpha * next_log_prob.unsqueeze(-1)).min(-1).values.unsqueeze(-1)
             target = td0_return_estimate(self.gamma, next_value, reward, terminated)  # (B, 1)
@@ -205,7 +220,6 @@ class TwinSAC(nn.Module):
         heads = self.critic.head_params(_autocast_dtype(action.device))  # cast once for both uses
         q = self.critic.q(features, action, heads)
         loss_qvalue = distance_loss(q, target.expand_as(q), loss_function="l2").sum(-1).mean()
-        action_pi, log_prob = tanh_normal_rsample(*self.actor(*obs))
         # The actor loss sees the critic detached (its gradient flows through the action only), so
         # it reuses the Q loss's features (no second CNN pass for bev) and cast weights, detached.
         detached = [(w.detach(), b.detach()) for w, b in heads]
@@ -220,6 +234,11 @@ class TwinSAC(nn.Module):
             "alpha": alpha,
             "entropy": -log_prob.mean(),
         }
+
+    def parameters_of(self, part: str) -> list[nn.Parameter]:
+        """The trainable parameters of one loss part: ``actor``, ``critic`` or ``alpha``."""
+        modules = {"actor": self.actor, "critic": self.critic}
+        return [self.log_alpha] if part == "alpha" else list(modules[part].parameters())
 
     @torch.no_grad()
     def soft_update(self, tau: float) -> None:

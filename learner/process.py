@@ -23,6 +23,7 @@ and ``summary.json`` at the end.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import queue
@@ -123,6 +124,9 @@ class LearnerProcess:
 
         self.tb = SummaryWriter(str(self.run_dir / "tb"))
         self.metrics_file = (self.run_dir / "metrics.jsonl").open("a")
+        # What exists now (torch, torchrl, the networks: ~350k objects) lives for the whole run: out
+        # of the collector's full passes, each of which took ~200 ms of CPU here.
+        gc.freeze()
 
     def _resume_report(self) -> dict[str, int]:
         """The restored counters, and the transitions lost with the previous learner: what it had

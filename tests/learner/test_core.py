@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,8 @@ import torch
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from learner.core import Learner
+from learner.config import LearnerSettings
+from learner.core import PARTS, Learner
 from learner.networks import make_actor
 from proto.chunks import TransitionChunk
 from proto.policy import PolicyRunner, PolicySpec
@@ -55,7 +57,7 @@ def test_critic_loss_falls_on_a_fixed_batch(vector_chunks: list[TransitionChunk]
     batch["next", "done"][:] = True  # target = reward: a plain regression
     batch["next", "terminated"][:] = True
     first = float(learner.loss(batch)["loss_qvalue"].detach())
-    opt = learner.optimizers["critic"]
+    opt = learner.optimizer  # the Q loss's gradient reaches the critic's group only
     for _ in range(60):
         opt.zero_grad()
         learner.loss(batch)["loss_qvalue"].backward()
@@ -131,7 +133,7 @@ def test_checkpoint_restore_gives_the_identical_next_update(
     assert stats_a == stats_b
     pa, pb = _flat(a.loss.actor), _flat(b.loss.actor)
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
-    assert a.optimizers["actor"].param_groups[0]["lr"] == b.optimizers["actor"].param_groups[0]["lr"]
+    assert a.lr("actor") == b.lr("actor") < a.settings.lr
 
 
 def test_broadcast_weights_give_the_learners_deterministic_actions(
@@ -217,3 +219,26 @@ def test_precision_switches_the_arithmetic_not_the_weights(vector_chunks: list[T
         assert loc.dtype == torch.float32
     with pytest.raises(ValueError, match="fp32"):
         _learner(precision="fp16")
+
+
+def test_a_format_2_checkpoint_resumes_where_it_left_off() -> None:
+    """``data/format2.pt`` was written by the format-2 learner (commit 7478203: one Adam and one
+    schedule per loss part) after two phases, a lost chunk, a duplicate, two episodes and a lagging
+    chunk; ``data/format2.json`` holds its summary, its header and the update that learner gave next
+    after restoring it. This build restores the same counters and optimizer state and gives the same
+    next update (to float rounding: the log-density's quadratic term is computed as -eps^2 / 2 now)."""
+    data = Path(__file__).parent / "data"
+    expected = json.loads((data / "format2.json").read_text())
+    settings = LearnerSettings(**expected["settings"])
+    learner = Learner(settings, spec_for(settings), device=torch.device("cpu"))
+    learner.restore(data / "format2.pt")
+    assert learner.summary() == expected["summary"]
+    assert learner.header().model_dump(mode="json") == expected["header"]
+    steps = {part: {int(state["step"]) for p in learner.loss.parameters_of(part)
+                    for state in [learner.optimizer.state[p]]} for part in PARTS}  # fmt: skip
+    assert steps == {part: {expected["summary"]["updates"]} for part in PARTS}
+    stats = learner.update()
+    for key, value in expected["next_update"].items():
+        assert stats[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
+    assert learner.lr("actor") == pytest.approx(expected["lr_after_next_update"], rel=1e-12)
+    assert learner.lr("critic") == learner.lr("alpha") == learner.lr("actor")
