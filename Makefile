@@ -87,7 +87,8 @@ learning: setup
 
 # The compose files in real containers (needs a Docker engine; not part of `make test`): builds the
 # image, runs the stack on one host, then remote actors from a second project (tests/compose/).
-# UID/GID exported (bash keeps UID unexported) so the containers write runs/ as the caller.
+# UID/GID exported (bash keeps UID unexported): the remote check runs with them, the one-host check
+# without, as a plain `docker compose up` does; both check that runs/ is written as the caller.
 # ONLY=stack or ONLY=remote runs one check.
 compose-test: setup
 	env UID=$$(id -u) GID=$$(id -g) $(PY) -m tests.compose $(if $(ONLY),--only $(ONLY))

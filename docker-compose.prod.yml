@@ -23,11 +23,13 @@ services:
       - source: zenoh_credentials
         target: zenoh_credentials
 
+  # Restart policies stay docker-compose.yml's on-failure: a crash restarts a service, the clean exit
+  # at the end of a finished run (VILTA_EXIT_ON_STOP) does not (unless-stopped would restart the
+  # editor after the run, dialling a router that has gone, and hold up `docker compose down`).
   editor:
     environment:
       ZENOH_USER: vilta-service
       ZENOH_PASSWORD: ${ZENOH_SERVICE_PASSWORD:?set ZENOH_SERVICE_PASSWORD (see docker-compose.prod.yml)}
-    restart: unless-stopped
 
   scheduler:
     environment:

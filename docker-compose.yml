@@ -1,6 +1,7 @@
 # VILTA: the whole training topology, one image for every service (docs/architecture.md "How a run starts and ends").
 #
-#   docker compose up --build --exit-code-from learner   # a finite run (STEPS), ends as `make train` does
+#   docker compose up --build                            # a finite run (STEPS), ends as `make train` does
+#   docker compose up -d --build && docker compose wait --down-project learner   # detached: the learner's exit code
 #   docker compose up --scale actor=4                    # more actors
 #   .venv/bin/python -m services.up                      # the same file as local processes, no Docker (make train / make up)
 #
@@ -25,8 +26,9 @@ x-image: &image
       max-size: 10m
       max-file: "3"
 
-# The entrypoint runs each service as the owner of ./runs: the host's user (UID/GID when exported or
-# in .env; bash does not export UID), so checkpoints, edit logs and summaries are the user's files.
+# The entrypoint (deploy/entrypoint.py) runs each service as the host's user: UID/GID when exported or
+# in .env (bash does not export UID), else the owner of ./runs, else the owner of this project, so
+# checkpoints, edit logs and summaries are the user's files.
 x-user: &user
   VILTA_UID: ${UID:-}
   VILTA_GID: ${GID:-}
@@ -58,9 +60,11 @@ services:
     healthcheck:
       test: ["CMD", "python", "-m", "services.health", "zenoh", "--quiet", "--timeout", "2"]
       interval: 2s
-      timeout: 5s
+      timeout: 10s
       retries: 15
-      start_period: 10s
+      # Generous: on a loaded machine a Python service takes minutes to import (failures in the
+      # start period do not count; the first pass is healthy, however early).
+      start_period: 60s
     restart: on-failure
 
   editor:
@@ -89,12 +93,15 @@ services:
       - "${EDITOR_PORT:-8080}:${EDITOR_PORT:-8080}"
     volumes:
       - ./runs:/app/runs
+      # Read-only, for its owner only: the entrypoint runs the service as the project's owner
+      # when UID is not given and Docker has just created ./runs (as root).
+      - ./docker-compose.yml:/app/deploy/project-owner:ro
     healthcheck:
       test: ["CMD", "python", "-m", "services.health", "http", "--quiet", "http://127.0.0.1:${EDITOR_PORT:-8080}/readyz"]
       interval: 2s
-      timeout: 5s
+      timeout: 10s
       retries: 15
-      start_period: 30s
+      start_period: 120s
     depends_on:
       router:
         condition: service_healthy
@@ -121,12 +128,14 @@ services:
     command: ["python", "-m", "learner"]
     environment:
       <<: *user
-      STEPS: ${STEPS:-40000}
       OBS: ${OBS:-vector}
       DEVICE: ${DEVICE:-auto}
       SEED: ${SEED:-0}
       CONFIG: ${CONFIG:-}
       # Unset unless given (the learner's own defaults apply): a bare key passes the variable through.
+      # STEPS too, so `docker compose up` and `make train` run the learner's default budget (or the
+      # CONFIG's), 0 = no limit.
+      STEPS:
       PRECISION:
       LEARNING_STARTS:
       RESUME:
@@ -136,6 +145,9 @@ services:
       ZENOH_CONNECT: tcp/router:${ZENOH_PORT:-7447}
     volumes:
       - ./runs:/app/runs
+      # Read-only, for its owner only: the entrypoint runs the service as the project's owner
+      # when UID is not given and Docker has just created ./runs (as root).
+      - ./docker-compose.yml:/app/deploy/project-owner:ro
     depends_on:
       router:
         condition: service_healthy

@@ -1,11 +1,15 @@
 """The image's entrypoint: run the service's command as the user who owns the stack's files.
 
 Compose bind-mounts the host's ``./runs`` at ``/app/runs``; the learner's checkpoints, the edit log
-and ``summary.json`` land there and must be the invoking user's files, with no chown by hand::
+and ``summary.json`` land there and must be the invoking user's files, with no chown by hand. Compose
+also mounts the project's own ``docker-compose.yml`` read-only at ``/app/deploy/project-owner``, for
+its owner only: the user who cloned the project, known even when ``./runs`` does not exist yet::
 
     started as root (the image default)
-        target  = VILTA_UID:VILTA_GID (compose passes the host's ${UID}:${GID} when exported or in .env)
+        target  = VILTA_UID:VILTA_GID (compose passes the host's ${UID}:${GID} when exported or in .env;
+                  a uid alone runs with gid = uid)
                   else the owner of /app/runs when that is not root (the host folder existed)
+                  else the owner of the project (/app/deploy/project-owner), root included
                   else 1000:1000 (the first user on most Linux hosts)
         /app/runs owned by root (Docker created the missing host folder)?  hand it to the target
         drop to the target (no supplementary groups) and exec the command
@@ -23,6 +27,8 @@ import sys
 from pathlib import Path
 
 RUNS = Path("/app/runs")
+PROJECT_OWNER = Path("/app/deploy/project-owner")
+"""A file of the host's project (compose mounts its docker-compose.yml there): its owner, the cloner."""
 DEFAULT_ID = 1000
 """The uid and gid when nothing names the invoking user."""
 
@@ -36,16 +42,26 @@ def _id_from_env(name: str) -> int | None:
     return int(text)
 
 
-def target_ids(runs: Path) -> tuple[int, int]:
-    """The (uid, gid) to run as: the environment, else the runs folder's owner, else 1000."""
-    owner = runs.stat() if runs.exists() else None
+def _owner(runs: Path, project: Path) -> tuple[int, int] | None:
+    """Whose files these are: a non-root owner of ``runs``, else the owner of ``project``, else None."""
+    # A root-owned runs folder says nothing: Docker (as root) creates a missing bind-mount source.
+    if runs.exists() and runs.stat().st_uid != 0:
+        return runs.stat().st_uid, runs.stat().st_gid
+    if project.exists():
+        return project.stat().st_uid, project.stat().st_gid
+    return None
+
+
+def target_ids(runs: Path, project: Path = PROJECT_OWNER) -> tuple[int, int]:
+    """The (uid, gid) to run as: the environment, else the owner of the files, else 1000."""
     uid = _id_from_env("VILTA_UID")
     gid = _id_from_env("VILTA_GID")
     if uid is None:
-        uid = owner.st_uid if owner is not None and owner.st_uid != 0 else DEFAULT_ID
-    if gid is None:
-        gid = owner.st_gid if owner is not None and owner.st_uid != 0 else uid
-    return uid, gid
+        owner = _owner(runs, project)
+        uid, owner_gid = owner if owner is not None else (DEFAULT_ID, DEFAULT_ID)
+        return uid, owner_gid if gid is None else gid
+    # A uid given without a gid: that user's own group id, as on most Linux hosts.
+    return uid, uid if gid is None else gid
 
 
 def drop_to(uid: int, gid: int, runs: Path) -> None:

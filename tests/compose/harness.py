@@ -66,6 +66,15 @@ def wait_for(what: str, probe: Callable[[], T | None], timeout_s: float, every_s
         time.sleep(every_s)
 
 
+def check_owned(paths: list[Path]) -> None:
+    """Each path exists on the host and belongs to the caller (no chown by hand)."""
+    for path in paths:
+        if not path.exists():
+            raise CheckFailed(f"{path} is not on the host")
+        if path.stat().st_uid != os.getuid():
+            raise CheckFailed(f"{path} belongs to uid {path.stat().st_uid}, not the caller's {os.getuid()}")
+
+
 def build_env(environ: dict[str, str] | None = None) -> dict[str, str]:
     """The environment for compose: the caller's, with UID/GID exported (bash keeps them unexported)."""
     env = dict(os.environ if environ is None else environ)
@@ -116,7 +125,7 @@ class Project:
     def service(self, name: str) -> list[dict[str, Any]]:
         return [c for c in self.containers() if c.get("Service") == name]
 
-    def wait_healthy(self, services: Sequence[str], timeout_s: float = 180) -> float:
+    def wait_healthy(self, services: Sequence[str], timeout_s: float = 600) -> float:
         """Wait until every container of ``services`` reports ``healthy``; returns the seconds taken."""
         started = time.monotonic()
         for name in services:
@@ -141,14 +150,14 @@ class Project:
     def down(self) -> None:
         """``docker compose down``: containers and networks go; then check that none is left."""
         self.compose("down", "--remove-orphans", "--timeout", "20", check=False)
-        left = subprocess.run(
-            ["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={self.name}"],
-            capture_output=True,
-            text=True,
-        ).stdout.split()
-        if left:
-            raise CheckFailed(f"{self.name}: docker compose down left {len(left)} container(s): {left}")
-        say(f"{self.name}: docker compose down left no containers")
+        label = f"label=com.docker.compose.project={self.name}"
+        for kind, argv in (("container", ["ps", "-aq"]), ("network", ["network", "ls", "-q"])):
+            left = subprocess.run(
+                ["docker", *argv, "--filter", label], capture_output=True, text=True
+            ).stdout.split()
+            if left:
+                raise CheckFailed(f"{self.name}: docker compose down left {len(left)} {kind}(s): {left}")
+        say(f"{self.name}: docker compose down left no containers and no networks")
 
     @contextlib.contextmanager
     def running(self, *up_args: str) -> Iterator[Project]:

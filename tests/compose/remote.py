@@ -23,7 +23,18 @@ import tempfile
 import time
 from pathlib import Path
 
-from tests.compose.harness import ACTORS, COMPOSE, PROD, REPO, CheckFailed, Project, free_port, say, wait_for
+from tests.compose.harness import (
+    ACTORS,
+    COMPOSE,
+    PROD,
+    REPO,
+    CheckFailed,
+    Project,
+    check_owned,
+    free_port,
+    say,
+    wait_for,
+)
 
 STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
 """Env steps of the run (small: the machine is shared)."""
@@ -114,12 +125,14 @@ def run(env: dict[str, str]) -> dict:
                     f"{remote.name}: 2 actors up as vilta-actor, "
                     f"ZENOH_CONNECT=tcp/host.docker.internal:{zenoh_port}"
                 )
-                code = wait_for("the learner to exit", lambda: main.exit_code("learner"), 900, every_s=2)
+                code = wait_for("the learner to exit", lambda: main.exit_code("learner"), 1800, every_s=2)
                 if code != 0:
                     raise CheckFailed(f"the learner exited with {code}")
                 figures["run_s"] = round(time.monotonic() - started, 1)
                 actor_codes = [c.get("ExitCode") for c in remote.service("actor")]
                 say(f"learner exited 0 after {figures['run_s']} s; remote actors' exit codes {actor_codes}")
+    # UID/GID exported here (make compose-test): the path of a user who sets them.
+    check_owned([run_dir, run_dir / "checkpoints", run_dir / "summary.json", run_dir / "policy.bin"])
     summary = json.loads((run_dir / "summary.json").read_text())
     streams = {s["actor_id"] for s in summary.get("per_stream", [])}
     if summary.get("lost_chunks") != 0:

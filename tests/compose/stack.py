@@ -2,7 +2,7 @@
 
 The check, on a real Docker engine (the image built first by ``tests.compose``)::
 
-    up -d (small STEPS, free ports, UID/GID of the caller)
+    up -d (small STEPS, free ports, no UID/GID: the caller's own checkout names its owner)
     router, editor healthchecks  -> healthy
     POST /edit on the published editor port  -> 200, status edited
     env steps moving -> SIGKILL the editor container -> env steps still moving without it
@@ -25,7 +25,16 @@ import cv2
 import httpx
 import numpy as np
 
-from tests.compose.harness import COMPOSE, REPO, CheckFailed, Project, free_port, say, wait_for
+from tests.compose.harness import (
+    COMPOSE,
+    REPO,
+    CheckFailed,
+    Project,
+    check_owned,
+    free_port,
+    say,
+    wait_for,
+)
 from tests.editor_service.test_backends import make_request
 
 STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
@@ -54,15 +63,6 @@ def env_steps(run_dir: Path) -> int:
     return 0
 
 
-def check_owned(paths: list[Path]) -> None:
-    """Each path exists on the host and belongs to the caller (no chown by hand)."""
-    for path in paths:
-        if not path.exists():
-            raise CheckFailed(f"{path} is not on the host")
-        if path.stat().st_uid != os.getuid():
-            raise CheckFailed(f"{path} belongs to uid {path.stat().st_uid}, not the caller's {os.getuid()}")
-
-
 def run(env: dict[str, str]) -> dict:
     """The one-host check; returns its figures (raises CheckFailed on the first thing that is wrong)."""
     run_id = f"compose-test-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -78,6 +78,10 @@ def run(env: dict[str, str]) -> dict:
         "RATIO": "2",  # every other episode challenging: the editor is asked during the run
         "EDIT_DEADLINE_S": "5",
     }
+    if COMPOSE.stat().st_uid == os.getuid():
+        # As a plain `docker compose up` sees it (bash exports no UID): the entrypoint has to find
+        # the caller by itself, from the files of the checkout.
+        env = {k: v for k, v in env.items() if k not in ("UID", "GID")}
     run_dir = REPO / "runs" / run_id
     project = Project(f"vilta-ct-{os.getpid()}", [COMPOSE], env)
     figures: dict = {"run_id": run_id, "steps": STEPS}
@@ -97,13 +101,11 @@ def run(env: dict[str, str]) -> dict:
             f"{answer.json()['status']} ({answer.json()['backend']})"
         )
 
-        before = wait_for(
-            "env steps past a fifth of the run", lambda: env_steps(run_dir) >= STEPS // 5 or None, 600
-        )
+        wait_for("env steps past a fifth of the run", lambda: env_steps(run_dir) >= STEPS // 5 or None, 600)
         project.compose("kill", "-s", "SIGKILL", "editor")
         at_kill = env_steps(run_dir)
         state = [c.get("State") for c in project.service("editor")]
-        say(f"editor container killed (SIGKILL) at {at_kill} env steps (seen {before}); its state: {state}")
+        say(f"editor container killed (SIGKILL) at {at_kill} env steps; its state: {state}")
         wait_for(
             "env steps moving without the editor", lambda: env_steps(run_dir) >= at_kill + 128 or None, 600
         )

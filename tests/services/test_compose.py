@@ -23,6 +23,7 @@ import yaml
 import zenoh
 from pydantic import SecretStr
 
+from deploy.entrypoint import PROJECT_OWNER
 from proto.zenoh_session import open_session
 from services.router import config_from_file
 from services.up import ComposeError, load_project
@@ -130,6 +131,32 @@ def test_compose_files_run_on_engine_20_10(path: Path) -> None:
         for section, keys in NEWER_ENGINE_KEYS.items():
             used = keys & set(spec.get(section) or {})
             assert not used, f"{path.name}: {name}.{section} uses {used} (needs Docker Engine >= 25)"
+
+
+@pytest.mark.parametrize("path", [COMPOSE, PROD, ACTORS], ids=lambda p: p.name)
+def test_a_finished_run_stays_finished(path: Path) -> None:
+    """No file restarts a clean exit: the services exit 0 at the end of a run (VILTA_EXIT_ON_STOP),
+    and ``unless-stopped``/``always`` would start them again, so ``docker compose up`` never ends."""
+    for name, spec in raw_services(path).items():
+        assert spec.get("restart", "no") in ("no", "on-failure"), f"{path.name}: {name}"
+
+
+def test_the_run_length_is_the_learners_default_unless_given(tmp_path: Path) -> None:
+    """STEPS passes through bare: `docker compose up` and `make train` run the learner's budget."""
+    assert raw_services(COMPOSE)["learner"]["environment"]["STEPS"] is None
+    empty = tmp_path / "empty.env"
+    empty.write_text("")
+    assert "STEPS" not in load_project(COMPOSE, env_file=empty, environ={}).services["learner"].environment
+    given = load_project(COMPOSE, env_file=empty, environ={"STEPS": "300"}).services["learner"]
+    assert given.environment["STEPS"] == "300"
+
+
+def test_the_services_that_write_runs_see_whose_project_it_is() -> None:
+    """The entrypoint finds the host's user from the project's files (deploy/entrypoint.py)."""
+    for name in ("editor", "learner"):
+        volumes = raw_services(COMPOSE)[name]["volumes"]
+        assert "./runs:/app/runs" in volumes
+        assert f"./docker-compose.yml:{PROJECT_OWNER}:ro" in volumes
 
 
 def test_one_build_for_the_one_image() -> None:
