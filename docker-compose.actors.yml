@@ -35,6 +35,7 @@ services:
     environment:
       VILTA_UID: ${UID:-}
       VILTA_GID: ${GID:-}
+      LOG_LEVEL: ${LOG_LEVEL:-INFO}
       ENVS_PER_ACTOR: ${ENVS_PER_ACTOR:-2}
       OBS: ${OBS:-vector}
       CONFIG: ${CONFIG:-}

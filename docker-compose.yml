@@ -32,6 +32,8 @@ x-image: &image
 x-user: &user
   VILTA_UID: ${UID:-}
   VILTA_GID: ${GID:-}
+  # How much every service logs (DEBUG, INFO, WARNING, ...; proto/logs.py).
+  LOG_LEVEL: ${LOG_LEVEL:-INFO}
 
 services:
   router:
