@@ -122,10 +122,14 @@ def backend_spec(name: str) -> BackendSpec:
 def make_backend(name: str, **options: Any) -> EditorBackend:
     """The backend called ``name`` built with ``options``; ``ValueError`` names what is allowed."""
     cls = backend_spec(name).cls
+    signature = inspect.signature(cls)
     try:
-        inspect.signature(cls).bind(**options)
+        signature.bind(**options)
     except TypeError as err:
-        raise ValueError(f"backend {name!r} does not take options {sorted(options)}: {err}") from None
+        allowed = ", ".join(signature.parameters) or "none"
+        raise ValueError(
+            f"backend {name!r} does not take options {sorted(options)}: {err} (its options: {allowed})"
+        ) from None
     return cls(**options)
 
 

@@ -536,6 +536,10 @@ def test_make_backend_names_the_allowed_backends() -> None:
         make_backend("gemma")
     with pytest.raises(ValueError, match=r"'scripted' does not take options \['temperature'\]"):
         make_backend("scripted", temperature=0.2)
+    with pytest.raises(
+        ValueError, match=r"'gemini' does not take options \['bogus'\].*its options: client, api_key"
+    ):
+        make_backend("gemini", bogus=1)  # a ValueError naming what it takes, not the constructor's TypeError
 
 
 def test_a_maneuver_that_does_not_fit_the_scene_is_a_backend_error() -> None:
