@@ -201,7 +201,7 @@ def sac_single_process(obs: str = "vector", steps: int = 1_000, learning_starts:
                 actor_id="single",
                 incarnation="single",
                 seq=seq,
-                policy_version=learner.version,
+                policy_version=learner.counters.version,
                 obs={k: np.stack([frame[k], nxt[k]]) for k in frame},
                 action=action[None].astype(np.float32),
                 reward=np.array([r], np.float32),

@@ -132,7 +132,7 @@ class LearnerProcess:
         """The restored counters, and the transitions lost with the previous learner: what it had
         ingested after its last checkpoint, as far as its last ``metrics.jsonl`` row shows (a lower
         bound when it died between rows; 0 after a clean stop, whose last row is the checkpoint's)."""
-        learner = self.learner
+        counters = self.learner.counters
         last: dict[str, Any] = {}
         metrics = self.run_dir / "metrics.jsonl"
         if metrics.is_file():
@@ -142,12 +142,12 @@ class LearnerProcess:
                     if isinstance(row, dict) and "env_steps" in row:
                         last = row
         return {
-            "env_steps": learner.env_steps,
-            "updates": learner.updates,
-            "chunks": learner.chunks,
-            "logged_env_steps": int(last.get("env_steps", learner.env_steps)),
-            "lost_transitions": max(0, int(last.get("env_steps", 0)) - learner.env_steps),
-            "lost_chunks": max(0, int(last.get("chunks", 0)) - learner.chunks),
+            "env_steps": counters.env_steps,
+            "updates": counters.updates,
+            "chunks": counters.chunks,
+            "logged_env_steps": int(last.get("env_steps", counters.env_steps)),
+            "lost_transitions": max(0, int(last.get("env_steps", 0)) - counters.env_steps),
+            "lost_chunks": max(0, int(last.get("chunks", 0)) - counters.chunks),
         }
 
     def _on_schedule_stats(self, _key: str, payload: bytes) -> None:
@@ -181,7 +181,7 @@ class LearnerProcess:
         self._install_signals()
         self.bar = tqdm(
             total=s.steps or None,
-            initial=learner.env_steps,
+            initial=learner.counters.env_steps,
             unit="step",
             desc=f"learner {s.run_id}",
             disable=not s.progress,
@@ -193,7 +193,7 @@ class LearnerProcess:
         try:
             self._broadcast()
             last_log = time.monotonic()
-            next_checkpoint = (learner.updates // s.checkpoint_every + 1) * s.checkpoint_every
+            next_checkpoint = (learner.counters.updates // s.checkpoint_every + 1) * s.checkpoint_every
             while not self.stop.is_set():
                 self._ingest_pending(block_s=0.0 if learner.ready_to_train() else 0.05)
                 self._handle_control()
@@ -204,7 +204,7 @@ class LearnerProcess:
                         self._broadcast()
                     learner.train_phase()
                     self._broadcast()
-                    if learner.updates >= next_checkpoint:
+                    if learner.counters.updates >= next_checkpoint:
                         self._checkpoint()
                         next_checkpoint += s.checkpoint_every
                 elif time.monotonic() - self._last_broadcast >= s.broadcast_every_s:
@@ -212,7 +212,7 @@ class LearnerProcess:
                 if time.monotonic() - last_log >= s.log_every_s:
                     self._log()
                     last_log = time.monotonic()
-                if s.steps and learner.env_steps >= s.steps:
+                if s.steps and learner.counters.env_steps >= s.steps:
                     drained = self._drain()
                     self.stop_reason = "finished" if drained else "finished (drain incomplete)"
                     # The updates the last data still owes (at most ~MAX_POLICY_LAG phases).
@@ -253,13 +253,13 @@ class LearnerProcess:
             n += 1
             try:
                 chunk = TransitionChunk.decode(payload)
-                before = self.learner.env_steps
+                before = self.learner.counters.env_steps
                 self.learner.ingest(chunk)
             except ValueError as err:
                 self.bad_chunks += 1  # a malformed chunk is reported, never fatal
                 log.warning("learner: dropped a bad chunk: %s", err)
                 continue
-            self.bar.update(self.learner.env_steps - before)
+            self.bar.update(self.learner.counters.env_steps - before)
         return n
 
     def _handle_control(self) -> list[ControlMessage]:
@@ -274,7 +274,7 @@ class LearnerProcess:
             except ValueError:
                 continue
             if message.command == "drained" and message.actor_id is not None:
-                self.learner.announce(message.actor_id, message.sent, message.dropped)
+                self.learner.accounting.announce(message.actor_id, message.sent, message.dropped)
             elif message.command == "stop":
                 self.stop_reason = f"stop message {message.reason}".strip()
                 self.stop.set()
@@ -315,7 +315,7 @@ class LearnerProcess:
                 all_reported_at = None
                 continue
             all_reported_at = all_reported_at or time.monotonic()
-            if learner.missing() == 0 or time.monotonic() - all_reported_at >= self.DRAIN_SETTLE_S:
+            if learner.accounting.missing() == 0 or time.monotonic() - all_reported_at >= self.DRAIN_SETTLE_S:
                 self._ingest_pending(block_s=0.0)
                 return True
         return False
@@ -327,9 +327,12 @@ class LearnerProcess:
         self.metrics_file.flush()
         for key, value in row.items():
             if key != "time":
-                self.tb.add_scalar(key.replace(".", "/"), value, self.learner.env_steps)
+                self.tb.add_scalar(key.replace(".", "/"), value, self.learner.counters.env_steps)
         self.bar.set_postfix(
-            upd=self.learner.updates, v=self.learner.version, sps=f"{row['sps']:.0f}", lost=row["lost_chunks"]
+            upd=self.learner.counters.updates,
+            v=self.learner.counters.version,
+            sps=f"{row['sps']:.0f}",
+            lost=row["lost_chunks"],
         )
         # Best effort: a small JSON for the launcher / scheduler views; stats never stop training.
         with contextlib.suppress(Exception):
@@ -340,7 +343,7 @@ class LearnerProcess:
     def _checkpoint(self) -> None:
         self.learner.checkpoint(self.run_dir / CHECKPOINT)
         weights = self.learner.weights()
-        (self.run_dir / "checkpoints" / f"policy-{self.learner.updates}.bin").write_bytes(weights)
+        (self.run_dir / "checkpoints" / f"policy-{self.learner.counters.updates}.bin").write_bytes(weights)
         _write_bytes(self.run_dir / POLICY_FILE, weights)  # the latest policy: what `make eval` reads
 
     def _summary(self, wall_s: float) -> dict[str, Any]:
@@ -353,9 +356,9 @@ class LearnerProcess:
                 "lost": stream.lost,
                 "duplicates": stream.duplicates,
             }
-            for (actor_id, incarnation), stream in sorted(self.learner.streams.items())
+            for (actor_id, incarnation), stream in sorted(self.learner.accounting.streams.items())
         ]
-        return self.learner.summary() | {
+        return self.learner.accounting.summary() | {
             "per_stream": streams,
             "announced_chunks": sum(s["announced"] or 0 for s in streams),
             "resumed_from": self.resumed_from,

@@ -80,15 +80,15 @@ def test_bev_shares_one_encoder_between_both_q_heads(bev_chunks: list[Transition
 def test_utd_held_no_training_before_enough_data(vector_chunks: list[TransitionChunk]) -> None:
     learner = _learner(learning_starts=64, train_every=16, gradient_steps=16)
     for chunk in vector_chunks:
-        before = learner.env_steps
+        before = learner.counters.env_steps
         learner.ingest(chunk)
         while learner.ready_to_train():
             learner.train_phase()
-        assert learner.updates <= max(0, learner.env_steps - 64)
-        if learner.env_steps < 64:
-            assert learner.updates == 0 and not learner.header().learning
-        assert learner.updates >= max(0, learner.env_steps - 64) - 15, before
-    assert learner.updates > 0 and learner.version == learner.updates // 16
+        assert learner.counters.updates <= max(0, learner.counters.env_steps - 64)
+        if learner.counters.env_steps < 64:
+            assert learner.counters.updates == 0 and not learner.header().learning
+        assert learner.counters.updates >= max(0, learner.counters.env_steps - 64) - 15, before
+    assert learner.counters.updates > 0 and learner.counters.version == learner.counters.updates // 16
 
 
 def test_lost_chunks_across_a_gap_and_a_new_incarnation(vector_chunks: list[TransitionChunk]) -> None:
@@ -100,12 +100,12 @@ def test_lost_chunks_across_a_gap_and_a_new_incarnation(vector_chunks: list[Tran
     for chunk in [b[1], b[2]]:  # the new incarnation's seq 0 lost, 3 not yet announced
         learner.ingest(chunk)
     learner.ingest(b[1])  # a duplicate is not data twice
-    assert learner.lost_chunks == 2
-    assert learner.summary()["duplicates"] == 1
-    learner.announce("0", {"a": 5, "b": 4})  # the actor's drained message: b sent 4
-    assert learner.lost_chunks == 3 and learner.missing() == 3
+    assert learner.accounting.lost_chunks == 2
+    assert learner.accounting.summary()["duplicates"] == 1
+    learner.accounting.announce("0", {"a": 5, "b": 4})  # the actor's drained message: b sent 4
+    assert learner.accounting.lost_chunks == 3 and learner.accounting.missing() == 3
     learner.ingest(b[3])
-    assert learner.lost_chunks == 2
+    assert learner.accounting.lost_chunks == 2
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
@@ -124,7 +124,8 @@ def test_checkpoint_restore_gives_the_identical_next_update(
     b = _learner(learning_starts=0, seed=7, precision=precision)
     b.restore(path)
     assert torch.equal(torch.get_rng_state(), saved_rng)
-    assert (b.env_steps, b.updates, b.version) == (a.env_steps, a.updates, a.version)
+    assert b.counters == a.counters  # the dataclass whole
+    assert b.accounting.summary() == a.accounting.summary()
     # One process holds one torch RNG: give a's update the restored state too, then b its own.
     restored = torch.get_rng_state()
     stats_a = a.update()
@@ -145,7 +146,7 @@ def test_broadcast_weights_give_the_learners_deterministic_actions(
     learner.train_phase()
     runner = PolicyRunner(learner.spec)
     header = runner.load(learner.weights())
-    assert header.version == learner.version == runner.version and header.learning
+    assert header.version == learner.counters.version == runner.version and header.learning
     batch = learner.replay.sample(32)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         expected = make_actor(learner.spec, learner.policy)(batch.select("observation"))["action"].numpy()
@@ -232,7 +233,7 @@ def test_a_format_2_checkpoint_resumes_where_it_left_off() -> None:
     settings = LearnerSettings(**expected["settings"])
     learner = Learner(settings, spec_for(settings), device=torch.device("cpu"))
     learner.restore(data / "format2.pt")
-    assert learner.summary() == expected["summary"]
+    assert learner.accounting.summary() == expected["summary"]
     assert learner.header().model_dump(mode="json") == expected["header"]
     steps = {part: {int(state["step"]) for p in learner.loss.parameters_of(part)
                     for state in [learner.optimizer.state[p]]} for part in PARTS}  # fmt: skip
