@@ -38,6 +38,7 @@ Pure numpy/scipy, no shared state, so it is safe to call from several threads at
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -190,6 +191,17 @@ def _as_path(points: np.ndarray, name: str) -> np.ndarray:
     return path
 
 
+@functools.lru_cache(maxsize=16)
+def _gaussian_kernel(sigma_frames: float) -> np.ndarray:
+    """The normalised Gaussian of ``sigma_frames`` on ``-r .. r``, ``r = max(1, ceil(4 sigma))``
+    (read-only: cached, as every call uses the same one or two sigmas)."""
+    radius = max(1, math.ceil(4.0 * sigma_frames))
+    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
+    kernel /= kernel.sum()
+    kernel.flags.writeable = False
+    return kernel
+
+
 def _smoothed_timing(u: np.ndarray, sigma_frames: float) -> np.ndarray:
     """``u`` (non-decreasing, 0 .. 1) with its per-frame increments Gaussian-filtered over time.
 
@@ -197,9 +209,8 @@ def _smoothed_timing(u: np.ndarray, sigma_frames: float) -> np.ndarray:
     goes backwards along the path) and keeps stops as near-zero increments; rescaling keeps the end.
     """
     du = np.diff(u)
-    radius = max(1, math.ceil(4.0 * sigma_frames))
-    kernel = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
-    kernel /= kernel.sum()
+    kernel = _gaussian_kernel(sigma_frames)
+    radius = len(kernel) // 2
     padded = np.concatenate((np.full(radius, du[0]), du, np.full(radius, du[-1])))
     smooth = np.convolve(padded, kernel, mode="valid")
     return np.concatenate(([0.0], np.cumsum(smooth))) / smooth.sum()
@@ -233,7 +244,8 @@ def bspline_smooth(
     rel = pts - origin  # fit near the origin: world coordinates can be large
     seg = np.hypot(np.diff(rel[:, 0]), np.diff(rel[:, 1]))
     total = float(seg.sum())
-    if len(pts) < 4 or not total > 1e-9 or len(np.unique(pts, axis=0)) < 4:
+    # distinct points counted as a set of tuples: the same count as np.unique(axis=0), ~7x cheaper
+    if len(pts) < 4 or not total > 1e-9 or len(set(map(tuple, pts.tolist()))) < 4:
         return pts.copy()
     u_all = np.concatenate(([0.0], np.cumsum(seg))) / total
     keep = np.concatenate(([True], seg > 1e-9 * max(total, 1.0)))  # strictly increasing parameter
@@ -367,30 +379,93 @@ def derive_kinematics(
     }
 
 
-def _riccati_gains(a: np.ndarray, dt: float, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Feedback gains (T, 2, 5) of the finite-horizon LQR ``e' = A_k e + B du``, terminal cost Q.
+_UPPER = np.triu_indices(5)
+"""Row and column indices of a 5x5 matrix's upper triangle, row by row (00, 01, .. 04, 11, .. 44)."""
 
-    ``B`` is the bicycle's: the steering rate integrates into the steering (state 4), the
-    acceleration into the speed (state 3), each times ``dt``; so ``B' P B`` and ``B' P A`` are rows
-    and entries of ``P`` and ``P A``, read off instead of multiplied. One backward sweep of the
-    Riccati recursion; the 2x2 inverse is written out (cheaper than a LAPACK call this small).
+
+def _riccati_gains(
+    n: np.ndarray, dt: float, q: np.ndarray, r: np.ndarray
+) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+    """Feedback gains ``(K_rate, K_accel)`` per step of the finite-horizon LQR ``e' = A_k e + B du``.
+
+    ``A_k = I + N_k``, where ``N_k`` (the bicycle's Jacobian less the identity) has its only entries
+    at (0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 3), (2, 4): those are ``n[k]`` (T, 8), in
+    that order. ``B`` is the bicycle's: the steering rate integrates into the steering (state 4), the
+    acceleration into the speed (state 3), each times ``dt``; so ``B' P B`` and ``B' P A`` are
+    entries and rows of ``P`` and ``P A``. Terminal cost ``Q`` (symmetric, like ``R``). One backward
+    sweep of the Riccati recursion on the 15 entries of the symmetric ``P``, written out in scalars:
+    with ``N``'s 8 entries that is ~130 multiplications a step, which Python does faster than the ~14
+    numpy calls of 5x5 products would (their per-call overhead is most of the cost at this size).
     """
-    steps = a.shape[0]
-    gains = np.empty((steps, 2, 5))
-    at = a.transpose(0, 2, 1)
-    dt2 = dt * dt
     (r00, r01), (r10, r11) = r.tolist()
-    p = q
-    for k in range(steps - 1, -1, -1):
-        pa = p @ a[k]
-        g = dt * pa[[4, 3]]  # B' P A
-        s00, s01 = r00 + dt2 * p[4, 4], r01 + dt2 * p[4, 3]  # R + B' P B
-        s10, s11 = r10 + dt2 * p[3, 4], r11 + dt2 * p[3, 3]
+    q00, q01, q02, q03, q04, q11, q12, q13, q14, q22, q23, q24, q33, q34, q44 = q[_UPPER].tolist()
+    p00, p01, p02, p03, p04, p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = q[_UPPER].tolist()
+    dt2 = dt * dt
+    gains: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
+    for n02, n03, n04, n12, n13, n14, n23, n24 in reversed(n.tolist()):
+        # P A: its columns 0 and 1 are P's
+        a02 = p02 + p00 * n02 + p01 * n12
+        a03 = p03 + p00 * n03 + p01 * n13 + p02 * n23
+        a04 = p04 + p00 * n04 + p01 * n14 + p02 * n24
+        a12 = p12 + p01 * n02 + p11 * n12
+        a13 = p13 + p01 * n03 + p11 * n13 + p12 * n23
+        a14 = p14 + p01 * n04 + p11 * n14 + p12 * n24
+        a22 = p22 + p02 * n02 + p12 * n12
+        a23 = p23 + p02 * n03 + p12 * n13 + p22 * n23
+        a24 = p24 + p02 * n04 + p12 * n14 + p22 * n24
+        a32 = p23 + p03 * n02 + p13 * n12
+        a33 = p33 + p03 * n03 + p13 * n13 + p23 * n23
+        a34 = p34 + p03 * n04 + p13 * n14 + p23 * n24
+        a42 = p24 + p04 * n02 + p14 * n12
+        a43 = p34 + p04 * n03 + p14 * n13 + p24 * n23
+        a44 = p44 + p04 * n04 + p14 * n14 + p24 * n24
+        # G = B' P A: rows 4 (steering rate) and 3 (acceleration) of P A, times dt
+        g00, g01, g02, g03, g04 = dt * p04, dt * p14, dt * a42, dt * a43, dt * a44
+        g10, g11, g12, g13, g14 = dt * p03, dt * p13, dt * a32, dt * a33, dt * a34
+        # K = (R + B' P B)^-1 G, the 2x2 inverse written out
+        s00, s01 = r00 + dt2 * p44, r01 + dt2 * p34
+        s10, s11 = r10 + dt2 * p34, r11 + dt2 * p33
         det = s00 * s11 - s01 * s10
-        gain = np.array([[s11, -s01], [-s10, s00]]) @ g / det
-        p = q + at[k] @ pa - g.T @ gain
-        p = 0.5 * (p + p.T)
-        gains[k] = gain
+        k00, k01, k02, k03, k04 = (
+            (s11 * g00 - s01 * g10) / det,
+            (s11 * g01 - s01 * g11) / det,
+            (s11 * g02 - s01 * g12) / det,
+            (s11 * g03 - s01 * g13) / det,
+            (s11 * g04 - s01 * g14) / det,
+        )
+        k10, k11, k12, k13, k14 = (
+            (s00 * g10 - s10 * g00) / det,
+            (s00 * g11 - s10 * g01) / det,
+            (s00 * g12 - s10 * g02) / det,
+            (s00 * g13 - s10 * g03) / det,
+            (s00 * g14 - s10 * g04) / det,
+        )
+        gains.append(((k00, k01, k02, k03, k04), (k10, k11, k12, k13, k14)))
+        # P <- Q + A' P A - G' K (upper triangle; rows 0 and 1 of A' P A are P A's)
+        p00, p01, p02, p03, p04 = (
+            q00 + p00 - (g00 * k00 + g10 * k10),
+            q01 + p01 - (g00 * k01 + g10 * k11),
+            q02 + a02 - (g00 * k02 + g10 * k12),
+            q03 + a03 - (g00 * k03 + g10 * k13),
+            q04 + a04 - (g00 * k04 + g10 * k14),
+        )
+        p11, p12, p13, p14 = (
+            q11 + p11 - (g01 * k01 + g11 * k11),
+            q12 + a12 - (g01 * k02 + g11 * k12),
+            q13 + a13 - (g01 * k03 + g11 * k13),
+            q14 + a14 - (g01 * k04 + g11 * k14),
+        )
+        p22, p23, p24 = (
+            q22 + (a22 + n02 * a02 + n12 * a12) - (g02 * k02 + g12 * k12),
+            q23 + (a23 + n02 * a03 + n12 * a13) - (g02 * k03 + g12 * k13),
+            q24 + (a24 + n02 * a04 + n12 * a14) - (g02 * k04 + g12 * k14),
+        )
+        p33, p34 = (
+            q33 + (a33 + n03 * a03 + n13 * a13 + n23 * a23) - (g03 * k03 + g13 * k13),
+            q34 + (a34 + n03 * a04 + n13 * a14 + n23 * a24) - (g03 * k04 + g13 * k14),
+        )
+        p44 = q44 + (a44 + n04 * a04 + n14 * a14 + n24 * a24) - (g04 * k04 + g14 * k14)
+    gains.reverse()  # swept from the last step back
     return gains
 
 
@@ -451,7 +526,7 @@ def lqr_track(
     ref = _as_path(reference_xy, "reference_xy")
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be positive and finite, got {fps}")
-    n, dt, half = len(ref), 1.0 / fps, spec.wheelbase / 2.0
+    dt, half = 1.0 / fps, spec.wheelbase / 2.0
     v_max, a_max, d_max = spec.max_speed, spec.max_acceleration, spec.max_deceleration
     envelope = _SteeringEnvelope(limits.steering_limit(spec), limits.max_lateral_acceleration * half)
     rate_step = limits.max_steering_rate * dt
@@ -472,53 +547,70 @@ def lqr_track(
     v, psi = v_r[:-1], psi_r[:-1]
     c, s = np.cos(psi + beta_r) * dt, np.sin(psi + beta_r) * dt
     dbeta = 0.5 / (np.cos(delta_r) ** 2 + 0.25 * np.sin(delta_r) ** 2)  # d beta / d delta
-    a = np.broadcast_to(np.eye(5), (n - 1, 5, 5)).copy()
-    a[:, 0, 2], a[:, 0, 3], a[:, 0, 4] = -v * s, c, -v * s * dbeta
-    a[:, 1, 2], a[:, 1, 3], a[:, 1, 4] = v * c, s, v * c * dbeta
-    a[:, 2, 3] = np.sin(beta_r) / half * dt
-    a[:, 2, 4] = v * np.cos(beta_r) / half * dt * dbeta
-    gains = _riccati_gains(a, dt, LQR_Q, LQR_R).tolist()
+    jacobian = np.stack(  # A_k - I at (0, 2..4), (1, 2..4), (2, 3..4): see _riccati_gains
+        (
+            -v * s,
+            c,
+            -v * s * dbeta,
+            v * c,
+            s,
+            v * c * dbeta,
+            np.sin(beta_r) / half * dt,
+            v * np.cos(beta_r) / half * dt * dbeta,
+        ),
+        axis=1,
+    )
+    gains = _riccati_gains(jacobian, dt, LQR_Q, LQR_R)
 
     xr, yr, pr = ref[:, 0].tolist(), ref[:, 1].tolist(), psi_r.tolist()
     dr, wr, ar = delta_r_all.tolist(), rate_r.tolist(), a_r.tolist()
-    out = np.empty((6, n))
+    cr, sr = np.cos(psi_r).tolist(), np.sin(psi_r).tolist()
+    # The rollout below is the hot loop: bicycle_step, the envelope's steering_at and speed_at and
+    # limits.steering_authority are written out in it (same expressions, so the same numbers).
+    steer_max, lateral = envelope.steer_max, envelope.lateral
+    standstill = limits.standstill_speed
+    span = limits.full_steering_speed - standstill
+    rows: list[tuple[float, ...]] = []
     x, y, heading, speed = start.x, start.y, start.heading, start.speed
     bound = envelope.steering_at(speed)
     delta = min(max(float(initial_steering), -bound), bound)
-    two_pi, cap, cap_along = 2.0 * math.pi, LQR_MAX_POSITION_ERROR_M, LQR_MAX_ALONG_ERROR_M
-    cr, sr = np.cos(psi_r).tolist(), np.sin(psi_r).tolist()
-    for k in range(n - 1):
+    pi, two_pi, cap, cap_along = math.pi, 2.0 * math.pi, LQR_MAX_POSITION_ERROR_M, LQR_MAX_ALONG_ERROR_M
+    sin, cos, tan, atan = math.sin, math.cos, math.tan, math.atan
+    for k, ((k0, k1), c_r, s_r) in enumerate(zip(gains, cr, sr, strict=False)):
         ex, ey, ev, ed = x - xr[k], y - yr[k], speed - vr_list[k], delta - dr[k]
-        epsi = (heading - pr[k] + math.pi) % two_pi - math.pi
-        along, across = ex * cr[k] + ey * sr[k], ey * cr[k] - ex * sr[k]
+        epsi = (heading - pr[k] + pi) % two_pi - pi
+        along, across = ex * c_r + ey * s_r, ey * c_r - ex * s_r
         reach = cap_along if abs(epsi) < 0.5 else cap  # catch up only when facing the right way
         if abs(along) > reach or abs(across) > cap:
             along = min(max(along, -reach), reach)
             across = min(max(across, -cap), cap)
-            ex, ey = along * cr[k] - across * sr[k], along * sr[k] + across * cr[k]
-        (k0, k1) = gains[k]
+            ex, ey = along * c_r - across * s_r, along * s_r + across * c_r
         rate = wr[k] - (k0[0] * ex + k0[1] * ey + k0[2] * epsi + k0[3] * ev + k0[4] * ed)
         accel = ar[k] - (k1[0] * ex + k1[1] * ey + k1[2] * epsi + k1[3] * ev + k1[4] * ed)
         lo = max(-d_max, -speed * fps)
-        hi = max(
-            lo,
-            min(
-                a_max,
-                (v_max - speed) * fps,
-                (envelope.speed_at(max(abs(delta) - rate_step, 0.0)) - speed) * fps,
-            ),
-        )
+        # envelope.speed_at(max(|delta| - rate_step, 0)): the speed the next steering must allow
+        sin_beta = abs(sin(atan(0.5 * tan(max(abs(delta) - rate_step, 0.0)))))
+        turn_speed = math.inf if sin_beta < 1e-12 else math.sqrt(lateral / sin_beta)
+        hi = max(lo, min(a_max, (v_max - speed) * fps, (turn_speed - speed) * fps))
         accel = min(max(accel, lo), hi)
-        out[:, k] = (x, y, heading, speed, delta, accel)
-        x, y, heading, next_speed = bicycle_step(x, y, heading, speed, delta, accel, dt, spec.wheelbase)
+        rows.append((x, y, heading, speed, delta, accel))
+        beta = atan(0.5 * tan(delta))  # bicycle_step
+        x, y, heading, next_speed = (
+            x + speed * cos(heading + beta) * dt,
+            y + speed * sin(heading + beta) * dt,
+            heading + speed * sin(beta) / half * dt,
+            speed + accel * dt,
+        )
         if speed <= v_max:  # only rounding can take it out of range
             next_speed = min(max(next_speed, 0.0), v_max)
-        step = rate * dt * limits.steering_authority(speed)
+        step = rate * dt * min(max((speed - standstill) / span, 0.0), 1.0)  # limits.steering_authority
         step = min(max(step, -rate_step), rate_step)
         speed = max(next_speed, 0.0)
-        bound = envelope.steering_at(speed)
+        v2 = speed * speed  # envelope.steering_at(speed)
+        bound = steer_max if v2 <= lateral else min(steer_max, atan(2.0 * tan(math.asin(lateral / v2))))
         delta = min(max(delta + step, -bound), bound)
-    out[:, n - 1] = (x, y, heading, speed, delta, out[5, n - 2])
+    rows.append((x, y, heading, speed, delta, rows[-1][5]))
+    out = np.array(rows).T
     return dict(zip(("x", "y", "heading", "speed", "steering", "acceleration"), out, strict=True))
 
 
