@@ -430,6 +430,43 @@ def statement_skeleton(rows: list[TableRow], configs: list[str], train_map: str)
     return lines
 
 
+STATEMENT = "statement.md"
+"""The plain statement, written by hand from the results into ``<report_dir>/<name>/statement.md``;
+its first line names the runs it was written for: ``<!-- runs: exp-a-sac-s0, exp-a-vilta-s0 -->``."""
+
+
+def written_statement(out: Path, done: list[PlannedRun]) -> list[str]:
+    """The hand-written statement, if there is one, flagged when runs were added after it was written
+    (the report is rebuilt after every run; the statement is not, and must not pass for current)."""
+    path = out / STATEMENT
+    if not path.is_file():
+        return []
+    text = path.read_text().strip()
+    first, _, body = text.partition("\n")
+    written_for: set[str] = set()
+    if first.startswith("<!--") and "runs:" in first:
+        names = first.split("runs:", 1)[1].removesuffix("-->")
+        written_for = {n.strip() for n in names.split(",") if n.strip()}
+    else:
+        body = text
+    now = {r.name for r in done}
+    lines = [body.strip(), ""]
+    if written_for != now:
+        added = sorted(now - written_for)
+        gone = sorted(written_for - now)
+        lines = [
+            f"> ⚠ This statement was written for {len(written_for)} run(s) "
+            f"({', '.join(sorted(written_for)) or 'none named'}); "
+            + (f"added since: {', '.join(added)}" if added else "")
+            + ("; " if added and gone else "")
+            + (f"no longer in the table: {', '.join(gone)}" if gone else "")
+            + ". Read it against the table until it is rewritten.",
+            "",
+            *lines,
+        ]
+    return lines
+
+
 def load_artefacts(art: Path, run: PlannedRun) -> list[EpisodeResult]:
     """A run's evaluated episodes, labelled by its run name (not the path it was evaluated under)."""
     episodes, _ = read_results(art / "eval" / "results.json")
@@ -503,7 +540,8 @@ def build_report(
         except ValueError as err:
             lines += [f"({err})", ""]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]
-        lines += statement_skeleton(rows, configs, train_map)
+        facts = statement_skeleton(rows, configs, train_map)
+        lines += facts[:2] + written_statement(out, done) + facts[2:]
     lines += runs_section(done, out)
     report = report_dir / f"{name}.md"
     report.parent.mkdir(parents=True, exist_ok=True)

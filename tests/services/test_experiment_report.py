@@ -81,3 +81,16 @@ def test_differences_compare_the_means_with_the_seeds_spread() -> None:
     )
     assert "3 of 4 differences are at least the seeds' spread; vilta-x2 is worse than sac in: none." in text
     assert "met the adversary: 100%" in text
+
+
+def test_the_written_statement_is_flagged_when_runs_came_after_it(tmp_path: Path) -> None:
+    from services.experiment import STATEMENT, PlannedRun, written_statement
+
+    a, b = PlannedRun("sac", 0, "exp-x-sac-s0"), PlannedRun("vilta-x2", 0, "exp-x-vilta-x2-s0")
+    assert written_statement(tmp_path, [a]) == []  # none written: nothing shown
+    (tmp_path / STATEMENT).write_text("<!-- runs: exp-x-sac-s0 -->\nOne seed: sac drives.\n")
+    current = written_statement(tmp_path, [a])
+    assert current[0] == "One seed: sac drives." and not any("⚠" in line for line in current)
+    stale = written_statement(tmp_path, [a, b])
+    assert "⚠" in stale[0] and "added since: exp-x-vilta-x2-s0" in stale[0]
+    assert "One seed: sac drives." in stale
