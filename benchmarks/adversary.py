@@ -11,8 +11,9 @@ challenging episodes with an edit for the reference driver. Engagement under a r
 issue's share of challenging episodes with at least one edit (goal >= 90 %), is measured on its own
 over ``ENGAGEMENT_EPISODES`` challenging episodes (each stops at its first edit, so they are cheap):
 over 24 routes one missed episode moved it by 4 points (0.875 read as a miss), over 60 by 1.7.
-``threat.engagement.episodes`` says that N. Small samples otherwise, so that the suite fits in a
-few minutes on 2 cores: the rows are noisier than ``make analyze``'s.
+``threat.engagement.episodes`` says that N. The encounters are 100, as the goals are stated; the
+reference driver's routes are fewer than ``make analyze``'s, so that the suite fits in a few
+minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -31,8 +32,8 @@ TARGETS = {"postprocess_ms.p50": ("<=", 2.0), "resample_ms.p50": ("<=", 10.0)} |
 
 HORIZON = 40
 FPS = 15.0
-ENCOUNTERS = {False: 40, True: 12}
-"""Encounters measured (full run, quick run)."""
+ENCOUNTERS = {False: 100, True: 12}
+"""Encounters measured (full run, quick run): the issue's goals are stated over 100."""
 ROUTES = {False: 24, True: 4}
 """Routes the reference driver drives four times (challenging, normal, control, random policy).
 With no crash in normal traffic the crash ratio counts one (a lower bound): 24 routes let a 25 %
