@@ -173,7 +173,7 @@ def test_learner_killed_then_resumed_from_its_checkpoint(stacks) -> None:
     assert stack.status()["result"] == 137, stack.status()
     assert not stack.leftovers(), "the launcher left processes behind"
     assert checkpoint.is_file()
-    counters = torch.load(checkpoint, map_location="cpu", weights_only=False)["counters"]
+    counters = torch.load(checkpoint, map_location="cpu", weights_only=False)["accounting"]["counters"]
     logged_before = stack.metrics()[-1]["env_steps"]  # the dead learner's last row
     assert counters["updates"] >= 64 and logged_before >= counters["env_steps"]
 
