@@ -114,9 +114,17 @@ def reusable(report_dir: Path, run: PlannedRun, steps: int | None) -> Path | Non
     return None
 
 
-def finished(run: Path) -> bool:
-    """A training folder whose learner wrote its end-of-run files."""
+def ended(run: Path) -> bool:
+    """A training folder whose learner wrote its end-of-run files (finished or stopped)."""
     return (run / "summary.json").is_file() and (run / "policy.bin").is_file()
+
+
+def finished(run: Path) -> bool:
+    """A training that reached its budget: stopped early (SIGTERM, Ctrl-C), it is resumed instead."""
+    if not ended(run):
+        return False
+    stop_reason = json.loads((run / "summary.json").read_text()).get("stop_reason") or ""
+    return stop_reason.startswith("finished")
 
 
 def collected(art: Path) -> bool:

@@ -30,7 +30,7 @@ from typing import Any
 
 from proto.logs import setup_logging
 from services.evaluate import eval_settings, evaluate_models, load_model
-from services.experiment import PlannedRun, collect, evaluate_run, evaluated, finished, hardware
+from services.experiment import PlannedRun, collect, ended, evaluate_run, evaluated, hardware
 from services.metrics_table import EpisodeResult, cell_metrics
 
 RC_GOAL = 0.8
@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     run = Path(args.run)
-    if not finished(run):
+    if not ended(run):
         print(
             f"make learning: {run} is not a finished run (it needs summary.json and policy.bin); "
             f"finish it with `make train RESUME={run}`",
