@@ -26,7 +26,7 @@ import threading
 import time
 import uuid
 import zlib
-from collections import deque
+from collections import Counter, deque
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
@@ -157,18 +157,29 @@ class EnvSlot:
 
 @dataclass
 class ActorCounters:
+    """The actor's running totals, published on ``vilta/stats/actor/{actor_id}`` and returned by
+    :meth:`Actor.run`."""
+
     steps: int = 0
+    """Env steps taken, over all envs (the learner's ``stream_steps`` is measured against it)."""
     episodes: int = 0
-    chunks_made: int = 0
-    chunks_sent: int = 0
-    chunks_dropped: int = 0
-    paused_s: float = 0.0
-    edits: dict[str, int] = field(default_factory=dict)
-    episodes_by_kind: dict[str, int] = field(default_factory=dict)
-    fallback_reasons: dict[str, int] = field(default_factory=dict)
+    """Episodes ended (terminated or truncated)."""
+    episodes_by_kind: Counter[str] = field(default_factory=Counter)
+    """Ended episodes by kind (``normal``, ``challenging``)."""
+    edits: Counter[str] = field(default_factory=Counter)
+    """Encounters of the ended episodes by status (``edited``, ``fallback``)."""
+    fallback_reasons: Counter[str] = field(default_factory=Counter)
     """Encounters that fell back to T_base, by reason (``editor unavailable``, ``late``, ...)."""
     env_errors: int = 0
     """Steps that raised: each cost its episode (cut as truncated), not the actor."""
+    chunks_made: int = 0
+    """Transition chunks encoded into the outbox."""
+    chunks_sent: int = 0
+    """Chunks put on ``vilta/transitions/{actor_id}``."""
+    chunks_dropped: int = 0
+    """Chunks dropped unsent, the oldest first, while the outbox held more than ``max_buffered_chunks``."""
+    paused_s: float = 0.0
+    """Wall time spent paused because the data ran ahead of the learner (``max_policy_lag``)."""
 
 
 class Actor:
@@ -358,7 +369,7 @@ class Actor:
                 state = "edited"
             else:
                 reason = str(event.get("reason") or "unknown").split(":")[0]
-                self.counters.fallback_reasons[reason] = self.counters.fallback_reasons.get(reason, 0) + 1
+                self.counters.fallback_reasons[reason] += 1
                 state = f"fallback ({reason})"
             if state != self._edit_state:
                 if state == "edited":
@@ -404,9 +415,9 @@ class Actor:
     def _count_episode(self, summary: EpisodeSummary) -> None:
         """An ended episode in the actor's counters: episodes (by kind) and edits by status."""
         self.counters.episodes += 1
-        self.counters.episodes_by_kind[summary.kind] = self.counters.episodes_by_kind.get(summary.kind, 0) + 1
+        self.counters.episodes_by_kind[summary.kind] += 1
         for status, count in summary.edits.items():
-            self.counters.edits[status] = self.counters.edits.get(status, 0) + count
+            self.counters.edits[status] += count
 
     def _emit(
         self, slot: EnvSlot, *, terminated: bool, truncated: bool, summary: EpisodeSummary | None
