@@ -47,7 +47,15 @@ from actors.adversary.scene import build_request
 from actors.adversary.tbase import lane_path, route_lanes
 from actors.adversary.threat import Footprints, footprint_gap
 from actors.town.layout import ROAD_SPEED_LIMIT
-from proto.edit import EditResponse, EditSource, PostprocessStages, Trajectory
+from proto.edit import (
+    EditResponse,
+    EditSource,
+    EditStatus,
+    Maneuver,
+    PostprocessStages,
+    RelativeMode,
+    Trajectory,
+)
 
 ADVERSARY_DEFAULTS = {
     "hazard_radius_m": 25.0,  # a car inside this circle around the ego can become the risky agent
@@ -69,28 +77,39 @@ ADVERSARY_DEFAULTS = {
 }
 
 
-@dataclass
+@dataclass(kw_only=True)
 class EncounterEvent:
-    """One encounter, as reported in ``info["adversary_events"]``."""
+    """One encounter, as reported in ``info["adversary_events"]``: the trigger, the edit, the drive."""
 
     request_id: str
-    maneuver: str
-    relative_mode: str
-    backend: str
-    status: str
-    reason: str | None
-    latency_ms: float
-    min_distance_m: float
-    ego_crashed_into_risky: bool
+    """The edit request's id, ``{actor_id}/{episode_id}/enc-{k}``."""
     risky_id: int
-    planned_mode: str | None = None
+    """The risky car's ``vehicle_id``."""
+    planned_mode: RelativeMode | None
     """Where the risky agent was put at reset (None: a car chosen by the closest-car rule)."""
-    time_s: float = 0.0
+    relative_mode: RelativeMode
+    """Where the risky car stood relative to the ego at the trigger."""
+    maneuver: Maneuver
+    """What the edit asked of it (the paper's maneuver table for ``relative_mode``)."""
+    time_s: float
     """Simulated time of the trigger."""
-    trigger_distance_m: float = 0.0
+    trigger_distance_m: float
     """Centre distance to the ego at the trigger."""
-    min_gap_m: float = math.inf
+    backend: str
+    """The editor backend that answered (``none``: no answer came)."""
+    status: EditStatus
+    """``edited``, or ``fallback`` to T_base (the editor's own fallbacks and no answer alike)."""
+    reason: str | None
+    """Why it fell back (``late``, ``no_editor``, ``editor unavailable: ...``, the editor's reason);
+    None when edited."""
+    latency_ms: float
+    """Wall time from the query to the answer or to giving up (0 without an edit source)."""
+    min_distance_m: float
+    """Closest approach between the centres while the risky car drove its script [m]."""
+    min_gap_m: float
     """Closest approach between the footprints while the risky car drove its script [m]."""
+    ego_crashed_into_risky: bool = False
+    """Whether the ego collided with the risky car during the encounter."""
 
 
 def positions_to_states(trajectory: Trajectory) -> list[tuple[float, float, float, float]]:
@@ -219,18 +238,17 @@ class Adversary:
         env.risky_vehicle = agent
         self.active = EncounterEvent(
             request_id=request_id,
-            maneuver=choice.maneuver,
+            risky_id=agent.vehicle_id,
+            planned_mode=planned,
             relative_mode=choice.relative_mode,
+            maneuver=choice.maneuver,
+            time_s=now,
+            trigger_distance_m=choice.distance,
             backend=response.backend if response is not None else "none",
             status=response.status if response is not None else "fallback",
             reason=(response.reason if response is not None else self._no_answer_reason),
             latency_ms=latency_ms,
             min_distance_m=float(np.linalg.norm(agent.position - env.vehicle.position)),
-            ego_crashed_into_risky=False,
-            risky_id=agent.vehicle_id,
-            planned_mode=planned,
-            time_s=now,
-            trigger_distance_m=choice.distance,
             min_gap_m=self._gap(agent),
         )
         self.events.append(self.active)
