@@ -61,9 +61,6 @@ TARGETS = {
     "edit_zenoh_per_s": (">=", 300.0),
     "edit_vlm_overlap": (">=", 25.0),
 }
-VLM_DELAY_S = 2.0
-VLM_CONCURRENCY = 64
-VLM_CLIENTS = 96
 
 
 def _free_port() -> int:
@@ -235,22 +232,25 @@ def _rest_and_zenoh(body: dict, quick: bool) -> dict[str, float]:
     }
 
 
-def _vlm_overlap(body: dict, quick: bool) -> float:
-    """Edits per second when every VLM call takes ``VLM_DELAY_S``: the service must overlap the waits."""
+def _vlm_overlap(
+    body: dict, quick: bool, *, delay_s: float = 2.0, concurrency: int = 64, clients: int = 96
+) -> float:
+    """Edits per second when every VLM call takes ``delay_s``, the service may hold ``concurrency``
+    calls at once and ``clients`` (more than that) ask: the service must overlap the waits."""
     answer = json.dumps(answer_dict(body["horizon"]))
     with FakeVlmServer([gemini_ok(answer)]) as fake:
-        fake.replies[0].delay_s = VLM_DELAY_S
+        fake.replies[0].delay_s = delay_s
         env = {
             "VILTA_EDITOR_BACKEND": "gemini",
             "GEMINI_API_KEY": "bench-key",
             "VILTA_GEMINI_URL": fake.url,
-            "VILTA_VLM_CONCURRENCY": str(VLM_CONCURRENCY),
+            "VILTA_VLM_CONCURRENCY": str(concurrency),
             "VILTA_VLM_RETRIES": "0",
             "VILTA_ZENOH": "0",
         }
         with _service(env) as url:
-            asyncio.run(_closed_loop(url, body, VLM_CONCURRENCY, VLM_CONCURRENCY))  # warm-up: connections
-            return asyncio.run(_closed_loop(url, body, VLM_CLIENTS, 192 if quick else 384))
+            asyncio.run(_closed_loop(url, body, concurrency, concurrency))  # warm-up: connections
+            return asyncio.run(_closed_loop(url, body, clients, 192 if quick else 384))
 
 
 def _scripted_rows(body: dict, quick: bool) -> dict[str, float]:
