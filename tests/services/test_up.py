@@ -23,15 +23,7 @@ import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
-from services.up import (
-    ComposeError,
-    interpolate,
-    load_project,
-    map_hostnames,
-    parse_duration,
-    parse_env_file,
-    select,
-)
+from services import up as launcher
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {"SET": "value", "EMPTY": "", "PORT": "7447", "FALLBACK": "fb"}
@@ -71,12 +63,12 @@ ENV = {"SET": "value", "EMPTY": "", "PORT": "7447", "FALLBACK": "fb"}
     ],
 )
 def test_interpolation_cases(text: str, expected: str) -> None:
-    assert interpolate(text, ENV) == expected
+    assert launcher.interpolate(text, ENV) == expected
 
 
 def test_unset_variables_are_reported() -> None:
     missing: set[str] = set()
-    interpolate("${A} $B ${C:-c} ${SET}", ENV, missing)
+    launcher.interpolate("${A} $B ${C:-c} ${SET}", ENV, missing)
     assert missing == {"A", "B"}
 
 
@@ -92,30 +84,30 @@ def test_unset_variables_are_reported() -> None:
     ],
 )
 def test_interpolation_errors(text: str, message: str) -> None:
-    with pytest.raises(ComposeError, match=message):
-        interpolate(text, ENV)
+    with pytest.raises(launcher.ComposeError, match=message):
+        launcher.interpolate(text, ENV)
 
 
 @given(st.text().filter(lambda t: "$" not in t))
 def test_text_without_dollar_passes_through(text: str) -> None:
-    assert interpolate(text, ENV) == text
+    assert launcher.interpolate(text, ENV) == text
 
 
 @given(st.text())
 def test_escaped_text_comes_back_literally(text: str) -> None:
-    assert interpolate(text.replace("$", "$$"), ENV) == text
+    assert launcher.interpolate(text.replace("$", "$$"), ENV) == text
 
 
 @pytest.mark.parametrize(
     ("value", "seconds"), [("2s", 2.0), ("500ms", 0.5), ("1m30s", 90.0), (3, 3.0), ("1h", 3600.0)]
 )
 def test_durations(value: object, seconds: float) -> None:
-    assert parse_duration(value, "x") == pytest.approx(seconds)
+    assert launcher.parse_duration(value, "x") == pytest.approx(seconds)
 
 
 def test_bad_duration() -> None:
-    with pytest.raises(ComposeError, match="invalid duration"):
-        parse_duration("soon", "healthcheck.interval")
+    with pytest.raises(launcher.ComposeError, match="invalid duration"):
+        launcher.parse_duration("soon", "healthcheck.interval")
 
 
 # -- .env files ------------------------------------------------------------------------------------
@@ -140,7 +132,7 @@ def test_env_file_syntax(tmp_path: Path) -> None:
             """
         )
     )
-    values = parse_env_file(path, {"SHELL_ONLY": "shell"})
+    values = launcher.parse_env_file(path, {"SHELL_ONLY": "shell"})
     assert values == {
         "PLAIN": "plain value",
         "EXPORTED": "yes",
@@ -157,8 +149,8 @@ def test_env_file_syntax(tmp_path: Path) -> None:
 def test_env_file_bad_line(tmp_path: Path) -> None:
     path = tmp_path / ".env"
     path.write_text("GOOD=1\nnot a pair\n")
-    with pytest.raises(ComposeError, match=r"\.env:2"):
-        parse_env_file(path)
+    with pytest.raises(launcher.ComposeError, match=r"\.env:2"):
+        launcher.parse_env_file(path)
 
 
 def write_compose(directory: Path, services: dict, **top: object) -> Path:
@@ -184,7 +176,7 @@ def test_env_file_feeds_interpolation_and_shell_wins(tmp_path: Path) -> None:
             }
         },
     )
-    project = load_project(path, environ={"BOTH": "shell", "Z": "from-env"})
+    project = launcher.load_project(path, environ={"BOTH": "shell", "Z": "from-env"})
     service = project.services["a"]
     assert service.environment == {"X": "file", "Y": "shell", "Z": "from-env"}  # W: unset stays unset
     assert service.replicas == 3
@@ -192,16 +184,16 @@ def test_env_file_feeds_interpolation_and_shell_wins(tmp_path: Path) -> None:
 
 def test_explicit_env_file_must_exist(tmp_path: Path) -> None:
     path = write_compose(tmp_path, {"a": {"command": ["true"]}})
-    with pytest.raises(ComposeError, match="env file not found"):
-        load_project(path, env_file=tmp_path / "nope.env", environ={})
+    with pytest.raises(launcher.ComposeError, match="env file not found"):
+        launcher.load_project(path, env_file=tmp_path / "nope.env", environ={})
 
 
 def test_required_variable_fails_before_start(tmp_path: Path) -> None:
     path = write_compose(
         tmp_path, {"a": {"command": ["true"], "environment": {"K": "${KEY:?KEY is needed}"}}}
     )
-    with pytest.raises(ComposeError, match="KEY is needed"):
-        load_project(path, environ={})
+    with pytest.raises(launcher.ComposeError, match="KEY is needed"):
+        launcher.load_project(path, environ={})
 
 
 # -- the model -------------------------------------------------------------------------------------
@@ -218,7 +210,7 @@ def test_command_forms_and_environment_values(tmp_path: Path) -> None:
             "b": {"command": ["python", "b.py"], "environment": {"N": 3, "T": True, "S": "s"}},
         },
     )
-    project = load_project(path, environ={"C": "from-env"})
+    project = launcher.load_project(path, environ={"C": "from-env"})
     assert project.services["a"].command == ["python", "a.py", "--x", "two words"]
     assert project.services["a"].environment == {"A": "x=y", "C": "from-env"}
     assert project.services["b"].environment == {"N": "3", "T": "true", "S": "s"}
@@ -242,7 +234,7 @@ def test_command_forms_and_environment_values(tmp_path: Path) -> None:
     ],
 )
 def test_hostname_mapping(value: str, expected: str) -> None:
-    assert map_hostnames(value, ["router", "editor"]) == expected
+    assert launcher.map_hostnames(value, ["router", "editor"]) == expected
 
 
 def test_hostnames_are_mapped_in_environment(tmp_path: Path) -> None:
@@ -253,7 +245,7 @@ def test_hostnames_are_mapped_in_environment(tmp_path: Path) -> None:
             "actor": {"command": ["true"], "environment": {"ZENOH_CONNECT": "tcp/router:${PORT:-7447}"}},
         },
     )
-    project = load_project(path, environ={"PORT": "9000"})
+    project = launcher.load_project(path, environ={"PORT": "9000"})
     assert project.services["actor"].environment["ZENOH_CONNECT"] == "tcp/127.0.0.1:9000"
     assert project.services["router"].environment["ZENOH_MODE"] == "router"
 
@@ -275,14 +267,14 @@ def test_dependency_order(tmp_path: Path) -> None:
             "init": {"command": ["true"]},
         },
     )
-    project = load_project(path, environ={})
+    project = launcher.load_project(path, environ={})
     order = project.order
     assert order.index("router") < order.index("learner") < order.index("actor")
     assert order.index("init") < order.index("actor")
     assert project.services["learner"].depends_on == {"router": "service_started"}
     assert project.services["actor"].depends_on["init"] == "service_started"
-    assert select(project, ["learner"]) == ["router", "learner"]
-    assert select(project, ["learner"], with_deps=False) == ["learner"]
+    assert launcher.select(project, ["learner"]) == ["router", "learner"]
+    assert launcher.select(project, ["learner"], with_deps=False) == ["learner"]
 
 
 @pytest.mark.parametrize(
@@ -325,8 +317,8 @@ def test_dependency_order(tmp_path: Path) -> None:
     ],
 )
 def test_configuration_errors(tmp_path: Path, services: dict, message: str) -> None:
-    with pytest.raises(ComposeError, match=message):
-        load_project(write_compose(tmp_path, services), environ={})
+    with pytest.raises(launcher.ComposeError, match=message):
+        launcher.load_project(write_compose(tmp_path, services), environ={})
 
 
 @pytest.mark.parametrize(
@@ -356,8 +348,8 @@ def test_features_the_compose_files_do_not_use_are_refused_by_name(
     tmp_path: Path, service: dict, feature: str, supported: str
 ) -> None:
     services = {"a": {"command": ["true"], **service}, "b": {"command": ["true"]}}
-    with pytest.raises(ComposeError) as error:
-        load_project(write_compose(tmp_path, services), environ={})
+    with pytest.raises(launcher.ComposeError) as error:
+        launcher.load_project(write_compose(tmp_path, services), environ={})
     message = str(error.value)
     assert message.startswith("service 'a': "), message
     assert re.search(f"{feature}.* is not supported by services.up", message), message
@@ -366,21 +358,21 @@ def test_features_the_compose_files_do_not_use_are_refused_by_name(
 
 def test_unknown_top_level_keys_are_refused(tmp_path: Path) -> None:
     path = write_compose(tmp_path, {"a": {"command": ["true"]}}, volumes={"data": {}}, **{"x-anchor": {}})
-    with pytest.raises(ComposeError, match=r"top-level key 'volumes' is not supported.*x-\* fields"):
-        load_project(path, environ={})
+    with pytest.raises(launcher.ComposeError, match=r"top-level key 'volumes' is not supported.*x-\* fields"):
+        launcher.load_project(path, environ={})
 
 
 @pytest.mark.parametrize("compose", ["docker-compose.yml", "docker-compose.actors.yml"])
 def test_the_project_compose_files_use_only_what_the_launcher_supports(compose: str) -> None:
     """Every key of the project's own files is honoured or Docker-only (this is what SUPPORTED is for)."""
     environ = {"ZENOH_CONNECT": "tcp/10.0.0.5:7447", "ZENOH_ACTOR_PASSWORD": "pw"}
-    project = load_project(REPO / compose, env_file=None, environ=environ)
+    project = launcher.load_project(REPO / compose, env_file=None, environ=environ)
     assert project.services["actor"].restart == "on-failure"
 
 
 def test_missing_file(tmp_path: Path) -> None:
-    with pytest.raises(ComposeError, match="compose file not found"):
-        load_project(tmp_path / "nope.yml", environ={})
+    with pytest.raises(launcher.ComposeError, match="compose file not found"):
+        launcher.load_project(tmp_path / "nope.yml", environ={})
 
 
 def test_restart_policies_and_unquoted_no(tmp_path: Path) -> None:
@@ -391,7 +383,7 @@ def test_restart_policies_and_unquoted_no(tmp_path: Path) -> None:
         "  c: {command: [x], restart: unless-stopped}\n"
         "  d: {command: [x]}\n"
     )
-    services = load_project(tmp_path / "docker-compose.yml", environ={}).services
+    services = launcher.load_project(tmp_path / "docker-compose.yml", environ={}).services
     assert [services[name].restart for name in "abcd"] == ["no", "on-failure", "unless-stopped", "no"]
 
 
