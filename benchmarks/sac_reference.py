@@ -49,12 +49,12 @@ class Features(nn.Module):
 
 
 class Actor(nn.Module):
-    def __init__(
-        self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], bev_shape: tuple[int, int, int] | None
-    ) -> None:
+    """A tanh-normal policy MLP over its own features."""
+
+    def __init__(self, features: Features, action_dim: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
-        self.features = Features(obs_dim, bev_shape)
-        self.net = _mlp([self.features.out_dim, *hidden, 2 * action_dim])
+        self.features = features
+        self.net = _mlp([features.out_dim, *hidden, 2 * action_dim])
 
     def forward(self, obs: tuple[torch.Tensor, torch.Tensor | None]) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparameterised tanh-normal sample and its log-probability."""
@@ -71,12 +71,10 @@ class Actor(nn.Module):
 class TwinQ(nn.Module):
     """Two Q MLPs over one shared feature extractor (the identity for vector observations)."""
 
-    def __init__(
-        self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], bev_shape: tuple[int, int, int] | None
-    ) -> None:
+    def __init__(self, features: Features, action_dim: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
-        self.features = Features(obs_dim, bev_shape)
-        self.q1, self.q2 = (_mlp([self.features.out_dim + action_dim, *hidden, 1]) for _ in range(2))
+        self.features = features
+        self.q1, self.q2 = (_mlp([features.out_dim + action_dim, *hidden, 1]) for _ in range(2))
 
     def forward(
         self, obs: tuple[torch.Tensor, torch.Tensor | None], action: torch.Tensor
@@ -103,9 +101,9 @@ class PlainSACStep:
     ) -> None:
         self.gamma, self.tau, self.precision = gamma, tau, precision
         bev_shape = (len(BEV_CHANNELS), 120, 80) if obs == "bev" else None
-        self.actor = Actor(obs_dim, action_dim, hidden, bev_shape)
-        self.critic = TwinQ(obs_dim, action_dim, hidden, bev_shape)
-        self.critic_target = TwinQ(obs_dim, action_dim, hidden, bev_shape)
+        self.actor = Actor(Features(obs_dim, bev_shape), action_dim, hidden)
+        self.critic = TwinQ(Features(obs_dim, bev_shape), action_dim, hidden)
+        self.critic_target = TwinQ(Features(obs_dim, bev_shape), action_dim, hidden)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = torch.zeros(1, requires_grad=True)
         self.target_entropy = -float(action_dim)
