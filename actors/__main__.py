@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         counters.episodes,
         counters.chunks_sent,
         counters.chunks_dropped,
-        counters.edits,
+        dict(counters.edits),
     )
     return 0
 

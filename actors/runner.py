@@ -33,7 +33,7 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-from pydantic import Field, ValidationError
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 import actors  # noqa: F401 - registers vilta/Town-v0
@@ -226,9 +226,8 @@ class Actor:
             self._latest_weights = payload
 
     def _on_control(self, key: str, payload: bytes) -> None:
-        try:
-            message = ControlMessage.model_validate_json(payload)
-        except ValidationError:
+        message = ControlMessage.parse(payload)
+        if message is None:
             return
         if message.command == "drain":
             self.draining.set()

@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 
 from benchmarks import adversary, editor, evaluate, learner, scene, train, world
+from services.analyze import meets
 
 SUITES = {
     "world": world,
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         target = ""
         if key in targets:
             op, bound = targets[key]
-            ok = value >= bound if op == ">=" else value <= bound
+            ok = meets(value, targets[key])
             failed += not ok
             target = f"{op} {bound:g}  {'ok' if ok else 'MISSED'}"
         print(f"{key:<{width}}  {shown}  {target}")

@@ -126,11 +126,10 @@ class ZenohLink:
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         """On Zenoh's thread: a ``stop`` hands over to ``on_stop`` on the loop."""
-        try:
-            message = ControlMessage.model_validate_json(sample.payload.to_bytes())
-        except ValueError:
-            return  # not ours to judge
-        if message.command == "stop" and self.on_stop is not None and not self._stop.is_set():
+        message = ControlMessage.parse(sample.payload.to_bytes())
+        if message is None or message.command != "stop":
+            return
+        if self.on_stop is not None and not self._stop.is_set():
             log.info("stop on %s (%s): shutting down", CONTROL, message.reason or "no reason given")
             self._loop.call_soon_threadsafe(self.on_stop)
 

@@ -269,9 +269,8 @@ class LearnerProcess:
                 payload = self.control.get_nowait()
             except queue.Empty:
                 return messages
-            try:
-                message = ControlMessage.model_validate_json(payload)
-            except ValueError:
+            message = ControlMessage.parse(payload)
+            if message is None:
                 continue
             if message.command == "drained" and message.actor_id is not None:
                 self.learner.accounting.announce(message.actor_id, message.sent, message.dropped)

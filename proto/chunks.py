@@ -206,3 +206,13 @@ class ControlMessage(BaseModel):
     dropped: int = 0
     """With ``drained``: chunks the actor dropped itself (its buffer was full while no learner)."""
     reason: str = ""
+
+    @classmethod
+    def parse(cls, payload: bytes) -> ControlMessage | None:
+        """The message in ``payload``, or None where it is not a valid one: every listener on
+        ``vilta/control`` ignores what it cannot read (not its to judge; the sender logs its own
+        mistakes)."""
+        try:
+            return cls.model_validate_json(payload)
+        except ValueError:  # pydantic's ValidationError is a ValueError
+            return None

@@ -111,11 +111,8 @@ def wait_for_stop(stop: threading.Event | None = None) -> int:
 
 
 def _on_control(sample: zenoh.Sample, finished: threading.Event) -> None:
-    try:
-        message = ControlMessage.model_validate_json(sample.payload.to_bytes())
-    except ValueError:
-        return  # not ours to judge
-    if message.command == "stop":
+    message = ControlMessage.parse(sample.payload.to_bytes())
+    if message is not None and message.command == "stop":
         finished.set()
 
 

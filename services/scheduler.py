@@ -19,7 +19,7 @@ import threading
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from actors.episodes import random_episode, route_bounds
@@ -158,10 +158,9 @@ class SchedulerService:
         return spec.model_dump_json().encode()
 
     def _on_control(self, key: str, payload: bytes) -> None:
-        try:
-            message = ControlMessage.model_validate_json(payload)
-        except ValidationError:
-            return  # not ours to judge; the sender logs its own mistakes
+        message = ControlMessage.parse(payload)
+        if message is None:
+            return
         if message.command == "ratio" and message.ratio is not None:
             self.schedule.set_ratio(message.ratio)
         elif message.command == "stop":

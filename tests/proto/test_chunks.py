@@ -124,6 +124,13 @@ def test_control_message_round_trip() -> None:
         ControlMessage.model_validate_json('{"command": "explode"}')
 
 
+def test_control_message_parse_ignores_what_it_cannot_read() -> None:
+    msg = ControlMessage(command="stop", reason="test")
+    assert ControlMessage.parse(msg.model_dump_json().encode()) == msg
+    for bad in (b'{"command": "explode"}', b"not json", b'{"command": "ratio", "ratio": -1}', b""):
+        assert ControlMessage.parse(bad) is None
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     steps=st.integers(1, 20),
