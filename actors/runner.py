@@ -226,13 +226,11 @@ class Actor:
             self._latest_weights = payload
 
     def _on_control(self, key: str, payload: bytes) -> None:
-        message = ControlMessage.parse(payload)
-        if message is None:
-            return
-        if message.command == "drain":
-            self.draining.set()
-        elif message.command == "stop":
-            self.stop.set()
+        match ControlMessage.parse(payload):  # None (unreadable) matches neither
+            case ControlMessage(command="drain"):
+                self.draining.set()
+            case ControlMessage(command="stop"):
+                self.stop.set()
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> ActorCounters:
