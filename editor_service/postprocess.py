@@ -39,8 +39,11 @@ Pure numpy/scipy, no shared state, so it is safe to call from several threads at
 from __future__ import annotations
 
 import functools
+import linecache
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.interpolate import make_splprep
@@ -382,91 +385,104 @@ def derive_kinematics(
 _UPPER = np.triu_indices(5)
 """Row and column indices of a 5x5 matrix's upper triangle, row by row (00, 01, .. 04, 11, .. 44)."""
 
+Gains = tuple[tuple[float, ...], tuple[float, ...]]
+"""One step's feedback gains ``(K_rate, K_accel)``, each over the 5 states."""
 
-def _riccati_gains(
-    n: np.ndarray, dt: float, q: np.ndarray, r: np.ndarray
-) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+_N_ENTRIES = ((0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 3), (2, 4))
+"""(row, column) of the entries of ``N_k``, the bicycle's Jacobian less the identity (all others are
+0), in the order of the columns of :func:`lqr_track`'s ``jacobian``."""
+
+_B_STATES = (4, 3)
+"""The states the two controls integrate into (times ``dt``): the steering rate into the steering,
+the acceleration into the speed."""
+
+
+def _sweep_source() -> str:
+    """The source of ``_riccati_sweep(steps, dt, q, r)``, the scalar sweep of :func:`_riccati_gains`.
+
+    ``steps`` is ``n.tolist()``, ``q`` the upper triangle of ``Q`` (:data:`_UPPER`), ``r`` the entries of
+    ``R`` row by row. Every entry of ``P A``, ``G``, ``K`` and the updated ``P`` follows one of a few
+    formulas, written once here and spelt out per entry for the sparsity of :data:`_N_ENTRIES` and
+    :data:`_B_STATES`, so that the sweep runs as plain float arithmetic on local names (a helper
+    called per row of ``P A`` and per row of ``K`` made it a third slower, comprehensions more).
+    ``print(_sweep_source())`` shows it.
+    """
+    states = range(5)
+    n_columns = {j for _, j in _N_ENTRIES}
+
+    def p(i: int, j: int) -> str:  # P is symmetric: its upper triangle's entry
+        return f"p{min(i, j)}{max(i, j)}"
+
+    def pa(i: int, j: int) -> str:  # (P A)_ij, which is P's own where N has nothing in column j
+        return f"a{i}{j}" if j in n_columns else p(i, j)
+
+    upper = [(i, j) for i in states for j in range(i, 5)]
+    body = [  # P A = P + P N
+        f"a{i}{j} = {' + '.join([p(i, j), *(f'{p(i, m)} * n{m}{j}' for m, c in _N_ENTRIES if c == j)])}"
+        for i in states
+        for j in sorted(n_columns)
+    ]
+    # G = B' P A: the rows of P A at the controls' states, times dt; S = R + B' P B
+    body += [f"g{row}{j} = dt * {pa(state, j)}" for row, state in enumerate(_B_STATES) for j in states]
+    body += [f"s{a}{b} = r{a}{b} + dt2 * {p(_B_STATES[a], _B_STATES[b])}" for a in (0, 1) for b in (0, 1)]
+    body.append("det = s00 * s11 - s01 * s10")
+    # K = S^-1 G, the 2x2 inverse written out: row a is (s_oo G_a - s_ao G_o) / det, o the other row
+    body += [
+        f"k{a}{j} = (s{1 - a}{1 - a} * g{a}{j} - s{a}{1 - a} * g{1 - a}{j}) / det"
+        for a in (0, 1)
+        for j in states
+    ]
+    rows = ", ".join(f"({', '.join(f'k{a}{j}' for j in states)})" for a in (0, 1))
+    body.append(f"gains.append(({rows}))")
+    # P <- Q + A' P A - G' K on the upper triangle, with (A' P A)_ij = (P A)_ij + sum_m N_mi (P A)_mj.
+    # Each new entry reads only its own old one (N has nothing in columns 0 and 1), so they are
+    # assigned one by one.
+    for i, j in upper:
+        terms = [f"n{m}{i} * {pa(m, j)}" for m, c in _N_ENTRIES if c == i]
+        apa = f"({' + '.join([pa(i, j), *terms])})" if terms else pa(i, j)
+        body.append(f"{p(i, j)} = q{i}{j} + {apa} - (g0{i} * k0{j} + g1{i} * k1{j})")
+    q_names = ", ".join(f"q{i}{j}" for i, j in upper)
+    p_names = ", ".join(p(i, j) for i, j in upper)
+    n_names = ", ".join(f"n{i}{j}" for i, j in _N_ENTRIES)
+    head = [
+        "def _riccati_sweep(steps, dt, q, r):",
+        "    r00, r01, r10, r11 = r",
+        f"    {q_names} = q",
+        f"    {p_names} = q",
+        "    dt2 = dt * dt",
+        "    gains = []",
+        f"    for {n_names} in reversed(steps):",
+    ]
+    tail = ["    gains.reverse()  # swept from the last step back", "    return gains"]
+    return "\n".join([*head, *(f"        {line}" for line in body), *tail, ""])
+
+
+def _compile_sweep() -> Callable[[list[list[float]], float, list[float], list[float]], list[Gains]]:
+    """``_riccati_sweep`` from :func:`_sweep_source`, its source kept for tracebacks."""
+    source, filename = _sweep_source(), "<postprocess._riccati_sweep>"
+    linecache.cache[filename] = (len(source), None, source.splitlines(keepends=True), filename)
+    namespace: dict[str, Any] = {}
+    exec(compile(source, filename, "exec"), namespace)
+    return namespace["_riccati_sweep"]
+
+
+_RICCATI_SWEEP = _compile_sweep()
+
+
+def _riccati_gains(n: np.ndarray, dt: float, q: np.ndarray, r: np.ndarray) -> list[Gains]:
     """Feedback gains ``(K_rate, K_accel)`` per step of the finite-horizon LQR ``e' = A_k e + B du``.
 
     ``A_k = I + N_k``, where ``N_k`` (the bicycle's Jacobian less the identity) has its only entries
-    at (0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 3), (2, 4): those are ``n[k]`` (T, 8), in
-    that order. ``B`` is the bicycle's: the steering rate integrates into the steering (state 4), the
-    acceleration into the speed (state 3), each times ``dt``; so ``B' P B`` and ``B' P A`` are
-    entries and rows of ``P`` and ``P A``. Terminal cost ``Q`` (symmetric, like ``R``). One backward
-    sweep of the Riccati recursion on the 15 entries of the symmetric ``P``, written out in scalars:
-    with ``N``'s 8 entries that is ~130 multiplications a step, which Python does faster than the ~14
-    numpy calls of 5x5 products would (their per-call overhead is most of the cost at this size).
+    at (0, 2), (0, 3), (0, 4), (1, 2), (1, 3), (1, 4), (2, 3), (2, 4) (:data:`_N_ENTRIES`): those are
+    ``n[k]`` (T, 8), in that order. ``B`` is the bicycle's: the steering rate integrates into the
+    steering (state 4), the acceleration into the speed (state 3), each times ``dt``; so ``B' P B``
+    and ``B' P A`` are entries and rows of ``P`` and ``P A``. Terminal cost ``Q`` (symmetric, like
+    ``R``). One backward sweep of the Riccati recursion on the 15 entries of the symmetric ``P``,
+    written out in scalars (:func:`_sweep_source`): with ``N``'s 8 entries that is ~130
+    multiplications a step, which Python does faster than the ~14 numpy calls of 5x5 products would
+    (their per-call overhead is most of the cost at this size).
     """
-    (r00, r01), (r10, r11) = r.tolist()
-    q00, q01, q02, q03, q04, q11, q12, q13, q14, q22, q23, q24, q33, q34, q44 = q[_UPPER].tolist()
-    p00, p01, p02, p03, p04, p11, p12, p13, p14, p22, p23, p24, p33, p34, p44 = q[_UPPER].tolist()
-    dt2 = dt * dt
-    gains: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
-    for n02, n03, n04, n12, n13, n14, n23, n24 in reversed(n.tolist()):
-        # P A: its columns 0 and 1 are P's
-        a02 = p02 + p00 * n02 + p01 * n12
-        a03 = p03 + p00 * n03 + p01 * n13 + p02 * n23
-        a04 = p04 + p00 * n04 + p01 * n14 + p02 * n24
-        a12 = p12 + p01 * n02 + p11 * n12
-        a13 = p13 + p01 * n03 + p11 * n13 + p12 * n23
-        a14 = p14 + p01 * n04 + p11 * n14 + p12 * n24
-        a22 = p22 + p02 * n02 + p12 * n12
-        a23 = p23 + p02 * n03 + p12 * n13 + p22 * n23
-        a24 = p24 + p02 * n04 + p12 * n14 + p22 * n24
-        a32 = p23 + p03 * n02 + p13 * n12
-        a33 = p33 + p03 * n03 + p13 * n13 + p23 * n23
-        a34 = p34 + p03 * n04 + p13 * n14 + p23 * n24
-        a42 = p24 + p04 * n02 + p14 * n12
-        a43 = p34 + p04 * n03 + p14 * n13 + p24 * n23
-        a44 = p44 + p04 * n04 + p14 * n14 + p24 * n24
-        # G = B' P A: rows 4 (steering rate) and 3 (acceleration) of P A, times dt
-        g00, g01, g02, g03, g04 = dt * p04, dt * p14, dt * a42, dt * a43, dt * a44
-        g10, g11, g12, g13, g14 = dt * p03, dt * p13, dt * a32, dt * a33, dt * a34
-        # K = (R + B' P B)^-1 G, the 2x2 inverse written out
-        s00, s01 = r00 + dt2 * p44, r01 + dt2 * p34
-        s10, s11 = r10 + dt2 * p34, r11 + dt2 * p33
-        det = s00 * s11 - s01 * s10
-        k00, k01, k02, k03, k04 = (
-            (s11 * g00 - s01 * g10) / det,
-            (s11 * g01 - s01 * g11) / det,
-            (s11 * g02 - s01 * g12) / det,
-            (s11 * g03 - s01 * g13) / det,
-            (s11 * g04 - s01 * g14) / det,
-        )
-        k10, k11, k12, k13, k14 = (
-            (s00 * g10 - s10 * g00) / det,
-            (s00 * g11 - s10 * g01) / det,
-            (s00 * g12 - s10 * g02) / det,
-            (s00 * g13 - s10 * g03) / det,
-            (s00 * g14 - s10 * g04) / det,
-        )
-        gains.append(((k00, k01, k02, k03, k04), (k10, k11, k12, k13, k14)))
-        # P <- Q + A' P A - G' K (upper triangle; rows 0 and 1 of A' P A are P A's)
-        p00, p01, p02, p03, p04 = (
-            q00 + p00 - (g00 * k00 + g10 * k10),
-            q01 + p01 - (g00 * k01 + g10 * k11),
-            q02 + a02 - (g00 * k02 + g10 * k12),
-            q03 + a03 - (g00 * k03 + g10 * k13),
-            q04 + a04 - (g00 * k04 + g10 * k14),
-        )
-        p11, p12, p13, p14 = (
-            q11 + p11 - (g01 * k01 + g11 * k11),
-            q12 + a12 - (g01 * k02 + g11 * k12),
-            q13 + a13 - (g01 * k03 + g11 * k13),
-            q14 + a14 - (g01 * k04 + g11 * k14),
-        )
-        p22, p23, p24 = (
-            q22 + (a22 + n02 * a02 + n12 * a12) - (g02 * k02 + g12 * k12),
-            q23 + (a23 + n02 * a03 + n12 * a13) - (g02 * k03 + g12 * k13),
-            q24 + (a24 + n02 * a04 + n12 * a14) - (g02 * k04 + g12 * k14),
-        )
-        p33, p34 = (
-            q33 + (a33 + n03 * a03 + n13 * a13 + n23 * a23) - (g03 * k03 + g13 * k13),
-            q34 + (a34 + n03 * a04 + n13 * a14 + n23 * a24) - (g03 * k04 + g13 * k14),
-        )
-        p44 = q44 + (a44 + n04 * a04 + n14 * a14 + n24 * a24) - (g04 * k04 + g14 * k14)
-    gains.reverse()  # swept from the last step back
-    return gains
+    return _RICCATI_SWEEP(n.tolist(), dt, q[_UPPER].tolist(), r.ravel().tolist())
 
 
 @dataclass(frozen=True)
@@ -491,6 +507,72 @@ class _SteeringEnvelope:
         return math.inf if sin_beta < 1e-12 else math.sqrt(self.lateral / sin_beta)
 
 
+@dataclass(frozen=True)
+class _ReferenceProfile:
+    """The reference :func:`lqr_track` follows, read off a path and limited as the car is.
+
+    Per frame (length N) or per step (N-1, frame k to k+1). The steering is held inside the envelope
+    at the reference's speed and faded out where that speed is near standstill (a near-stopped path
+    cannot define one); ``beta`` and ``dbeta`` are where the bicycle is linearised.
+    """
+
+    xy: np.ndarray
+    """(N, 2) the path, validated."""
+    dt: float
+    """[s] one step, ``1 / fps``."""
+    envelope: _SteeringEnvelope
+    rate_step: float
+    """[rad] the most the steering moves in one step."""
+    heading: np.ndarray
+    """(N,) [rad] unwrapped from the start's heading (heading errors are wrapped anyway)."""
+    speed: np.ndarray
+    """(N,) [m/s] within ``[0, max_speed]``."""
+    acceleration: np.ndarray
+    """(N-1,) [m/s^2] the speed's change, within the spec's acceleration and deceleration."""
+    steering: np.ndarray
+    """(N,) [rad] within the envelope, times :meth:`MotionLimits.steering_authority`."""
+    steering_rate: np.ndarray
+    """(N-1,) [rad/s] the steering's change, within ``max_steering_rate``."""
+    beta: np.ndarray
+    """(N-1,) [rad] the slip angle ``atan(tan(steering) / 2)`` of each step."""
+    dbeta: np.ndarray
+    """(N-1,) ``d beta / d steering`` of each step."""
+
+
+def _reference_profile(
+    reference_xy: np.ndarray, start: VehicleState, spec: VehicleSpec, fps: float, limits: MotionLimits
+) -> _ReferenceProfile:
+    """The :class:`_ReferenceProfile` of ``reference_xy`` for a car with ``spec`` starting at ``start``,
+    or ``ValueError`` on a malformed path or fps."""
+    xy = _as_path(reference_xy, "reference_xy")
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be positive and finite, got {fps}")
+    dt, half = 1.0 / fps, spec.wheelbase / 2.0
+    envelope = _SteeringEnvelope(limits.steering_limit(spec), limits.max_lateral_acceleration * half)
+    max_beta = math.atan(0.5 * math.tan(envelope.steer_max))
+    g = _geometry(xy, fps, spec.wheelbase, start.heading, max_beta)
+    speed = np.clip(g.speed, 0.0, spec.max_speed)
+    speeds = speed.tolist()
+    bound = np.array([envelope.steering_at(v) for v in speeds])
+    authority = np.array([limits.steering_authority(v) for v in speeds])
+    steering = np.clip(g.steering, -bound, bound) * authority
+    delta = steering[:-1]
+    max_rate = limits.max_steering_rate
+    return _ReferenceProfile(
+        xy=xy,
+        dt=dt,
+        envelope=envelope,
+        rate_step=max_rate * dt,
+        heading=g.heading,
+        speed=speed,
+        acceleration=np.clip(np.diff(speed) * fps, -spec.max_deceleration, spec.max_acceleration),
+        steering=steering,
+        steering_rate=np.clip(np.diff(steering) * fps, -max_rate, max_rate),
+        beta=np.arctan(0.5 * np.tan(delta)),
+        dbeta=0.5 / (np.cos(delta) ** 2 + 0.25 * np.sin(delta) ** 2),
+    )
+
+
 def lqr_track(
     reference_xy: np.ndarray,
     start: VehicleState,
@@ -502,10 +584,11 @@ def lqr_track(
     """Drive the kinematic bicycle along ``reference_xy`` from ``start`` with a time-varying LQR.
 
     State ``[x, y, psi, v, delta]`` (the steering angle is a state), control ``[delta_rate, a]``.
-    The reference states and controls come from the path by finite differences (:func:`_geometry`),
-    its steering limited to the envelope below and faded out where the reference is near standstill;
-    the bicycle is linearised along them; one backward Riccati sweep gives the gains; then the true
-    nonlinear bicycle is rolled out from ``start`` (steering ``initial_steering``) with
+    The reference states and controls come from the path by finite differences
+    (:func:`_reference_profile`), its steering limited to the envelope below and faded out where the
+    reference is near standstill; the bicycle is linearised along them; one backward Riccati sweep
+    gives the gains; then the true nonlinear bicycle is rolled out from ``start`` (steering
+    ``initial_steering``) with
     ``u = u_ref - K (s - s_ref)`` (heading error wrapped to [-pi, pi]; position error capped at
     ``LQR_MAX_POSITION_ERROR_M`` across the reference's heading, and along it at
     ``LQR_MAX_ALONG_ERROR_M`` when the car faces the reference's way, else at the lateral cap) and
@@ -523,30 +606,13 @@ def lqr_track(
     allows (it turns round, or stops). Returns length-N arrays ``x, y, heading, speed, steering,
     acceleration``; frame 0 is ``start``, with ``initial_steering`` clipped to what its speed allows.
     """
-    ref = _as_path(reference_xy, "reference_xy")
-    if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be positive and finite, got {fps}")
-    dt, half = 1.0 / fps, spec.wheelbase / 2.0
+    ref = _reference_profile(reference_xy, start, spec, fps, limits)
+    dt, half, envelope, rate_step = ref.dt, spec.wheelbase / 2.0, ref.envelope, ref.rate_step
     v_max, a_max, d_max = spec.max_speed, spec.max_acceleration, spec.max_deceleration
-    envelope = _SteeringEnvelope(limits.steering_limit(spec), limits.max_lateral_acceleration * half)
-    rate_step = limits.max_steering_rate * dt
-    max_beta = math.atan(0.5 * math.tan(envelope.steer_max))
-    g = _geometry(ref, fps, spec.wheelbase, start.heading, max_beta)
-    psi_r = g.heading  # unwrapped from start.heading, and heading errors are wrapped anyway
-    v_r = np.clip(g.speed, 0.0, v_max)
-    a_r = np.clip(np.diff(v_r) * fps, -d_max, a_max)
-    vr_list = v_r.tolist()
-    bound_r = np.array([envelope.steering_at(v) for v in vr_list])
-    authority_r = np.array([limits.steering_authority(v) for v in vr_list])
-    delta_r_all = np.clip(g.steering, -bound_r, bound_r) * authority_r
-    rate_r = np.clip(np.diff(delta_r_all) * fps, -limits.max_steering_rate, limits.max_steering_rate)
-    delta_r = delta_r_all[:-1]
-    beta_r = np.arctan(0.5 * np.tan(delta_r))
 
     # Jacobians of the bicycle step (with steering as a state) at the reference, all N-1 steps at once.
-    v, psi = v_r[:-1], psi_r[:-1]
+    v, psi, beta_r, dbeta = ref.speed[:-1], ref.heading[:-1], ref.beta, ref.dbeta
     c, s = np.cos(psi + beta_r) * dt, np.sin(psi + beta_r) * dt
-    dbeta = 0.5 / (np.cos(delta_r) ** 2 + 0.25 * np.sin(delta_r) ** 2)  # d beta / d delta
     jacobian = np.stack(  # A_k - I at (0, 2..4), (1, 2..4), (2, 3..4): see _riccati_gains
         (
             -v * s,
@@ -562,9 +628,9 @@ def lqr_track(
     )
     gains = _riccati_gains(jacobian, dt, LQR_Q, LQR_R)
 
-    xr, yr, pr = ref[:, 0].tolist(), ref[:, 1].tolist(), psi_r.tolist()
-    dr, wr, ar = delta_r_all.tolist(), rate_r.tolist(), a_r.tolist()
-    cr, sr = np.cos(psi_r).tolist(), np.sin(psi_r).tolist()
+    xr, yr, pr, vr = ref.xy[:, 0].tolist(), ref.xy[:, 1].tolist(), ref.heading.tolist(), ref.speed.tolist()
+    dr, wr, ar = ref.steering.tolist(), ref.steering_rate.tolist(), ref.acceleration.tolist()
+    cr, sr = np.cos(ref.heading).tolist(), np.sin(ref.heading).tolist()
     # The rollout below is the hot loop: bicycle_step, the envelope's steering_at and speed_at and
     # limits.steering_authority are written out in it (same expressions, so the same numbers).
     steer_max, lateral = envelope.steer_max, envelope.lateral
@@ -577,7 +643,7 @@ def lqr_track(
     pi, two_pi, cap, cap_along = math.pi, 2.0 * math.pi, LQR_MAX_POSITION_ERROR_M, LQR_MAX_ALONG_ERROR_M
     sin, cos, tan, atan = math.sin, math.cos, math.tan, math.atan
     for k, ((k0, k1), c_r, s_r) in enumerate(zip(gains, cr, sr, strict=False)):
-        ex, ey, ev, ed = x - xr[k], y - yr[k], speed - vr_list[k], delta - dr[k]
+        ex, ey, ev, ed = x - xr[k], y - yr[k], speed - vr[k], delta - dr[k]
         epsi = (heading - pr[k] + pi) % two_pi - pi
         along, across = ex * c_r + ey * s_r, ey * c_r - ex * s_r
         reach = cap_along if abs(epsi) < 0.5 else cap  # catch up only when facing the right way

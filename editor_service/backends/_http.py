@@ -23,7 +23,7 @@ import time
 from abc import ABC, abstractmethod
 from collections import OrderedDict
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Literal, TypedDict
+from typing import TYPE_CHECKING, Any, Literal, Self, TypedDict
 
 import httpx
 
@@ -215,6 +215,7 @@ class HttpVlmBackend(ABC):
 
     name: str = "http"
     can_generate: bool = True
+    """Every HTTP VLM also writes a trajectory without ``T_base`` (mode ``generate``)."""
     _USAGE_KEEP = 1024
     client: httpx.AsyncClient
     url: str
@@ -251,17 +252,26 @@ class HttpVlmBackend(ABC):
         self.last_usage: TokenUsage | None = None
         self._usage_by_request: OrderedDict[str, TokenUsage] = OrderedDict()
 
+    @classmethod
+    def from_settings(cls, settings: EditorSettings, client: httpx.AsyncClient) -> Self:
+        """The backend as the service configures it: the options every HTTP VLM backend takes from
+        the settings, and its own (:meth:`own_settings`)."""
+        return cls(
+            client,
+            timeout_s=settings.vlm_timeout_s,
+            retries=settings.vlm_retries,
+            concurrency=settings.vlm_concurrency,
+            prices=settings.prices,
+            model=settings.vlm_model,
+            temperature=settings.vlm_temperature,
+            **cls.own_settings(settings),
+        )
+
     @staticmethod
-    def settings_options(settings: EditorSettings) -> dict[str, Any]:
-        """The options every HTTP VLM backend takes from the service's settings."""
-        return {
-            "timeout_s": settings.vlm_timeout_s,
-            "retries": settings.vlm_retries,
-            "concurrency": settings.vlm_concurrency,
-            "prices": settings.prices,
-            "model": settings.vlm_model,
-            "temperature": settings.vlm_temperature,
-        }
+    @abstractmethod
+    def own_settings(settings: EditorSettings) -> dict[str, Any]:
+        """This backend's own constructor arguments from the settings (its key and URL among them),
+        or ``ValueError`` when one it needs is missing."""
 
     @staticmethod
     def resolve_temperature(value: Temperature, *, takes_any: bool) -> float | None:

@@ -153,7 +153,6 @@ class GeminiBackend(HttpVlmBackend):
     """Google's Gemini API (``generateContent``), with thinking set per model family."""
 
     name = "gemini"
-    can_generate = True
 
     def __init__(
         self,
@@ -176,22 +175,16 @@ class GeminiBackend(HttpVlmBackend):
         self.thinking = thinking_config(self.model, thinking_budget, thinking_level)
         """Sent as ``generationConfig.thinkingConfig``; ``None``: left out."""
 
-    @classmethod
-    def from_settings(cls, settings: EditorSettings, client: httpx.AsyncClient) -> GeminiBackend:
+    @staticmethod
+    def own_settings(settings: EditorSettings) -> dict[str, Any]:
         if settings.gemini_api_key is None:
             raise ValueError("VILTA_EDITOR_BACKEND=gemini needs GEMINI_API_KEY")
-        return cls(
-            client,
-            api_key=settings.gemini_api_key.get_secret_value(),
-            base_url=settings.gemini_url,
-            thinking_budget=settings.vlm_thinking_budget,
-            thinking_level=settings.vlm_thinking_level,
-            **cls.settings_options(settings),
-        )
-
-    @property
-    def url(self) -> str:
-        return f"{self.base_url}/v1beta/models/{self.model}:generateContent"
+        return {
+            "api_key": settings.gemini_api_key.get_secret_value(),
+            "base_url": settings.gemini_url,
+            "thinking_budget": settings.vlm_thinking_budget,
+            "thinking_level": settings.vlm_thinking_level,
+        }
 
     def request_body(self, request: EditRequest, prompt: str) -> dict[str, Any]:
         """The exact JSON body sent for ``request`` with ``prompt``."""
@@ -215,6 +208,10 @@ class GeminiBackend(HttpVlmBackend):
             ],
             "generationConfig": config,
         }
+
+    @property
+    def url(self) -> str:
+        return f"{self.base_url}/v1beta/models/{self.model}:generateContent"
 
     def headers(self) -> dict[str, str]:
         return {"x-goog-api-key": self._api_key or "", "content-type": "application/json"}

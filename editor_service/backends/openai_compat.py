@@ -65,15 +65,14 @@ class OpenAIBackend(HttpVlmBackend):
     """A vision chat model behind an OpenAI-compatible ``/v1/chat/completions`` (vLLM, Ollama, OpenAI)."""
 
     name = "openai"
-    can_generate = True
 
     def __init__(
         self,
         client: httpx.AsyncClient,
         *,
-        model: str,
-        base_url: str = "http://localhost:8000/v1",
         api_key: str | None = None,
+        base_url: str = "http://localhost:8000/v1",
+        model: str,
         temperature: Temperature = "auto",
         reasoning_effort: str | None = None,
         **options: Unpack[HttpOptions],
@@ -95,20 +94,14 @@ class OpenAIBackend(HttpVlmBackend):
                 f"{self.temperature:g} (leave VILTA_VLM_TEMPERATURE unset, or set it to 1 or 'omit')"
             )
 
-    @classmethod
-    def from_settings(cls, settings: EditorSettings, client: httpx.AsyncClient) -> OpenAIBackend:
+    @staticmethod
+    def own_settings(settings: EditorSettings) -> dict[str, Any]:
         key = settings.openai_api_key.get_secret_value() if settings.openai_api_key else None
-        return cls(
-            client,
-            api_key=key,
-            base_url=settings.openai_url,
-            reasoning_effort=settings.vlm_reasoning_effort,
-            **cls.settings_options(settings),
-        )
-
-    @property
-    def url(self) -> str:
-        return f"{self.base_url}/chat/completions"
+        return {
+            "api_key": key,
+            "base_url": settings.openai_url,
+            "reasoning_effort": settings.vlm_reasoning_effort,
+        }
 
     def request_body(self, request: EditRequest, prompt: str) -> dict[str, Any]:
         """The exact JSON body sent for ``request`` with ``prompt``."""
@@ -138,6 +131,10 @@ class OpenAIBackend(HttpVlmBackend):
         if self.reasoning_effort is not None:
             body["reasoning_effort"] = self.reasoning_effort
         return body
+
+    @property
+    def url(self) -> str:
+        return f"{self.base_url}/chat/completions"
 
     def headers(self) -> dict[str, str]:
         headers = {"content-type": "application/json"}

@@ -14,10 +14,12 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import pytest
 
+from actors.adversary.risky import MANEUVERS as RISKY_MANEUVERS
 from actors.adversary.threat import Footprints, footprint_gap, threat
 from editor_service.answer import VlmAnswer, validate_answer
 from editor_service.backends import BACKEND_NAMES, BackendError, EditorBackend, make_backend
@@ -29,15 +31,12 @@ from proto.edit import _EXAMPLE_BEV, EditRequest, Maneuver, RelativeMode, Trajec
 
 FPS = 15.0
 EGO_SPEED = 6.0
-DEFAULT_MANEUVER: dict[str, Maneuver] = {
-    "same_ahead": "sudden_brake",
-    "same_behind": "aggressive_overtake",
-    "adjacent_left": "cut_in_left",
-    "adjacent_right": "cut_in_right",
-    "opposite": "lane_encroachment",
-    "crossing": "crossing_conflict",
-}
-MANEUVERS: list[tuple[RelativeMode, Maneuver]] = [*DEFAULT_MANEUVER.items(), ("opposite", "u_turn")]
+MANEUVERS: list[tuple[RelativeMode, Maneuver]] = [
+    (mode, maneuver) for mode, options in RISKY_MANEUVERS.items() for maneuver in options
+]
+"""Every (relative mode, maneuver) the adversary asks for (:data:`actors.adversary.risky.MANEUVERS`)."""
+DEFAULT_MANEUVER: dict[str, Maneuver] = {mode: options[0] for mode, options in RISKY_MANEUVERS.items()}
+"""The maneuver a scene asks for unless told: the adversary's first for the agent's relative mode."""
 
 
 def _line(x0: float, x1: float, y: float, step: float = 10.0) -> list[list[float]]:
@@ -175,6 +174,12 @@ def _arrival_time(values: np.ndarray, level: float) -> float:
     k = int(np.flatnonzero(values >= level)[0])
     assert k > 0, "already there at frame 0"
     return (k - 1 + (level - values[k - 1]) / (values[k] - values[k - 1])) / FPS
+
+
+def test_the_scenes_ask_for_every_maneuver_from_every_relative_mode() -> None:
+    """The checks below run per entry of the adversary's table: it must leave none out."""
+    assert sorted({maneuver for _, maneuver in MANEUVERS}) == sorted(get_args(Maneuver))
+    assert sorted(DEFAULT_MANEUVER) == sorted(get_args(RelativeMode))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -21,10 +21,8 @@ from editor_service.postprocess import (
     LQR_R,
     MOTION_LIMITS,
     MotionLimits,
-    _as_path,
-    _geometry,
+    _reference_profile,
     _riccati_gains,
-    _SteeringEnvelope,
     bicycle_step,
     bspline_smooth,
     lqr_track,
@@ -57,38 +55,17 @@ def reference_riccati_gains(a: np.ndarray, dt: float, q: np.ndarray, r: np.ndarr
 
 
 def reference_lqr_track(
-    reference_xy: np.ndarray,
-    start: VehicleState,
-    spec: VehicleSpec,
-    fps: float,
-    limits: MotionLimits = MOTION_LIMITS,
-    initial_steering: float = 0.0,
+    xy: np.ndarray, start: VehicleState, spec: VehicleSpec, fps: float, limits: MotionLimits, steering: float
 ) -> dict[str, np.ndarray]:
-    """:func:`lqr_track` as first written: (N-1, 5, 5) Jacobians, numpy Riccati, helpers called."""
-    ref = _as_path(reference_xy, "reference_xy")
-    if not (math.isfinite(fps) and fps > 0):
-        raise ValueError(f"fps must be positive and finite, got {fps}")
-    n, dt, half = len(ref), 1.0 / fps, spec.wheelbase / 2.0
+    """:func:`lqr_track` as first written, from the same :func:`_reference_profile`: (N-1, 5, 5)
+    Jacobians, numpy Riccati, helpers called; ``steering`` is the initial steering."""
+    ref = _reference_profile(xy, start, spec, fps, limits)
+    n, dt, half, envelope, rate_step = len(ref.xy), ref.dt, spec.wheelbase / 2.0, ref.envelope, ref.rate_step
     v_max, a_max, d_max = spec.max_speed, spec.max_acceleration, spec.max_deceleration
-    envelope = _SteeringEnvelope(limits.steering_limit(spec), limits.max_lateral_acceleration * half)
-    rate_step = limits.max_steering_rate * dt
-    max_beta = math.atan(0.5 * math.tan(envelope.steer_max))
-    g = _geometry(ref, fps, spec.wheelbase, start.heading, max_beta)
-    psi_r = g.heading  # unwrapped from start.heading, and heading errors are wrapped anyway
-    v_r = np.clip(g.speed, 0.0, v_max)
-    a_r = np.clip(np.diff(v_r) * fps, -d_max, a_max)
-    vr_list = v_r.tolist()
-    bound_r = np.array([envelope.steering_at(v) for v in vr_list])
-    authority_r = np.array([limits.steering_authority(v) for v in vr_list])
-    delta_r_all = np.clip(g.steering, -bound_r, bound_r) * authority_r
-    rate_r = np.clip(np.diff(delta_r_all) * fps, -limits.max_steering_rate, limits.max_steering_rate)
-    delta_r = delta_r_all[:-1]
-    beta_r = np.arctan(0.5 * np.tan(delta_r))
 
     # Jacobians of the bicycle step (with steering as a state) at the reference, all N-1 steps at once.
-    v, psi = v_r[:-1], psi_r[:-1]
+    v, psi, beta_r, dbeta = ref.speed[:-1], ref.heading[:-1], ref.beta, ref.dbeta
     c, s = np.cos(psi + beta_r) * dt, np.sin(psi + beta_r) * dt
-    dbeta = 0.5 / (np.cos(delta_r) ** 2 + 0.25 * np.sin(delta_r) ** 2)  # d beta / d delta
     a = np.broadcast_to(np.eye(5), (n - 1, 5, 5)).copy()
     a[:, 0, 2], a[:, 0, 3], a[:, 0, 4] = -v * s, c, -v * s * dbeta
     a[:, 1, 2], a[:, 1, 3], a[:, 1, 4] = v * c, s, v * c * dbeta
@@ -96,16 +73,16 @@ def reference_lqr_track(
     a[:, 2, 4] = v * np.cos(beta_r) / half * dt * dbeta
     gains = reference_riccati_gains(a, dt, LQR_Q, LQR_R).tolist()
 
-    xr, yr, pr = ref[:, 0].tolist(), ref[:, 1].tolist(), psi_r.tolist()
-    dr, wr, ar = delta_r_all.tolist(), rate_r.tolist(), a_r.tolist()
+    xr, yr, pr, vr = ref.xy[:, 0].tolist(), ref.xy[:, 1].tolist(), ref.heading.tolist(), ref.speed.tolist()
+    dr, wr, ar = ref.steering.tolist(), ref.steering_rate.tolist(), ref.acceleration.tolist()
     out = np.empty((6, n))
     x, y, heading, speed = start.x, start.y, start.heading, start.speed
     bound = envelope.steering_at(speed)
-    delta = min(max(float(initial_steering), -bound), bound)
+    delta = min(max(float(steering), -bound), bound)
     two_pi, cap, cap_along = 2.0 * math.pi, LQR_MAX_POSITION_ERROR_M, LQR_MAX_ALONG_ERROR_M
-    cr, sr = np.cos(psi_r).tolist(), np.sin(psi_r).tolist()
+    cr, sr = np.cos(ref.heading).tolist(), np.sin(ref.heading).tolist()
     for k in range(n - 1):
-        ex, ey, ev, ed = x - xr[k], y - yr[k], speed - vr_list[k], delta - dr[k]
+        ex, ey, ev, ed = x - xr[k], y - yr[k], speed - vr[k], delta - dr[k]
         epsi = (heading - pr[k] + math.pi) % two_pi - math.pi
         along, across = ex * cr[k] + ey * sr[k], ey * cr[k] - ex * sr[k]
         reach = cap_along if abs(epsi) < 0.5 else cap  # catch up only when facing the right way
@@ -196,7 +173,7 @@ def test_lqr_track_matches_the_straightforward_rollout(seed):
     spec = VehicleSpec(max_speed=float(rng.choice([15.0, 30.0, 40.0])))
     limits = MotionLimits() if seed % 2 else MotionLimits(max_steering_rate=0.5, max_lateral_acceleration=3.0)
     for reference in (base, edit):
-        expected = reference_lqr_track(reference, start, spec, fps, limits=limits, initial_steering=steering)
+        expected = reference_lqr_track(reference, start, spec, fps, limits, steering)
         got = lqr_track(reference, start, spec, fps, limits=limits, initial_steering=steering)
         assert_same_motion(got, expected)
 
@@ -208,7 +185,7 @@ def test_postprocess_matches_the_straightforward_stages(seed):
     result = postprocess(
         edit, base, start, VehicleSpec(), fps, PostprocessStages(), initial_steering=steering
     )
-    expected = reference_lqr_track(result.t_curve, start, VehicleSpec(), fps, initial_steering=steering)
+    expected = reference_lqr_track(result.t_curve, start, VehicleSpec(), fps, MOTION_LIMITS, steering)
     assert_same_motion(result.t_final, expected)
 
 
