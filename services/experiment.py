@@ -24,6 +24,7 @@ from its checkpoint in ``RUNS_DIR``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -68,13 +69,14 @@ EXAMPLE_PRICES = {"input_per_mtok": 0.30, "output_per_mtok": 2.50}
 """[USD per million tokens] used when no ``VILTA_PRICE_*`` is set: gemini-2.5-flash's published
 standard paid tier, as the README quotes it (the editor has no built-in price table)."""
 PAPER_CLAIMS = {
-    ("sac", "CR"): -0.285,
-    ("cat", "CR"): -0.394,
-    ("sac", "RC"): 0.133,
-    ("cat", "RC"): 0.253,
+    ("vilta-x2", "sac", "CR"): -0.285,
+    ("vilta-x2", "cat", "CR"): -0.394,
+    ("vilta-x2", "sac", "RC"): 0.133,
+    ("vilta-x2", "cat", "RC"): 0.253,
 }
 """The paper's comparison table ("Performance comparison with several baselines"), Total
-Challenging: VILTA (x2) against VLM-RL (our ``sac`` stands there) and CAT."""
+Challenging: VILTA (x2, our ``vilta-x2``) against VLM-RL (our ``sac`` stands there) and CAT. Only
+that pair of configurations is compared with them: the paper's table has no x8 row."""
 
 
 @dataclass(frozen=True)
@@ -294,10 +296,7 @@ def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
     for c, (config, paths) in enumerate(runs.items()):
         for ax, key in zip(axes, ("episode.return", "episode.route_completion"), strict=True):
             for i, path in enumerate(paths):
-                rows = [
-                    json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines() if line
-                ]
-                rows = [r for r in rows if key in r]
+                rows = [r for r in read_metrics(path / "metrics.jsonl") if key in r]
                 if rows:
                     ax.plot(
                         [r["env_steps"] for r in rows],
@@ -379,7 +378,8 @@ def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: 
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for d in diffs:
-        paper = PAPER_CLAIMS.get((baseline, d["metric"])) if d["traffic"] == "challenging" else None
+        claim = (candidate, baseline, d["metric"])
+        paper = PAPER_CLAIMS.get(claim) if d["traffic"] == "challenging" else None
         note = f"{_direction(d)}, {_verdict(d)}" + (
             f"; paper (x2 vs {baseline}): {paper:+.1%}" if paper is not None else ""
         )
@@ -557,6 +557,34 @@ def build_report(
     return report
 
 
+def read_metrics(path: Path) -> list[dict[str, Any]]:
+    """A run's ``metrics.jsonl``: one dict per row the learner wrote."""
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+RESTART_GAP_S = 300.0
+"""A pause between two metrics rows longer than this is a stop and a resume, not training (rows come
+every few seconds)."""
+
+
+def training_wall(summary: dict[str, Any], metrics: list[dict[str, Any]]) -> tuple[float, int]:
+    """The wall time a run trained for, and in how many segments. A run resumed from its checkpoint
+    (``summary["resumed"]``) reports only its last segment's ``wall_s``; its whole time is the sum of
+    the spans between consecutive metrics rows within each segment. A segment ends where the env
+    steps go back (the resume restarts from the checkpoint) or where the rows pause for more than
+    :data:`RESTART_GAP_S`. What a segment spent before its first row (start-up) is not counted."""
+    if not summary.get("resumed") or len(metrics) < 2:
+        return float(summary.get("wall_s", 0.0)), 1
+    total, segments = 0.0, 1
+    for before, after in itertools.pairwise(metrics):
+        span = after["time"] - before["time"]
+        if after["env_steps"] < before["env_steps"] or span > RESTART_GAP_S:
+            segments += 1
+        else:
+            total += span
+    return total, segments
+
+
 def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
     price, price_source = prices()
     lines = [
@@ -579,8 +607,9 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
         usage = json.loads((art / "usage.json").read_text()) if (art / "usage.json").is_file() else None
         _, eval_meta = read_results(art / "eval" / "results.json")
         hardware_seen.setdefault(provenance.get("hardware", "not recorded"), []).append(r.name)
-        wall = float(summary.get("wall_s", 0.0))
+        wall, segments = training_wall(summary, read_metrics(art / "metrics.jsonl"))
         total_train += wall
+        shown_wall = f"{wall:.0f}" + (f" ({segments} segments)" if segments > 1 else "")
         if usage is None:
             edits = tokens = cost = est_tokens = est_cost = "not recorded"
         else:
@@ -594,14 +623,16 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
             est_tokens = f"{usage['estimated_prompt_tokens']:,} / {usage['estimated_completion_tokens']:,}"
             est_cost = f"{est:.4f}"
         lines.append(
-            f"| {r.name} | {summary.get('env_steps', '?')} | {wall:.0f} | {eval_meta.get('wall_s', '?')} | "
+            f"| {r.name} | {summary.get('env_steps', '?')} | {shown_wall} | {eval_meta.get('wall_s', '?')} | "
             f"{summary.get('device', '?')} | {provenance.get('editor_backend', '?')} | {edits} | {tokens} | "
             f"{cost} | {est_tokens} | {est_cost} |"
         )
     lines += [
         "",
         f"Training wall time, summed over the {len(done)} runs: {total_train:.0f} s "
-        f"({total_train / 3600:.1f} h).",
+        f"({total_train / 3600:.1f} h). A run stopped and resumed from its checkpoint trained in segments: "
+        "its wall is the sum of the spans between its metrics rows within each segment (start-ups not "
+        "counted), and the env steps after its last checkpoint were trained again.",
         "",
         "Hardware (recorded when each run's artefacts were collected):",
         "",

@@ -30,7 +30,7 @@ from typing import Any
 
 from proto.logs import setup_logging
 from services.evaluate import eval_settings, evaluate_models, load_model
-from services.experiment import PlannedRun, collect, ended, evaluate_run, evaluated, hardware
+from services.experiment import PlannedRun, collect, ended, evaluate_run, evaluated, hardware, read_metrics
 from services.metrics_table import EpisodeResult, cell_metrics
 
 RC_GOAL = 0.8
@@ -63,10 +63,6 @@ def env_steps_at(metrics: list[dict[str, Any]], updates: int) -> int:
         if row.get("updates", 0) >= updates:
             return int(row["env_steps"])
     return int(metrics[-1]["env_steps"]) if metrics else 0
-
-
-def read_metrics(path: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def evaluate_checkpoints(

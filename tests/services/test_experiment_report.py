@@ -13,10 +13,13 @@ from services.experiment import (
     CHARS_PER_TOKEN,
     EXAMPLE_PRICES,
     GEMINI_IMAGE_TOKENS,
+    RESTART_GAP_S,
     differences,
+    differences_markdown,
     edit_log_digest,
     estimated_cost_usd,
     statement_skeleton,
+    training_wall,
 )
 from services.metrics_table import table
 from tests.editor_service.test_backends import make_request
@@ -81,6 +84,9 @@ def test_differences_compare_the_means_with_the_seeds_spread() -> None:
     )
     assert "3 of 4 differences are at least the seeds' spread; vilta-x2 is worse than sac in: none." in text
     assert "met the adversary: 100%" in text
+    # the paper's table compares its x2 only: another configuration's rows carry no claim
+    other = "\n".join(differences_markdown(list(by_metric.values()), "vilta", "sac"))
+    assert "| challenging | CR |" in other and "paper (" not in other
 
 
 def test_the_written_statement_is_flagged_when_runs_came_after_it(tmp_path: Path) -> None:
@@ -94,3 +100,16 @@ def test_the_written_statement_is_flagged_when_runs_came_after_it(tmp_path: Path
     stale = written_statement(tmp_path, [a, b])
     assert "⚠" in stale[0] and "added since: exp-x-vilta-x2-s0" in stale[0]
     assert "One seed: sac drives." in stale
+
+
+def test_a_resumed_run_trained_for_the_sum_of_its_segments() -> None:
+    """Rows every 5 s; a stop at 30k steps, 20 min off, a resume from the 25k checkpoint."""
+    first = [{"env_steps": 1_000 * i, "time": 100.0 + 5 * i} for i in range(31)]  # 150 s of rows
+    second = [{"env_steps": 25_000 + 1_000 * i, "time": 1_500.0 + 5 * i} for i in range(11)]  # 50 s
+    resumed = {"resumed": True, "wall_s": 60.0}
+    assert training_wall(resumed, first + second) == (200.0, 2)
+    # a long pause with no step back is a stop too (the rows come every few seconds)
+    paused = [*first, {"env_steps": 31_000, "time": first[-1]["time"] + RESTART_GAP_S + 1}]
+    assert training_wall(resumed, paused) == (150.0, 2)
+    # a run that was never stopped reports its own wall, start-up included
+    assert training_wall({"wall_s": 160.0}, first) == (160.0, 1)
