@@ -574,7 +574,7 @@ def training_wall(summary: dict[str, Any], metrics: list[dict[str, Any]]) -> tup
     steps go back (the resume restarts from the checkpoint) or where the rows pause for more than
     :data:`RESTART_GAP_S`. What a segment spent before its first row (start-up) is not counted."""
     if not summary.get("resumed") or len(metrics) < 2:
-        return float(summary.get("wall_s", 0.0)), 1
+        return float(summary.get("wall_s", summary.get("wall_time_s", 0.0))), 1  # the older summaries' key
     total, segments = 0.0, 1
     for before, after in itertools.pairwise(metrics):
         span = after["time"] - before["time"]

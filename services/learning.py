@@ -30,7 +30,16 @@ from typing import Any
 
 from proto.logs import setup_logging
 from services.evaluate import eval_settings, evaluate_models, load_model
-from services.experiment import PlannedRun, collect, ended, evaluate_run, evaluated, hardware, read_metrics
+from services.experiment import (
+    PlannedRun,
+    collect,
+    ended,
+    evaluate_run,
+    evaluated,
+    hardware,
+    read_metrics,
+    training_wall,
+)
 from services.metrics_table import EpisodeResult, cell_metrics
 
 RC_GOAL = 0.8
@@ -161,7 +170,7 @@ def learning_curve(
 
 
 def report(
-    art: Path, points: list[dict[str, Any]], final: dict[str, Any], episodes: int, wall_s: float | None
+    art: Path, points: list[dict[str, Any]], final: dict[str, Any], episodes: int, wall: tuple[float, int]
 ) -> str:
     config = json.loads((art / "config.json").read_text())
     settings = config.get("settings") or {}
@@ -171,7 +180,8 @@ def report(
         "",
         f"`make train CONFIG={settings.get('config') or 'default'} STEPS={settings.get('steps')} "
         f"SEED={settings.get('seed')} PRECISION={settings.get('precision')}`, {hardware()}; "
-        + (f"trained in {wall_s / 60:.0f} min." if wall_s else "wall time unknown."),
+        + (f"trained in {wall[0] / 60:.0f} min" if wall[0] else "wall time unknown")
+        + (f" ({wall[1]} segments: stopped and resumed from its checkpoint)." if wall[1] > 1 else "."),
         "",
         f"Goal: RC >= {RC_GOAL} and CR <= {CR_GOAL} over the {episodes} fixed evaluation routes of "
         "town-a in normal traffic, deterministic policy (`services/learning.py`).",
@@ -262,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     learning_curve(
         metrics, [*points, final], art / "learning_curve.png", f"{run.name}: learning to drive (town-a)"
     )
-    print(report(art, points, final, args.episodes, summary.get("wall_s") or summary.get("wall_time_s")))
+    print(report(art, points, final, args.episodes, training_wall(summary, metrics)))
     print(f"written: {art}/README.md, learning_curve.png, checkpoints.json, eval/")
     return 0
 
