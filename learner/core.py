@@ -85,7 +85,10 @@ class Learner:
         self.loss, self.policy = make_loss(spec, gamma=settings.gamma, alpha_init=settings.alpha_init)
         self.loss.to(self.device)
         self.dtype = settings.torch_precision(self.device)
-        """``torch.bfloat16``: forward passes under autocast; ``torch.float32``: plain fp32."""
+        """``torch.bfloat16``: forward passes under autocast, the hidden layers on bf16 copies of
+        their weights (``TwinSAC.low_precision``); ``torch.float32``: plain fp32."""
+        if self.dtype != torch.float32:
+            self.loss.low_precision(self.dtype)  # bf16 copies of the hidden layers' weights
         # One fused Adam over every parameter, one param group per loss part (each may take its own
         # lr). Adam is elementwise per parameter, so this is the same math as torchrl's and SB3's one
         # Adam per part, in one step and one schedule.
@@ -160,9 +163,11 @@ class Learner:
         # One backward is exact: the actor loss sees the critic detached and the alpha loss the
         # log-prob detached, so each part's gradient reaches only its own parameters.
         total.backward()
+        self.loss.grads_to_weights()
         self.optimizer.step()
         self.scheduler.step()
         self.loss.soft_update(self.settings.tau)
+        self.loss.refresh_copies()
         self.counters.updates += 1
         keys = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
         values = torch.stack([out[k].detach().float() for k in keys]).tolist()  # one device sync

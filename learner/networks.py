@@ -39,7 +39,7 @@ from torchrl.objectives import SACLoss
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value.functional import td0_return_estimate
 
-from proto.policy import BevEncoder, PolicyNet, PolicySpec, make_encoder
+from proto.policy import BevEncoder, PolicyNet, PolicySpec, make_encoder, relu_
 
 OBS_VECTOR = ("observation", "vector")
 OBS_BEV = ("observation", "bev")
@@ -102,6 +102,15 @@ class TwinQNet(nn.Module):
         """The observation as both heads see it (the raw vector, or the CNN's features and it)."""
         return obs[0] if self.encoder is None else self.encoder(obs[0], obs[1])
 
+    def hidden_params(self) -> list[tuple[nn.Parameter, nn.Parameter]]:
+        """The heads' hidden layers as ``(weight, bias)`` pairs, in order (the output layer not)."""
+        *body, _ = self.heads
+        return [(layer.weight, layer.bias) for layer in body]
+
+    def output_params(self) -> tuple[nn.Parameter, nn.Parameter]:
+        """The output layer's ``(weight, bias)`` (fp32 always: ``proto.policy.fp32_layer``'s rule)."""
+        return self.heads[-1].weight, self.heads[-1].bias
+
     def head_params(self, dtype: torch.dtype | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The heads' ``(weight, bias)`` per layer, the hidden layers' cast to ``dtype`` (None: as
         stored), the output layer's always fp32 (``proto.policy.fp32_layer``'s rule). Cast once per
@@ -127,7 +136,7 @@ class TwinQNet(nn.Module):
         h = xa.reshape(1, -1, xa.shape[-1]).expand(2, -1, -1)
         *body, (weight, bias) = params or [(layer.weight, layer.bias) for layer in self.heads]
         for w, b in body:
-            h = torch.baddbmm(b, h, w).relu_()  # in place: baddbmm's backward does not need it
+            h = relu_(torch.baddbmm(b, h, w))  # in place: baddbmm's backward does not need it
         with torch.autocast(h.device.type, enabled=False):  # the output layer in fp32 (fp32_layer)
             h = torch.baddbmm(bias, h.float(), weight)
         return h.squeeze(-1).movedim(0, -1).reshape(*batch, 2)  # (..., 2): q1, q2
@@ -167,6 +176,45 @@ def tanh_normal_rsample(
     return action, (const - scale.log() - log_det).sum(-1)
 
 
+Pairs = list[tuple[torch.Tensor, torch.Tensor]]
+"""``(weight, bias)`` per layer."""
+
+
+class LowPrecisionCopies:
+    """Low-precision (bf16) copies of fp32 weights, for the forward passes of a bf16 update.
+
+    Autocast casts a weight at every use: each hidden layer of the actor, the critic and the target
+    critic once per update, each a cast op in the forward and a cast node in the backward. Here one
+    ``_foreach_copy_`` brings all copies to their weights after the step (:meth:`refresh`), and one
+    more moves the copies' gradients onto the fp32 weights (:meth:`grads_to_masters`), where the
+    optimizer finds them. The values are autocast's: the same bf16 weights, the same bf16 gradients
+    cast to fp32. ``frozen``: weights without gradients (the target critic). Built after the weights
+    reach their device; not part of any state dict."""
+
+    def __init__(self, trained: Pairs, frozen: Pairs, dtype: torch.dtype) -> None:
+        self.masters = [t for pair in trained for t in pair]
+        self.copies = [m.detach().to(dtype).requires_grad_() for m in self.masters]
+        self.frozen_masters = [t for pair in frozen for t in pair]
+        self.frozen_copies = [m.detach().to(dtype) for m in self.frozen_masters]
+        self.grads = [torch.empty_like(m) for m in self.masters]
+        """The fp32 gradients, one buffer per weight, reused by every update."""
+        self.trained_pairs = list(zip(self.copies[::2], self.copies[1::2], strict=True))
+        """The copies as ``(weight, bias)`` pairs, in the order given; :attr:`frozen_pairs` likewise."""
+        self.frozen_pairs = list(zip(self.frozen_copies[::2], self.frozen_copies[1::2], strict=True))
+
+    @torch.no_grad()
+    def refresh(self) -> None:
+        torch._foreach_copy_(self.copies + self.frozen_copies, self.masters + self.frozen_masters)
+
+    def grads_to_masters(self) -> None:
+        """Each copy's gradient (from ``backward``) as its weight's fp32 ``grad``; the copy's cleared."""
+        have = [i for i, c in enumerate(self.copies) if c.grad is not None]
+        torch._foreach_copy_([self.grads[i] for i in have], [self.copies[i].grad for i in have])
+        for i in have:
+            self.masters[i].grad = self.grads[i]
+            self.copies[i].grad = None
+
+
 def _autocast_dtype(device: torch.device) -> torch.dtype | None:
     """The dtype autocast runs matmuls in on ``device`` now; None outside autocast."""
     return torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else None
@@ -198,6 +246,39 @@ class TwinSAC(nn.Module):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
         self.target_entropy = -float(spec.action_dim)
+        self.shadows: LowPrecisionCopies | None = None
+        """bf16 copies of the hidden layers (:meth:`low_precision`); None: the modules' own weights."""
+        self.register_load_state_dict_post_hook(lambda module, _keys: module.refresh_copies())
+
+    def low_precision(self, dtype: torch.dtype) -> None:
+        """Run the hidden layers of the actor, the critic and the target critic on ``dtype`` copies
+        of their weights (:class:`LowPrecisionCopies`), the rest as autocast decides; the weights,
+        their gradients and the output layers stay fp32."""
+        self.shadows = LowPrecisionCopies(
+            [*self.actor.hidden_params(), *self.critic.hidden_params()],
+            self.critic_target.hidden_params(),
+            dtype,
+        )
+
+    def refresh_copies(self) -> None:
+        """Bring the low-precision copies to the fp32 weights (after a step, a target update or a
+        load); nothing without :meth:`low_precision`."""
+        if self.shadows is not None:
+            self.shadows.refresh()
+
+    def grads_to_weights(self) -> None:
+        """After ``backward``: the copies' gradients onto the fp32 weights (nothing in fp32)."""
+        if self.shadows is not None:
+            self.shadows.grads_to_masters()
+
+    def _hidden(self) -> tuple[Pairs | None, Pairs | None, Pairs | None]:
+        """The hidden layers' ``(weight, bias)`` for the actor, the critic and the target critic:
+        the low-precision copies, or None (each module's own)."""
+        if self.shadows is None:
+            return None, None, None
+        n_actor = len(self.actor.hidden_params())
+        trained = self.shadows.trained_pairs
+        return trained[:n_actor], trained[n_actor:], self.shadows.frozen_pairs
 
     def forward(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """The losses on a replay batch (``FrameReplay.sample``'s layout), and ``alpha`` and the
@@ -207,17 +288,25 @@ class TwinSAC(nn.Module):
         action = batch.get("action")
         reward, terminated = batch.get(("next", "reward")), batch.get(("next", "terminated"))
         alpha = self.log_alpha.detach().exp()
-        # The noise in torchrl's order (a' first, then a~), so both actor passes can run grad pass
-        # first: under bf16 autocast the no-grad pass then reuses the actor's cast weights.
+        # The noise in torchrl's order (a' first, then a~), so the actor's grad pass can run first.
         eps_next, eps = standard_normal(action), standard_normal(action)
-        action_pi, log_prob = tanh_normal_rsample(*self.actor(*obs), eps)
+        actor_hidden, critic_hidden, target_hidden = self._hidden()
+        action_pi, log_prob = tanh_normal_rsample(*self.actor(*obs, hidden=actor_hidden), eps)
         with torch.no_grad():
-            next_action, next_log_prob = tanh_normal_rsample(*self.actor(*next_obs), eps_next)
-            q_next = self.critic_target(*next_obs, next_action)  # (B, 2)
+            next_action, next_log_prob = tanh_normal_rsample(
+                *self.actor(*next_obs, hidden=actor_hidden), eps_next
+            )
+            target_heads = (
+                None if target_hidden is None else [*target_hidden, self.critic_target.output_params()]
+            )
+            q_next = self.critic_target.q(self.critic_target.features(*next_obs), next_action, target_heads)
             next_value = (q_next - alpha * next_log_prob.unsqueeze(-1)).min(-1).values.unsqueeze(-1)
             target = td0_return_estimate(self.gamma, next_value, reward, terminated)  # (B, 1)
         features = self.critic.features(*obs)
-        heads = self.critic.head_params(_autocast_dtype(action.device))  # cast once for both uses
+        if critic_hidden is None:
+            heads = self.critic.head_params(_autocast_dtype(action.device))  # cast once for both uses
+        else:
+            heads = [*critic_hidden, self.critic.output_params()]
         q = self.critic.q(features, action, heads)
         loss_qvalue = distance_loss(q, target.expand_as(q), loss_function="l2").sum(-1).mean()
         # The actor loss sees the critic detached (its gradient flows through the action only), so

@@ -38,6 +38,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
@@ -143,6 +144,47 @@ def make_encoder(spec: PolicySpec) -> tuple[BevEncoder | None, int]:
     return None, spec.vector_dim
 
 
+BF16_NEGATIVE_BITS = -128
+"""As int16, a bf16 is a negative number (``-0.0`` and ``-inf`` included) exactly when it is at most
+-128 (0xFF80, ``-inf``); -127..-1 are the NaNs with the sign bit set, 0 upwards ``+0.0``, the
+positive numbers, ``+inf`` and the positive NaNs."""
+
+
+def _bf16_relu_bits_(x: torch.Tensor) -> torch.Tensor:
+    torch.threshold_(x.view(torch.int16), BF16_NEGATIVE_BITS, 0)
+    return x
+
+
+class _Bf16Relu(torch.autograd.Function):
+    """:func:`relu_` of a bf16 tensor under autograd; the backward is ReLU's own
+    (``threshold_backward`` on the output), on the int16 bit patterns too."""
+
+    @staticmethod
+    def forward(ctx: torch.autograd.function.FunctionCtx, x: torch.Tensor) -> torch.Tensor:
+        _bf16_relu_bits_(x)
+        ctx.mark_dirty(x)
+        ctx.save_for_backward(x)
+        return x
+
+    @staticmethod
+    def backward(ctx: torch.autograd.function.FunctionCtx, grad: torch.Tensor) -> torch.Tensor:
+        (out,) = ctx.saved_tensors  # type: ignore[attr-defined]
+        bits = torch.ops.aten.threshold_backward(grad.view(torch.int16), out.view(torch.int16), 0)
+        return bits.view(grad.dtype)
+
+
+def relu_(x: torch.Tensor) -> torch.Tensor:
+    """``x.relu_()``, for bf16 on its bit patterns as int16 (:data:`BF16_NEGATIVE_BITS`): one integer
+    ``threshold_`` instead of torch's CPU bf16 kernel, which converts to fp32 and back (5x slower
+    here). The same values (a ``-0.0`` becomes ``+0.0``; NaNs stay NaN) and the same gradients
+    (except at a NaN, where the loss is NaN anyway)."""
+    if x.dtype != torch.bfloat16:
+        return x.relu_()
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _Bf16Relu.apply(x)
+    return _bf16_relu_bits_(x)
+
+
 def fp32_layer(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
     """``layer(x)`` in fp32 even under a bf16 autocast: the output layers of the actor and the
     critic stay exact (a bf16 Q value near 50 is rounded to 0.25, coarser than the TD signal)."""
@@ -160,13 +202,27 @@ class PolicyNet(nn.Module):
         self.encoder, in_dim = make_encoder(spec)
         self.mlp = mlp([in_dim, *spec.hidden], 2 * spec.action_dim)
 
+    def hidden_params(self) -> list[tuple[nn.Parameter, nn.Parameter]]:
+        """The MLP's hidden layers as ``(weight, bias)`` pairs, in order (the output layer not)."""
+        *body, _ = self.mlp
+        return [(layer.weight, layer.bias) for layer in body if isinstance(layer, nn.Linear)]
+
     def forward(
-        self, vector: torch.Tensor, bev: torch.Tensor | None = None
+        self,
+        vector: torch.Tensor,
+        bev: torch.Tensor | None = None,
+        hidden: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)``; ``hidden``: ``(weight, bias)`` per hidden layer in place of the MLP's own
+        (the learner's bf16 copies, :meth:`hidden_params`'s layout)."""
         x = vector if self.encoder is None else self.encoder(vector, bev)
         *body, head = self.mlp
-        for layer in body:
-            x = layer(x)
+        if hidden is None:
+            for layer in body:
+                x = layer(x)
+        else:
+            for weight, bias in hidden:
+                x = relu_(F.linear(x, weight, bias))  # in place: addmm's backward does not need it
         loc, raw = fp32_layer(head, x).chunk(2, dim=-1)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw) + 1.0)
         return loc, log_std.exp()

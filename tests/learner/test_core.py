@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from learner.config import LearnerSettings
@@ -199,20 +200,34 @@ def test_torchrl_still_has_the_hooks_twin_sac_loss_overrides() -> None:
     assert reference._vmap_qnetworkN0 == reference._twin_q
 
 
+class _Matmuls(TorchDispatchMode):
+    """Records each forward matmul (``addmm``, ``baddbmm``) as (output size, operand dtypes)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[tuple[int, set[torch.dtype]]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
+        out = func(*args, **(kwargs or {}))
+        if func.overloadpacket in (torch.ops.aten.addmm, torch.ops.aten.baddbmm):
+            self.seen.append((out.shape[-1], {a.dtype for a in args if isinstance(a, torch.Tensor)}))
+        return out
+
+
 def test_precision_switches_the_arithmetic_not_the_weights(vector_chunks: list[TransitionChunk]) -> None:
-    """bf16 runs the forward passes in bf16 (autocast) and keeps fp32 weights, Adam state and output
-    layers; fp32 is fp32 throughout; both train. A bad value names the allowed ones."""
+    """bf16 multiplies in bf16 in the hidden layers (on bf16 copies of the weights) and in fp32 in
+    the output layers, and keeps fp32 weights and Adam state; fp32 is fp32 throughout; both train.
+    A bad value names the allowed ones."""
     for precision, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
         learner = _learner(learning_starts=0, precision=precision)
         for chunk in vector_chunks:
             learner.ingest(chunk)
-        seen: list[torch.dtype] = []
-        hook = learner.policy.mlp[0].register_forward_hook(
-            lambda _m, _i, out, seen=seen: seen.append(out.dtype)
-        )
-        stats = learner.update()
-        hook.remove()
-        assert seen and set(seen) == {dtype}, (precision, seen)
+        with _Matmuls() as matmuls:
+            stats = learner.update()
+        output_sizes = {1, 2 * learner.spec.action_dim}  # the critic's and the actor's output layers
+        hidden = {dt for out, dts in matmuls.seen if out not in output_sizes for dt in dts}
+        outputs = {dt for out, dts in matmuls.seen if out in output_sizes for dt in dts}
+        assert hidden == {dtype} and outputs == {torch.float32}, (precision, matmuls.seen)
         assert np.isfinite(stats["loss_qvalue"]) and np.isfinite(stats["loss_actor"])
         params = _flat(learner.loss.actor)
         assert all(p.dtype == torch.float32 for p in params.values())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDictBase
@@ -14,9 +16,11 @@ from tests.learner.conftest import small_settings, spec_for
 KEYS = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
 
 
-def _trained(obs: str, chunks: list[TransitionChunk]) -> Learner:
+def _trained(obs: str, chunks: list[TransitionChunk], precision: str = "fp32") -> Learner:
     """A learner one phase in: weights off their init, target critic != critic, alpha != 1."""
-    settings = small_settings(obs=obs, learning_starts=0, batch_size=16, train_every=8, gradient_steps=8)
+    settings = small_settings(
+        obs=obs, learning_starts=0, batch_size=16, train_every=8, gradient_steps=8, precision=precision
+    )
     learner = Learner(settings, spec_for(settings), device=torch.device("cpu"))
     for chunk in chunks:
         learner.ingest(chunk)
@@ -41,6 +45,8 @@ def _losses_and_grads(loss: torch.nn.Module, batch: TensorDictBase, seed: int) -
     torch.manual_seed(seed)  # the same noise for both: torchrl samples a' first, then a~
     out = loss(batch.clone())
     (out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]).backward()
+    if isinstance(loss, TwinSAC):
+        loss.grads_to_weights()  # from its bf16 copies, if it runs on them
     values = {k: out[k].detach().clone() for k in KEYS}
     grads = {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}
     return values, grads
@@ -77,6 +83,35 @@ def test_plain_losses_and_gradients_are_torchrls_sac_loss(
     wrong["next", "terminated"] = wrong["next", "done"]
     wrong_values, _ = _losses_and_grads(sac, wrong, seed=11)
     assert not torch.allclose(wrong_values["loss_qvalue"], ref_values["loss_qvalue"], rtol=1e-5)
+
+
+@pytest.mark.parametrize("obs", ["vector", "bev"])
+def test_bf16_copies_give_autocasts_losses_and_gradients(
+    obs: str, vector_chunks: list[TransitionChunk], bev_chunks: list[TransitionChunk]
+) -> None:
+    """A bf16 learner runs its hidden layers on bf16 copies of the weights, refreshed after every
+    step (``LowPrecisionCopies``), and its ReLUs on int16 bits (``proto.policy.relu_``). One phase
+    in, it gives exactly what autocast casting the fp32 weights at each use gives (the actor's ReLUs
+    there torch's own): the same losses and the same gradients on the fp32 weights."""
+    learner = _trained(obs, vector_chunks if obs == "vector" else bev_chunks, precision="bf16")
+    sac: TwinSAC = learner.loss
+    assert sac.shadows is not None
+    assert all(c.dtype == torch.bfloat16 for c in sac.shadows.copies + sac.shadows.frozen_copies)
+    autocast = copy.deepcopy(sac)
+    autocast.shadows = None
+    batch = _batch(learner)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ref_values, ref_grads = _losses_and_grads(autocast, batch, seed=11)
+        values, grads = _losses_and_grads(sac, batch, seed=11)
+    for key in KEYS:
+        torch.testing.assert_close(values[key], ref_values[key], rtol=0, atol=0, msg=key)
+    assert set(grads) == set(ref_grads) == {n for n, p in sac.named_parameters() if p.requires_grad}
+    for name, grad in grads.items():
+        assert grad.dtype == torch.float32, name
+        torch.testing.assert_close(grad, ref_grads[name], rtol=0, atol=0, msg=name)
+    # and autocast's bf16 is not fp32: the comparison would see the copies go stale
+    fp32_values, _ = _losses_and_grads(autocast, batch, seed=11)
+    assert not torch.equal(fp32_values["loss_qvalue"], ref_values["loss_qvalue"])
 
 
 def test_the_actor_loss_leaves_the_critic_alone(vector_chunks: list[TransitionChunk]) -> None:

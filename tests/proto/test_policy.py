@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from proto.policy import PolicyNet, PolicyRunner, PolicySpec, WeightsHeader, decode_weights, encode_weights
+from proto.policy import (
+    PolicyNet,
+    PolicyRunner,
+    PolicySpec,
+    WeightsHeader,
+    decode_weights,
+    encode_weights,
+    relu_,
+)
 
 VECTOR = PolicySpec(obs_type="vector", vector_dim=77)
 BEV = PolicySpec(obs_type="bev", vector_dim=77, bev_shape=(5, 120, 80), features=32, hidden=(64, 32))
@@ -101,3 +109,29 @@ def test_act_shape_bounds_determinism(spec: PolicySpec) -> None:
     assert np.all(np.abs(sto) <= 1.0) and not np.array_equal(sto, runner.act(obs))
     rand = runner.random(4, np.random.default_rng(0))
     assert rand.shape == (4, 2) and np.all(np.abs(rand) <= 1.0)
+
+
+def test_bf16_relu_on_the_bits_is_torchs_relu() -> None:
+    """``relu_`` on bf16 (an int16 threshold on the bit patterns) against ``torch.relu``, over every
+    one of the 65536 bf16 values: the same values (NaNs stay NaN; only -0.0 becomes +0.0) and, under
+    autograd, the same gradient; fp32 is torch's own."""
+    every = torch.arange(-32768, 32768, dtype=torch.int32).to(torch.int16).view(torch.bfloat16)
+    want = torch.relu(every)
+    got = relu_(every.clone())
+    nan = want.isnan()
+    assert torch.equal(got.isnan(), nan) and nan.sum() == 254
+    assert torch.equal(got[~nan], want[~nan])
+    assert got[~nan].view(torch.int16).min() == 0  # no -0.0 left, no negative number
+    finite = every[every.isfinite()].clone()
+    grad = torch.randn(finite.shape).to(torch.bfloat16)
+    x = finite.clone().requires_grad_()
+    torch.relu(x * 1).backward(grad)
+    y = finite.clone().requires_grad_()
+    relu_(y * 1).backward(grad)
+    assert torch.equal(y.grad, x.grad)
+    assert (x.grad != 0).any() and (x.grad == 0).any()
+    with torch.no_grad():  # the no-grad path, in place
+        z = finite.clone()
+        assert relu_(z) is z and torch.equal(z, torch.relu(finite))
+    fp32 = torch.randn(100)
+    assert torch.equal(relu_(fp32.clone()), torch.relu(fp32))
