@@ -27,6 +27,8 @@ REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "docker-compose.yml"
 PROD = REPO / "docker-compose.prod.yml"
 ACTORS = REPO / "docker-compose.actors.yml"
+STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
+"""Env steps of each check's run: small (the machine is shared), enough to kill the editor mid-run."""
 T = TypeVar("T")
 
 

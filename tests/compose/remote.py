@@ -28,6 +28,7 @@ from tests.compose.harness import (
     COMPOSE,
     PROD,
     REPO,
+    STEPS,
     CheckFailed,
     Project,
     check_owned,
@@ -35,9 +36,6 @@ from tests.compose.harness import (
     say,
     wait_for,
 )
-
-STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
-"""Env steps of the run (small: the machine is shared)."""
 
 
 def router_address(project: Project) -> str:

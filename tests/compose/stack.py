@@ -28,6 +28,7 @@ import numpy as np
 from tests.compose.harness import (
     COMPOSE,
     REPO,
+    STEPS,
     CheckFailed,
     Project,
     check_owned,
@@ -36,9 +37,6 @@ from tests.compose.harness import (
     wait_for,
 )
 from tests.editor_service.test_backends import make_request
-
-STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
-"""Env steps of the run: small, the machine is shared; enough to kill the editor mid-run."""
 
 
 def edit_body(request_id: str) -> dict:
