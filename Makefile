@@ -66,7 +66,8 @@ experiment: setup
 		$(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only)
 
 # The project's committed experiments, in the order they are worth having (docs/experiments.md): one
-# seed of the comparison, one of the precision check, then the other seeds, then the ablations. Each
+# seed of the comparison, one of the precision check, the precision check's other seeds (its `sac`
+# seeds serve the comparison too), the comparison's, then the ablations. Each
 # `make experiment` skips what reports/experiments/ holds, so a campaign cut off by the end of a
 # session goes on where it stopped; commit reports/experiments/ after each run.
 BUDGET ?= 100000
@@ -76,8 +77,8 @@ ABLATIONS := NAME=ablations CONFIGS=vilta-x2$(comma)vilta-no-pp$(comma)vilta-no-
 campaign: setup
 	$(MAKE) --no-print-directory experiment $(COMPARISON) SEEDS=1
 	$(MAKE) --no-print-directory experiment $(PRECISION_CHECK) SEEDS=1
-	$(MAKE) --no-print-directory experiment $(COMPARISON) SEEDS=3
 	$(MAKE) --no-print-directory experiment $(PRECISION_CHECK) SEEDS=3
+	$(MAKE) --no-print-directory experiment $(COMPARISON) SEEDS=3
 	$(MAKE) --no-print-directory experiment $(ABLATIONS) SEEDS=1
 
 # Does a trained run drive? Its checkpoints and final policy on town-a's evaluation routes, written

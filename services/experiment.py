@@ -37,6 +37,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from proto.logs import setup_logging
 from proto.runconfig import available_configs, load_run_config
 from proto.source import source_commit
@@ -285,18 +287,27 @@ def evaluate_run(art: Path, settings: dict[str, Any], workers: int) -> None:
     write_results(results, art / "eval", meta)
 
 
+CURVES = (
+    ("episode.return", "mean episode return (training)"),
+    ("episode.route_completion", "route completion (training)"),
+    ("crash_rate.normal", "crash rate, normal-traffic episodes (training)"),
+)
+"""The learning curves' metrics-row keys and axis labels: return, route completion, crash rate."""
+
+
 def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
-    """Episode return and route completion against env steps: one line per run, a colour per config."""
+    """Each of :data:`CURVES` against env steps: one line per run, a colour per config."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(5.5 * len(CURVES), 4))
     for c, (config, paths) in enumerate(runs.items()):
-        for ax, key in zip(axes, ("episode.return", "episode.route_completion"), strict=True):
-            for i, path in enumerate(paths):
-                rows = [r for r in read_metrics(path / "metrics.jsonl") if key in r]
+        for i, path in enumerate(paths):
+            metrics = read_metrics(path / "metrics.jsonl")
+            for ax, (key, _) in zip(axes, CURVES, strict=True):
+                rows = [r for r in metrics if r.get(key) is not None]
                 if rows:
                     ax.plot(
                         [r["env_steps"] for r in rows],
@@ -305,9 +316,9 @@ def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
                         alpha=0.8,
                         color=f"C{c}",
                     )
-    for ax, key in zip(axes, ("mean episode return (training)", "route completion (training)"), strict=True):
+    for ax, (_, label) in zip(axes, CURVES, strict=True):
         ax.set_xlabel("env steps")
-        ax.set_ylabel(key)
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
@@ -315,6 +326,43 @@ def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+TRAINING_END = 0.1
+"""The share of a run's env steps, at its end, over which :func:`training_end` averages its curves."""
+
+
+def training_end(runs: dict[str, list[Path]]) -> list[str]:
+    """Where each config's training curves ended: per run, the mean of :data:`CURVES` (and the
+    learner's updates/s) over the metrics rows of the last :data:`TRAINING_END` of its env steps;
+    per config, their mean ± std over runs (ddof 0, as the results table)."""
+    keys = [key for key, _ in CURVES] + ["updates_per_s"]
+    lines = [
+        f"Training at its end (per run, the mean of its metrics rows over the last {TRAINING_END:.0%} "
+        "of its env steps; mean ± std over runs; the rows are the learner's windows over recent "
+        "training episodes, not an evaluation):",
+        "",
+        "| config | runs | " + " | ".join(keys) + " |",
+        "|---|---|" + "---|" * len(keys),
+    ]
+    for config, paths in runs.items():
+        per_run: dict[str, list[float]] = {k: [] for k in keys}
+        for path in paths:
+            metrics = read_metrics(path / "metrics.jsonl")
+            if not metrics:
+                continue
+            start = (1.0 - TRAINING_END) * max(r["env_steps"] for r in metrics)
+            tail = [r for r in metrics if r["env_steps"] >= start]
+            for k in keys:
+                values = [r[k] for r in tail if r.get(k) is not None]
+                if values:
+                    per_run[k].append(float(np.mean(values)))
+        cells = [
+            f"{np.mean(v):.3f} ± {np.std(v):.3f}" if len(v) > 1 else f"{v[0]:.3f}" if v else "—"
+            for v in per_run.values()
+        ]
+        lines.append(f"| {config} | {len(paths)} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def differences(
@@ -419,7 +467,9 @@ def statement_skeleton(rows: list[TableRow], configs: list[str], train_map: str)
         lines += [f"- Challenging episodes that met the adversary: {share:.0%}.", ""]
     if unengaged:
         lines += [f"- ⚠ Challenging cells without any encounter: {', '.join(unengaged)}.", ""]
-    candidates = [c for c in configs if c.startswith("vilta")]
+    # Each trained variant against the baselines: the VILTA configurations, and the precision
+    # check's `sac-bf16` against `sac`.
+    candidates = [c for c in configs if c not in ("sac", "cat")]
     for baseline in ("sac", "cat"):
         if baseline not in configs:
             continue
@@ -548,6 +598,7 @@ def build_report(
         except ValueError as err:
             lines += [f"({err})", ""]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]
+        lines += training_end({c: p for c, p in by_config.items() if p})
         facts = statement_skeleton(rows, configs, train_map)
         lines += facts[:2] + written_statement(out, done) + facts[2:]
     lines += runs_section(done, out)

@@ -19,6 +19,7 @@ from services.experiment import (
     edit_log_digest,
     estimated_cost_usd,
     statement_skeleton,
+    training_end,
     training_wall,
 )
 from services.metrics_table import table
@@ -113,3 +114,36 @@ def test_a_resumed_run_trained_for_the_sum_of_its_segments() -> None:
     assert training_wall(resumed, paused) == (150.0, 2)
     # a run that was never stopped reports its own wall, start-up included
     assert training_wall({"wall_s": 160.0}, first) == (160.0, 1)
+
+
+def test_the_precision_checks_bf16_is_compared_with_sac() -> None:
+    """Every trained variant faces the baselines, not only the VILTA ones: sac-bf16 against sac."""
+    episodes = [
+        result(model=model, seed_run=f"{model}-{run}", map="town-a", traffic=traffic, collided=crashed)
+        for model, crashes in (("sac-bf16", (0, 1)), ("sac", (1, 1)))
+        for run, crashed in enumerate(crashes)
+        for traffic in ("challenging", "normal")
+    ]
+    text = "\n".join(statement_skeleton(table(episodes), ["sac", "sac-bf16"], "town-a"))
+    assert "**sac-bf16 against sac**" in text and "paper (" not in text
+    assert "| normal | CR | 0.500 | 1.000 | -0.500 | -50.0% |" in text
+
+
+def test_training_end_averages_the_last_tenth_of_each_runs_curves(tmp_path: Path) -> None:
+    """Two runs of 100 rows: the table holds the mean over rows at >= 90% of the env steps, per run,
+    then mean ± std (ddof 0) over the runs; a key no row has shows as a dash."""
+    paths = []
+    for run, offset in enumerate((0.0, 2.0)):
+        path = tmp_path / f"run{run}"
+        path.mkdir()
+        rows = [
+            {"env_steps": 1_000 * i, "episode.return": i + offset, "episode.route_completion": i / 100,
+             "crash_rate.normal": None if i < 95 else 0.1 * run, "updates_per_s": 30.0}
+            for i in range(1, 101)
+        ]  # fmt: skip
+        (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        paths.append(path)
+    lines = training_end({"sac": paths, "cat": []})
+    # rows 90..100 (>= 0.9 * 100k): return means 95 and 97, RC 0.95; crash rate from rows 95..100 only
+    assert "| sac | 2 | 96.000 ± 1.000 | 0.950 ± 0.000 | 0.050 ± 0.050 | 30.000 ± 0.000 |" in lines
+    assert "| cat | 0 | — | — | — | — |" in lines
