@@ -29,7 +29,6 @@ import math
 import os
 import random
 import time
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +37,8 @@ import torch
 
 from learner.accounting import Accounting, Counters, accounting_before_format_4
 from learner.config import LearnerSettings
-from learner.networks import make_loss
+from learner.manual_grad import VectorSACGradients
+from learner.networks import STAT_KEYS, make_loss
 from learner.replay import FrameReplay
 from proto.chunks import TransitionChunk
 from proto.policy import PolicySpec, WeightsHeader, encode_weights
@@ -89,6 +89,11 @@ class Learner:
         their weights (``TwinSAC.low_precision``); ``torch.float32``: plain fp32."""
         if self.dtype != torch.float32:
             self.loss.low_precision(self.dtype)  # bf16 copies of the hidden layers' weights
+        # Hand-written gradients where they measured faster: bf16 vector updates (fp32's matmuls
+        # dominate, it measured no faster; bev's CNN dominates). docs/learning.md has the figures.
+        by_hand = self.dtype == torch.bfloat16 and VectorSACGradients.applies(spec)
+        self.manual = VectorSACGradients(self.loss) if by_hand else None
+        """The update's gradients by hand (``learner.manual_grad``); None: autograd."""
         # One fused Adam over every parameter, one param group per loss part (each may take its own
         # lr). Adam is elementwise per parameter, so this is the same math as torchrl's and SB3's one
         # Adam per part, in one step and one schedule.
@@ -154,36 +159,42 @@ class Learner:
         )
 
     def update(self) -> dict[str, float]:
-        """One SAC gradient step (critic, actor, entropy coefficient) and a soft target update."""
+        """One SAC gradient step (critic, actor, entropy coefficient) and a soft target update; its
+        losses, ``alpha`` and ``entropy``."""
+        return dict(zip(STAT_KEYS, self._update().tolist(), strict=True))
+
+    def _update(self) -> torch.Tensor:
+        """:meth:`update`, its statistics as one tensor in ``STAT_KEYS`` order (no device sync)."""
         batch = self.replay.sample(self.settings.batch_size, self.device)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
-            out = self.loss(batch)
-        total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
-        self.optimizer.zero_grad(set_to_none=True)
-        # One backward is exact: the actor loss sees the critic detached and the alpha loss the
-        # log-prob detached, so each part's gradient reaches only its own parameters.
-        total.backward()
-        self.loss.grads_to_weights()
+        if self.manual is not None:
+            stats = self.manual.grads(batch)  # every parameter's .grad, no autograd graph
+        else:
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.dtype == torch.bfloat16):
+                out = self.loss(batch)
+            total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
+            self.optimizer.zero_grad(set_to_none=True)
+            # One backward is exact: the actor loss sees the critic detached and the alpha loss the
+            # log-prob detached, so each part's gradient reaches only its own parameters.
+            total.backward()
+            self.loss.grads_to_weights()
+            stats = torch.stack([out[k].detach().float() for k in STAT_KEYS])
         self.optimizer.step()
         self.scheduler.step()
         self.loss.soft_update(self.settings.tau)
         self.loss.refresh_copies()
         self.counters.updates += 1
-        keys = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
-        values = torch.stack([out[k].detach().float() for k in keys]).tolist()  # one device sync
-        return dict(zip(keys, values, strict=True))
+        return stats
 
     def train_phase(self) -> dict[str, float]:
         """``gradient_steps`` updates (fewer if the budget ends), then a new policy version."""
         start = time.perf_counter()
         n = min(self.settings.gradient_steps, self.update_budget() - self.counters.updates)
-        stats: dict[str, list[float]] = defaultdict(list)
-        for _ in range(n):
-            for key, value in self.update().items():
-                stats[key].append(value)
+        stats = [self._update() for _ in range(n)]
         self.counters.version += 1
+        means: dict[str, float] = {}
+        if stats:  # the phase's means in one conversion (one device sync on a GPU, not one per update)
+            means = dict(zip(STAT_KEYS, torch.stack(stats).double().mean(0).tolist(), strict=True))
         self.counters.train_seconds += time.perf_counter() - start
-        means = {k: float(np.mean(v)) for k, v in stats.items()}
         self.accounting.record(means)
         return means
 

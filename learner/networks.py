@@ -44,6 +44,8 @@ from proto.policy import BevEncoder, PolicyNet, PolicySpec, make_encoder, relu_
 OBS_VECTOR = ("observation", "vector")
 OBS_BEV = ("observation", "bev")
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+STAT_KEYS = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
+"""What one update reports (``TwinSAC.forward``'s keys, ``SACLoss``'s names), in this order."""
 
 
 def obs_keys(spec: PolicySpec) -> list[tuple[str, str]]:

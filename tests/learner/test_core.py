@@ -30,8 +30,11 @@ def _flat(module: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in module.named_parameters()}
 
 
-def test_sac_update_moves_params_and_targets_by_tau(vector_chunks: list[TransitionChunk]) -> None:
-    learner = _learner(learning_starts=0)
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])  # autograd; hand-written gradients
+def test_sac_update_moves_params_and_targets_by_tau(
+    vector_chunks: list[TransitionChunk], precision: str
+) -> None:
+    learner = _learner(learning_starts=0, precision=precision)
     for chunk in vector_chunks:
         learner.ingest(chunk)
     actor0 = _flat(learner.loss.actor)
@@ -42,8 +45,10 @@ def test_sac_update_moves_params_and_targets_by_tau(vector_chunks: list[Transiti
     actor1 = _flat(learner.loss.actor)
     critic1 = _flat(learner.loss.critic)
     target1 = _flat(learner.loss.critic_target)
-    assert any(not torch.equal(actor0[k], actor1[k]) for k in actor0)
-    assert any(not torch.equal(critic0[k], critic1[k]) for k in critic0)
+    # every parameter has its gradient and its step (Adam moves each by about lr)
+    assert all(not torch.equal(actor0[k], actor1[k]) for k in actor0)
+    assert all(not torch.equal(critic0[k], critic1[k]) for k in critic0)
+    assert learner.loss.log_alpha.item() != 0.0
     tau = learner.settings.tau
     assert learner.policy is learner.loss.actor  # the broadcast net is the trained one
     for k in target0:  # Polyak: target <- (1 - tau) * target + tau * online

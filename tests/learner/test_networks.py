@@ -1,4 +1,5 @@
-"""The plain-tensor SAC loss (``TwinSAC``) against torchrl's ``SACLoss`` on the same batch and weights."""
+"""The plain-tensor SAC loss (``TwinSAC``) and the vector update's hand-written gradients
+(``learner.manual_grad``) against torchrl's ``SACLoss`` on the same batch and weights."""
 
 from __future__ import annotations
 
@@ -9,11 +10,12 @@ import torch
 from tensordict import TensorDictBase
 
 from learner.core import Learner
-from learner.networks import TwinSAC, torchrl_reference
+from learner.manual_grad import VectorSACGradients
+from learner.networks import STAT_KEYS, TwinSAC, torchrl_reference
 from proto.chunks import TransitionChunk
 from tests.learner.conftest import small_settings, spec_for
 
-KEYS = ("loss_qvalue", "loss_actor", "loss_alpha", "alpha", "entropy")
+KEYS = STAT_KEYS
 
 
 def _trained(obs: str, chunks: list[TransitionChunk], precision: str = "fp32") -> Learner:
@@ -52,6 +54,26 @@ def _losses_and_grads(loss: torch.nn.Module, batch: TensorDictBase, seed: int) -
     return values, grads
 
 
+def _manual_losses_and_grads(sac: TwinSAC, batch: TensorDictBase, seed: int) -> tuple[dict, dict]:
+    """:func:`_losses_and_grads` of the hand-written gradients over ``sac``'s weights."""
+    for p in sac.parameters():
+        p.grad = None
+    torch.manual_seed(seed)
+    stats = VectorSACGradients(sac).grads(batch.clone())
+    values = dict(zip(KEYS, stats.unbind(), strict=True))
+    grads = {n: p.grad.clone() for n, p in sac.named_parameters() if p.grad is not None}
+    return values, grads
+
+
+def _bf16_and_autocast(obs: str, chunks: list[TransitionChunk]) -> tuple[Learner, TwinSAC, TensorDictBase]:
+    """A bf16 learner one phase in, a copy of its loss under plain autocast (no bf16 copies of the
+    weights: autocast casts each at its use), and a batch (:func:`_batch`)."""
+    learner = _trained(obs, chunks, precision="bf16")
+    autocast = copy.deepcopy(learner.loss)
+    autocast.shadows = None
+    return learner, autocast, _batch(learner)
+
+
 def _as_twin_sac_names(name: str) -> str:
     """torchrl's parameter names -> TwinSAC's (the actor's are shared, the critic's stacked)."""
     return name.replace("actor_network_params.module.0.module.", "actor.").replace(
@@ -59,10 +81,13 @@ def _as_twin_sac_names(name: str) -> str:
     )
 
 
-@pytest.mark.parametrize("obs", ["vector", "bev"])
+@pytest.mark.parametrize(("obs", "by_hand"), [("vector", False), ("bev", False), ("vector", True)])
 def test_plain_losses_and_gradients_are_torchrls_sac_loss(
-    obs: str, vector_chunks: list[TransitionChunk], bev_chunks: list[TransitionChunk]
+    obs: str, by_hand: bool, vector_chunks: list[TransitionChunk], bev_chunks: list[TransitionChunk]
 ) -> None:
+    """``TwinSAC`` (autograd), and for ``by_hand`` the vector update's hand-written gradients (fp32
+    here), give ``SACLoss``'s five outputs and its gradient on every parameter, to fp32 rounding."""
+    losses_and_grads = _manual_losses_and_grads if by_hand else _losses_and_grads
     learner = _trained(obs, vector_chunks if obs == "vector" else bev_chunks)
     sac: TwinSAC = learner.loss
     assert not torch.equal(sac.critic.heads[0].weight, sac.critic_target.heads[0].weight)
@@ -70,19 +95,25 @@ def test_plain_losses_and_gradients_are_torchrls_sac_loss(
     reference = torchrl_reference(sac)
     batch = _batch(learner)
     ref_values, ref_grads = _losses_and_grads(reference, batch, seed=11)
-    values, grads = _losses_and_grads(sac, batch, seed=11)
+    values, grads = losses_and_grads(sac, batch, seed=11)
     for key in KEYS:
         torch.testing.assert_close(values[key], ref_values[key], rtol=1e-5, atol=1e-6, msg=key)
     ref_grads = {_as_twin_sac_names(n): g.squeeze(0) if "critic" in _as_twin_sac_names(n) else g
                  for n, g in ref_grads.items()}  # fmt: skip
-    assert set(grads) == set(ref_grads), set(grads) ^ set(ref_grads)
+    assert set(grads) == set(ref_grads) == {n for n, p in sac.named_parameters() if p.requires_grad}
     for name, grad in grads.items():
         torch.testing.assert_close(grad, ref_grads[name], rtol=1e-4, atol=1e-6, msg=name)
-    # The comparison is sensitive: bootstrapping on `done` instead of `terminated` is caught.
+    # The comparison is sensitive: bootstrapping on `done` instead of `terminated` is caught ...
     wrong = batch.clone()
     wrong["next", "terminated"] = wrong["next", "done"]
-    wrong_values, _ = _losses_and_grads(sac, wrong, seed=11)
+    wrong_values, _ = losses_and_grads(sac, wrong, seed=11)
     assert not torch.allclose(wrong_values["loss_qvalue"], ref_values["loss_qvalue"], rtol=1e-5)
+    if obs == "vector":  # ... and so is the actor loss reaching the critic: its gradient through
+        # an attached critic is far above the tolerance of the critic's
+        vector = batch["observation", "vector"]
+        attached = -sac.critic(vector, torch.tanh(sac.actor(vector)[0])).min(-1).values.mean()
+        (leak,) = torch.autograd.grad(attached, [sac.critic.heads[0].weight])
+        assert leak.norm() > 1e-2 * ref_grads["critic.heads.0.weight"].norm()
 
 
 @pytest.mark.parametrize("obs", ["vector", "bev"])
@@ -93,13 +124,10 @@ def test_bf16_copies_give_autocasts_losses_and_gradients(
     step (``LowPrecisionCopies``), and its ReLUs on int16 bits (``proto.policy.relu_``). One phase
     in, it gives exactly what autocast casting the fp32 weights at each use gives (the actor's ReLUs
     there torch's own): the same losses and the same gradients on the fp32 weights."""
-    learner = _trained(obs, vector_chunks if obs == "vector" else bev_chunks, precision="bf16")
+    learner, autocast, batch = _bf16_and_autocast(obs, vector_chunks if obs == "vector" else bev_chunks)
     sac: TwinSAC = learner.loss
     assert sac.shadows is not None
     assert all(c.dtype == torch.bfloat16 for c in sac.shadows.copies + sac.shadows.frozen_copies)
-    autocast = copy.deepcopy(sac)
-    autocast.shadows = None
-    batch = _batch(learner)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         ref_values, ref_grads = _losses_and_grads(autocast, batch, seed=11)
         values, grads = _losses_and_grads(sac, batch, seed=11)
@@ -128,3 +156,42 @@ def test_the_actor_loss_leaves_the_critic_alone(vector_chunks: list[TransitionCh
     assert all(p.grad is not None for p in sac.actor.parameters())
     out["loss_qvalue"].backward()
     torch.testing.assert_close(sac.critic.heads[0].weight.grad, q_only)
+
+
+def test_hand_written_bf16_gradients_are_autocasts_to_bf16_rounding(
+    vector_chunks: list[TransitionChunk],
+) -> None:
+    """bf16: the hand-written update on the bf16 copies gives autocast's losses and gradients to
+    bf16 rounding (its matmuls are autograd's, some merged over more rows, so bf16 results may round
+    the other way): each gradient as close to the fp32 one as autocast's, and not the fp32 one."""
+    learner, autocast, batch = _bf16_and_autocast("vector", vector_chunks)
+    sac: TwinSAC = learner.loss
+    assert isinstance(learner.manual, VectorSACGradients) and learner.manual.dtype == torch.bfloat16
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        ref_values, ref_grads = _losses_and_grads(autocast, batch, seed=11)
+    values, grads = _manual_losses_and_grads(sac, batch, seed=11)
+    fp32_values, fp32_grads = _losses_and_grads(autocast, batch, seed=11)
+    for key in KEYS:
+        torch.testing.assert_close(values[key], ref_values[key], rtol=1e-5, atol=1e-6, msg=key)
+    assert set(grads) == set(ref_grads) == {n for n, p in sac.named_parameters() if p.requires_grad}
+
+    def error(a: torch.Tensor, b: torch.Tensor) -> float:
+        return float((a - b).norm() / b.norm())
+
+    for name, grad in grads.items():
+        assert grad.dtype == torch.float32, name
+        assert error(grad, ref_grads[name]) < 2e-2, name  # measured <= 0.006 (a bug gives ~1)
+        # as close to the fp32 gradient as autocast's bf16 is (measured: 0.2-5% away, both)
+        assert error(grad, fp32_grads[name]) < 1.5 * error(ref_grads[name], fp32_grads[name]) + 1e-4, name
+    assert any(not torch.equal(grads[n], fp32_grads[n]) for n in grads)
+    assert not torch.equal(values["loss_qvalue"], fp32_values["loss_qvalue"])
+
+
+def test_the_learner_takes_hand_written_gradients_for_bf16_vector_only(
+    vector_chunks: list[TransitionChunk], bev_chunks: list[TransitionChunk]
+) -> None:
+    """bf16 vector updates skip autograd (measured faster); fp32 (measured no faster) and bev (its
+    CNN dominates) keep it."""
+    assert _trained("vector", vector_chunks, precision="bf16").manual is not None
+    assert _trained("vector", vector_chunks, precision="fp32").manual is None
+    assert _trained("bev", bev_chunks, precision="bf16").manual is None
