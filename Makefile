@@ -41,7 +41,7 @@ analyze: setup
 
 # The run's knobs. Unset ones stay unset, so a named CONFIG (configs/<name>.yaml) can supply them;
 # the services' own defaults apply last (RATIO 8, OBS vector, BACKEND scripted, ACTORS 2, ...).
-TRAIN_VARS := RATIO STEPS ACTORS ENVS_PER_ACTOR OBS BACKEND SEED DEVICE PRECISION LEARNING_STARTS CONFIG RESUME RUN_ID
+TRAIN_VARS := RATIO STEPS ACTORS ENVS_PER_ACTOR OBS BACKEND SEED DEVICE PRECISION PIN_CPUS LEARNING_STARTS CONFIG RESUME RUN_ID
 export $(foreach v,$(TRAIN_VARS),$(if $(filter-out undefined,$(origin $(v))),$(v)))
 
 train: setup

@@ -19,6 +19,9 @@ x-image: &image
   image: ${VILTA_IMAGE:-vilta:latest}
   # tini as PID 1: signals reach the service, zombies are reaped.
   init: true
+  # The CPUs it may use; empty = any. `make train` pins the learner to cores of its own on a
+  # CPU learner (LEARNER_CPUS, below) and the rest here (PIN_CPUS, proto/cpus.py).
+  cpuset: ${WORKER_CPUS:-}
   # Bounded container logs (Docker's default json-file log grows without limit).
   logging:
     driver: json-file
@@ -128,6 +131,7 @@ services:
   learner:
     <<: *image
     command: ["python", "-m", "learner"]
+    cpuset: ${LEARNER_CPUS:-}
     environment:
       <<: *user
       OBS: ${OBS:-vector}

@@ -23,6 +23,12 @@ thread settings (``TRAIN_BENCH_TORCH_THREADS``, default: the learner's own defau
     differ by at most 256 steps over the window.
 ``train_vs_learner_limit``
     ``train_env_steps_per_s / learner_limit_updates_per_s.vector`` (target >= 0.85).
+``train_env_steps_per_s.unpinned`` / ``train_vs_learner_limit.unpinned`` / ``train_pinned_vs_unpinned``
+    ``make train`` pins the learner to ``threads`` cores of its own and every other service to the
+    rest (``PIN_CPUS=auto``, ``proto/cpus.py``) where the machine has a core to spare; the figures
+    above are that default. Where it pins, the same stack runs again right after with
+    ``PIN_CPUS=off`` (the OS places every process), and the ratio of the two rates is what pinning
+    is worth on this machine (full mode only; ``train.learner_cpus`` says how many cores it had).
 ``sac_single_process_env_steps_per_s`` / ``train_vs_single_process``
     One process stepping the same env and training the same networks and loss at UTD 1
     (``benchmarks.learner.sac_single_process``), timed over its training part, with the same torch
@@ -52,6 +58,7 @@ import torch
 from benchmarks.learner import sac_single_process, updates_per_s
 from learner.config import LearnerSettings
 from proto.bus import ZenohBus
+from proto.cpus import cpu_split, parse_cpu_list, usable_cpus
 from proto.keys import STATS
 from proto.zenoh_session import open_session
 
@@ -88,7 +95,9 @@ def learning_window(rows: list[dict], steps: int) -> tuple[dict, dict] | None:
     return (steady[0], steady[-1]) if len(steady) >= 2 else (learning[0], learning[-1])
 
 
-def run_stack(steps: int, learning_starts: int, threads: int, actors: int = 2) -> dict[str, float]:
+def run_stack(
+    steps: int, learning_starts: int, threads: int, actors: int = 2, pin_cpus: str = "auto"
+) -> dict[str, float]:
     """One finite ``make train`` through the launcher; the learning-phase figures from its files."""
     keep = os.environ.get("TRAIN_BENCH_KEEP")  # a folder to keep the run in (for a closer look)
     with tempfile.TemporaryDirectory(prefix="vilta-bench-train-") as tmp:
@@ -108,8 +117,9 @@ def run_stack(steps: int, learning_starts: int, threads: int, actors: int = 2) -
             "ACTOR_TORCH_THREADS": "1",
             "LOG_EVERY_S": "1",
             "PROGRESS": "0",
+            "PIN_CPUS": pin_cpus,
         }
-        for var in ("RESUME", "CONFIG", "COMPOSE_FILE"):
+        for var in ("RESUME", "CONFIG", "COMPOSE_FILE", "LEARNER_CPUS", "WORKER_CPUS"):
             env.pop(var, None)
         start = time.monotonic()
         log = Path(tmp) / "train.log"
@@ -209,12 +219,25 @@ def run(quick: bool = False) -> dict[str, float]:
         before = updates_per_s("vector", 60 if quick else 400)
         steps, starts = (2_000, 500) if quick else (5_000, 1_000)
         figures.update(run_stack(steps, starts, threads))
+        # make train's default pins the learner to cores of its own where it can (PIN_CPUS=auto);
+        # the same run unpinned, right after, shows what that is worth here (full mode only).
+        split = cpu_split(threads, usable_cpus())
+        if split is not None and not quick:
+            figures["train.learner_cpus"] = float(len(parse_cpu_list(split[0])))
+            unpinned = run_stack(steps, starts, threads, pin_cpus="off")
+            figures["train_env_steps_per_s.unpinned"] = unpinned["train_env_steps_per_s"]
+            figures["train_learner_busy_fraction.unpinned"] = unpinned["train_learner_busy_fraction"]
+            figures["train_pinned_vs_unpinned"] = (
+                figures["train_env_steps_per_s"] / unpinned["train_env_steps_per_s"]
+            )
         after = updates_per_s("vector", 60 if quick else 400)
         limit = (before + after) / 2
         figures["learner_limit_updates_per_s.vector"] = limit
         figures["learner_limit_updates_per_s.vector.before"] = before
         figures["learner_limit_updates_per_s.vector.after"] = after
         figures["train_vs_learner_limit"] = figures["train_env_steps_per_s"] / limit
+        if "train_env_steps_per_s.unpinned" in figures:
+            figures["train_vs_learner_limit.unpinned"] = figures["train_env_steps_per_s.unpinned"] / limit
         single = sac_single_process(
             "vector", steps=800 if quick else 2_000, learning_starts=300 if quick else 500
         )

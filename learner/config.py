@@ -7,13 +7,13 @@ environment (a variable set explicitly wins over the file), like the other rooms
 
 from __future__ import annotations
 
-import os
 from typing import Any, Literal
 
 import torch
 from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from proto.cpus import learner_threads
 from proto.observation import observation_shapes
 from proto.policy import PolicySpec
 from proto.runconfig import RunConfig, apply_section, load_run_config
@@ -132,7 +132,7 @@ class LearnerSettings(BaseSettings):
         return torch.bfloat16 if self.precision == "bf16" else torch.float32
 
     def threads(self) -> int:
-        return self.torch_threads or max(1, (os.cpu_count() or 2) // 2)
+        return learner_threads(self.torch_threads)
 
 
 def fast_bf16(device: torch.device) -> bool:

@@ -12,7 +12,8 @@ as ``docker compose up`` would), then prints the run's summary and where its fil
     runs/<id>/logs/             every service's output
 
 The Make variables (RATIO, STEPS, ACTORS, OBS, BACKEND, SEED, DEVICE, LEARNING_STARTS, CONFIG,
-RESUME) reach the services through the compose file's ``${VAR:-default}`` interpolation.
+RESUME) reach the services through the compose file's ``${VAR:-default}`` interpolation, and so does
+the CPU split it adds (``PIN_CPUS``, :func:`pinning_env`).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from proto.cpus import cpu_split, learner_threads, usable_cpus
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -40,6 +43,43 @@ def run_id_from_env(environ: dict[str, str]) -> str:
         return environ["RUN_ID"]
     config = Path(environ.get("CONFIG") or "vilta").stem
     return f"{config}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+PIN_CPUS_VALUES = ("auto", "off")
+
+
+def pinning_env(environ: dict[str, str]) -> dict[str, str]:
+    """``LEARNER_CPUS`` / ``WORKER_CPUS`` for the compose file's ``cpuset`` (``proto/cpus.py``).
+
+    ``PIN_CPUS=auto`` (the default): a learner on the CPU gets its ``TORCH_THREADS`` cores to itself
+    and every other service shares the rest, where the machine has a core to spare for them; this is
+    what keeps the learner's gradient steps, the pace of a UTD-1 run, at its standalone speed on few
+    cores (docs/learning.md, "Where the cores go"). ``off``, a CUDA learner or given CPU lists: as
+    given (empty = the OS places every process)."""
+    mode = environ.get("PIN_CPUS", "").strip().lower() or "auto"
+    if mode not in PIN_CPUS_VALUES:
+        raise ValueError(f"PIN_CPUS={environ['PIN_CPUS']!r}: allowed values are {', '.join(PIN_CPUS_VALUES)}")
+    if mode == "off" or environ.get("LEARNER_CPUS") or environ.get("WORKER_CPUS") or cuda_learner(environ):
+        return {}
+    raw = environ.get("TORCH_THREADS", "").strip() or "0"
+    try:
+        threads = learner_threads(int(raw))
+    except ValueError:
+        raise ValueError(f"TORCH_THREADS={raw!r}: a whole number of threads (0 = half the cores)") from None
+    split = cpu_split(threads, usable_cpus())
+    if split is None:
+        return {}
+    return {"LEARNER_CPUS": split[0], "WORKER_CPUS": split[1]}
+
+
+def cuda_learner(environ: dict[str, str]) -> bool:
+    """Whether the learner will run on a GPU (``DEVICE=cuda``, or ``auto`` with an NVIDIA GPU in
+    sight), where it needs few CPU cycles and pinning would only take cores from the actors."""
+    device = environ.get("DEVICE", "").strip() or "auto"
+    if device == "auto":
+        gpus = Path("/proc/driver/nvidia/gpus")
+        return gpus.is_dir() and any(gpus.iterdir())
+    return device.startswith("cuda")
 
 
 def summary_lines(summary: dict) -> list[str]:
@@ -74,6 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"make train: {err}", file=sys.stderr)
         return 2
+    try:
+        pinning = pinning_env(environ)
+    except ValueError as err:
+        print(f"make train: {err}", file=sys.stderr)
+        return 2
+    environ.update(pinning)
     runs_dir = Path(environ.get("RUNS_DIR", "runs"))
     run_dir = runs_dir / run_id
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
@@ -91,6 +137,12 @@ def main(argv: list[str] | None = None) -> int:
         str(run_dir / "logs"),
     ]
     print(f"make train: run {run_id} -> {run_dir}/", flush=True)
+    if pinning:
+        print(
+            f"make train: the learner runs on CPU {pinning['LEARNER_CPUS']}, the other services on CPU "
+            f"{pinning['WORKER_CPUS']} (PIN_CPUS=off: the OS places them)",
+            flush=True,
+        )
     # Ctrl-C reaches the launcher too (same process group); it stops everything, we wait for it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     code = subprocess.call(command, env=environ, cwd=ROOT)

@@ -26,6 +26,8 @@ from typing import Any
 import yaml
 from dotenv.parser import parse_stream
 
+from proto.cpus import format_cpu_list, parse_cpu_list, usable_cpus
+
 LOCALHOST = "127.0.0.1"
 COMPOSE_FILES = "docker-compose.yml, docker-compose.prod.yml and docker-compose.actors.yml"
 """The compose files whose features the launcher implements (named in its refusals)."""
@@ -37,6 +39,7 @@ SUPPORTED = {
     "depends_on": "a mapping of service -> {condition: service_started | service_healthy}",
     "healthcheck": "test ([CMD, ...]), interval, timeout, retries, start_period",
     "restart": "no, on-failure, unless-stopped",
+    "cpuset": "a CPU list like 0 or 1-3,5 (empty = not pinned), applied with sched_setaffinity",
 }
 """Service keys the launcher honours, with the forms it takes."""
 DOCKER_ONLY = ("build", "extra_hosts", "image", "init", "logging", "ports", "secrets", "volumes")
@@ -218,6 +221,8 @@ class Service:
     depends_on: dict[str, str] = field(default_factory=dict)
     healthcheck: HealthCheck | None = None
     restart: str = "no"
+    cpuset: list[int] | None = None
+    """The CPUs its processes may run on (compose's ``cpuset``); ``None``: wherever the OS likes."""
 
 
 @dataclass
@@ -342,6 +347,25 @@ def _restart(raw: Any, where: str) -> str:
     return str(raw)
 
 
+def _cpuset(raw: Any, where: str) -> list[int] | None:
+    """Compose's ``cpuset`` as CPU ids this machine offers; empty or absent = not pinned."""
+    text = _scalar(raw).strip() if raw is not None else ""
+    if not text:
+        return None
+    try:
+        cpus = parse_cpu_list(text)
+    except ValueError as error:
+        raise ComposeError(f"{where}: cpuset: {error}") from None
+    usable = usable_cpus()
+    foreign = [cpu for cpu in cpus if cpu not in usable]
+    if foreign:
+        raise ComposeError(
+            f"{where}: cpuset {text!r} names CPU {format_cpu_list(foreign)}, which this machine does not "
+            f"offer the launcher (usable: {format_cpu_list(usable)}); leave it empty to run unpinned"
+        )
+    return cpus
+
+
 def _replicas(raw: Any, where: str) -> int:
     raw = _mapping(raw, where, "deploy")
     _check_keys(raw, ("replicas",), where, "deploy key")
@@ -375,6 +399,7 @@ def parse_service(name: str, raw: Any, env: Mapping[str, str], names: list[str])
         depends_on=_depends_on(raw.get("depends_on"), where),
         healthcheck=_healthcheck(raw.get("healthcheck"), where),
         restart=_restart(raw.get("restart"), where),
+        cpuset=_cpuset(raw.get("cpuset"), where),
     )
 
 

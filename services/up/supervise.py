@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from proto.cpus import format_cpu_list
 from services.up.compose import Project, Service, resolve_argv
 
 _COLOURS = ("36", "33", "32", "35", "34", "91", "92", "93", "94", "95", "96")
@@ -87,6 +88,16 @@ def _exited(proc: subprocess.Popen) -> bool:
         return os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
     except ChildProcessError:
         return True
+
+
+def pin(pid: int, cpus: list[int]) -> None:
+    """Restrict ``pid`` to ``cpus``: every thread it has now (just after exec: the main one, as a
+    rule), and so every thread and child it starts later, which inherit the set."""
+    tasks = Path(f"/proc/{pid}/task")
+    tids = [int(tid) for tid in os.listdir(tasks)] if tasks.is_dir() else [pid]
+    for tid in tids:
+        with contextlib.suppress(ProcessLookupError):  # a thread that has just ended
+            os.sched_setaffinity(tid, cpus)
 
 
 def exit_status(returncode: int) -> int:
@@ -337,6 +348,12 @@ class Supervisor:
             replica.exit_code = 127
             self._after_exit(replica, 127)
             return
+        if replica.service.cpuset is not None:
+            try:
+                pin(proc.pid, replica.service.cpuset)
+            except OSError as error:  # e.g. a CPU taken offline since the file was read
+                cpus = format_cpu_list(replica.service.cpuset)
+                self.out.line(replica.label, f"cannot pin to CPUs {cpus}: {error}; it runs unpinned")
         replica.proc, replica.restart_at, replica.exit_code = proc, None, None
         replica.reader = threading.Thread(target=self._pump, args=(replica.label, proc), daemon=True)
         replica.reader.start()

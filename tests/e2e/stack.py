@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 TRAIN_VARS = (
     *("RATIO", "STEPS", "ACTORS", "ENVS_PER_ACTOR", "OBS", "BACKEND", "SEED", "DEVICE"),
-    *("LEARNING_STARTS", "CONFIG", "RESUME", "RUN_ID"),
+    *("LEARNING_STARTS", "CONFIG", "RESUME", "RUN_ID", "PIN_CPUS", "LEARNER_CPUS", "WORKER_CPUS"),
 )
 """The Makefile's run knobs: never inherited from the test's environment, only set by the test."""
 SCRUB = (*TRAIN_VARS, "MAKEFLAGS", "MAKELEVEL", "MFLAGS", "RUNS_DIR", "COMPOSE_FILE", "ZENOH_CONNECT")

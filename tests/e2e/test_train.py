@@ -9,10 +9,12 @@ and logged); the realised challenging share follows the ratio exactly; at least 
 
 from __future__ import annotations
 
+import os
 import re
 
 import pytest
 
+from proto.cpus import cpu_split, learner_threads, parse_cpu_list, usable_cpus
 from tests.e2e.stack import read_jsonl
 
 pytestmark = pytest.mark.e2e
@@ -33,6 +35,13 @@ def actor_totals(log: str) -> dict[str, int]:
 @pytest.mark.timeout(420)
 def test_make_train_end_to_end(stacks) -> None:
     stack = stacks("e2e-train", RATIO=RATIO, STEPS=STEPS, ACTORS=2, LEARNING_STARTS=400, SEED=0)
+    # PIN_CPUS=auto: on a CPU learner with a core to spare, the learner has cores of its own
+    split = cpu_split(learner_threads(), usable_cpus())
+    if split is not None:
+        learner = stack.wait_for(lambda: stack.running_pid("learner"), "the learner to run")
+        actor = stack.wait_for(lambda: stack.running_pid("actor.1"), "actor 1 to run")
+        assert sorted(os.sched_getaffinity(learner)) == parse_cpu_list(split[0])
+        assert sorted(os.sched_getaffinity(actor)) == parse_cpu_list(split[1])
     code = stack.wait_exit(limit_s=360)
     assert code == 0, stack.tail()
     run = stack.run_dir

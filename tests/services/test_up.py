@@ -23,6 +23,7 @@ import yaml
 from hypothesis import given
 from hypothesis import strategies as st
 
+from proto.cpus import usable_cpus
 from services import up as launcher
 
 REPO = Path(__file__).resolve().parents[2]
@@ -387,6 +388,35 @@ def test_restart_policies_and_unquoted_no(tmp_path: Path) -> None:
     assert [services[name].restart for name in "abcd"] == ["no", "on-failure", "unless-stopped", "no"]
 
 
+def test_cpuset_reads_as_cpu_ids_and_empty_means_unpinned(tmp_path: Path) -> None:
+    last = usable_cpus()[-1]
+    services = {
+        "pinned": {"command": ["x"], "cpuset": "${PINNED_CPUS:-}"},
+        "free": {"command": ["x"], "cpuset": "${FREE_CPUS:-}"},
+        "bare": {"command": ["x"]},
+    }
+    project = launcher.load_project(write_compose(tmp_path, services), environ={"PINNED_CPUS": str(last)})
+    assert [project.services[name].cpuset for name in ("pinned", "free", "bare")] == [[last], None, None]
+
+
+@pytest.mark.parametrize(
+    ("cpuset", "message"),
+    [
+        ("zero", r"service 'a': cpuset: CPU list 'zero': 'zero' is not a CPU id or a range like 0-3"),
+        ("1-0", "runs backwards"),
+        (
+            "4096",
+            r"names CPU 4096, which this machine does not offer the launcher \(usable: .*\); leave it empty",
+        ),
+    ],
+)
+def test_bad_cpusets_are_refused_before_anything_starts(tmp_path: Path, cpuset: str, message: str) -> None:
+    with pytest.raises(launcher.ComposeError, match=message):
+        launcher.load_project(
+            write_compose(tmp_path, {"a": {"command": ["x"], "cpuset": cpuset}}), environ={}
+        )
+
+
 # -- real runs -------------------------------------------------------------------------------------
 
 LIMIT_S = 60
@@ -497,6 +527,36 @@ def test_replicas_get_an_index(tmp_path: Path) -> None:
     assert result.returncode == 3, result.stdout + result.stderr
     assert "worker.1 | replica=1" in result.stdout
     assert "worker.2 | replica=2" in result.stdout
+
+
+def test_a_cpuset_pins_the_process_and_the_threads_it_starts(tmp_path: Path) -> None:
+    script(
+        tmp_path,
+        "report.py",
+        """\
+        import os, threading
+        seen = {}
+        worker = threading.Thread(target=lambda: seen.update(thread=sorted(os.sched_getaffinity(0))))
+        worker.start(); worker.join()
+        print(f"main={sorted(os.sched_getaffinity(0))} thread={seen['thread']}", flush=True)
+        """,
+    )
+    last = usable_cpus()[-1]
+    compose = write_compose(
+        tmp_path,
+        {
+            "pinned": {"command": ["python", "report.py"], "cpuset": "${PINNED:-}"},
+            "free": {
+                "command": ["python", "report.py"],
+                "cpuset": "${FREE:-}",
+                "depends_on": started("pinned"),
+            },
+        },
+    )
+    result = up(compose, "--exit-code-from", "free", env={"PINNED": str(last)})
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert f"pinned | main=[{last}] thread=[{last}]" in result.stdout
+    assert f"free   | main={usable_cpus()} thread={usable_cpus()}" in result.stdout
 
 
 def test_an_unhealthy_dependency_stops_the_run(tmp_path: Path) -> None:
