@@ -45,9 +45,9 @@ class LearnerSettings(BaseSettings):
     AMX / tensor cores; weights, optimizer state and losses stay fp32), ``fp32`` runs everything in
     fp32. ``auto`` = bf16 where the hardware has fast bf16 matmuls (a CPU with AMX, a CUDA device
     with bf16 support), else fp32; measured by ``make bench`` (``learner_updates_per_s.*``) and by
-    the fp32-vs-bf16 learning comparison in ``reports/``. The default stays ``fp32`` until that
-    comparison shows bf16 learns as well (bf16 measured 1.23x fp32 updates/s standalone here, but the
-    training stack ran at 0.67 of its learner's limit, against 0.87 with fp32 last session)."""
+    the fp32-vs-bf16 learning comparison (``reports/experiments/precision.md``). The default is
+    ``fp32`` by that comparison: bf16 trained ~24% more updates/s, but its policies drove
+    measurably worse at 100k env steps (3 seeds each, by the rule fixed before the runs)."""
     seed: int = Field(0, validation_alias=_alias("SEED"))
     """Seeds torch, numpy (replay sampling) and the network init."""
     run_id: str = Field("", validation_alias=_alias("RUN_ID"))
