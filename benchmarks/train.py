@@ -29,6 +29,11 @@ thread settings (``TRAIN_BENCH_TORCH_THREADS``, default: the learner's own defau
     above are that default. Where it pins, the same stack runs again right after with
     ``PIN_CPUS=off`` (the OS places every process), and the ratio of the two rates is what pinning
     is worth on this machine (full mode only; ``train.learner_cpus`` says how many cores it had).
+``train_vs_learner_limit.bev`` (and ``learner_limit_updates_per_s.bev``, ``train_*.bev``)
+    The same stack with ``OBS=bev`` (the paper's CNN, ~1 update/s on a CPU, so a short run:
+    ``BEV_STEPS``), the learner's updates/s over the window (its metrics rows come one per training
+    phase here) against the bev learner's standalone limit before and after (full mode only;
+    ``TRAIN_BENCH_BEV=0`` skips it).
 ``sac_single_process_env_steps_per_s`` / ``train_vs_single_process``
     One process stepping the same env and training the same networks and loss at UTD 1
     (``benchmarks.learner.sac_single_process``), timed over its training part, with the same torch
@@ -96,7 +101,13 @@ def learning_window(rows: list[dict], steps: int) -> tuple[dict, dict] | None:
 
 
 def run_stack(
-    steps: int, learning_starts: int, threads: int, actors: int = 2, pin_cpus: str = "auto"
+    steps: int,
+    learning_starts: int,
+    threads: int,
+    actors: int = 2,
+    pin_cpus: str = "auto",
+    obs: str = "vector",
+    extra_env: dict[str, str] | None = None,
 ) -> dict[str, float]:
     """One finite ``make train`` through the launcher; the learning-phase figures from its files."""
     keep = os.environ.get("TRAIN_BENCH_KEEP")  # a folder to keep the run in (for a closer look)
@@ -118,6 +129,8 @@ def run_stack(
             "LOG_EVERY_S": "1",
             "PROGRESS": "0",
             "PIN_CPUS": pin_cpus,
+            "OBS": obs,
+            **(extra_env or {}),
         }
         for var in ("RESUME", "CONFIG", "COMPOSE_FILE", "LEARNER_CPUS", "WORKER_CPUS"):
             env.pop(var, None)
@@ -166,6 +179,31 @@ def run_stack(
             paused = sum(float(st.get("paused_s", 0.0)) for st in watcher.actors.values())
             figures["train_actor_paused_fraction"] = paused / actors / phase_s
         return figures
+
+
+BEV_STEPS = (300, 256)
+"""The bev stack's learning starts and learning steps (4 training phases of 64): its CNN learner
+makes ~1 update/s on a CPU, so the run is short (about 7 minutes on 2 cores) and the actors'
+allowance is one phase (``MAX_POLICY_LAG=1``, 64 steps), not four, so that most of the learning
+phase is paced by the learner and its drain is short. ``TRAIN_BENCH_BEV=0`` skips it."""
+
+
+def bev_stack(threads: int) -> dict[str, float]:
+    """The same stack and ratio for ``OBS=bev``, against the bev learner's standalone limit (before
+    and after). The figure is the learner's updates/s over the window (at UTD 1 the env steps follow
+    them within the one-phase allowance)."""
+    before = updates_per_s("bev", 12)
+    starts, learning = BEV_STEPS
+    stack = run_stack(starts + learning, starts, threads, obs="bev", extra_env={"MAX_POLICY_LAG": "1"})
+    after = updates_per_s("bev", 12)
+    limit = (before + after) / 2
+    return {
+        "learner_limit_updates_per_s.bev": limit,
+        "train_updates_per_s.bev": stack["train_updates_per_s"],
+        "train_env_steps_per_s.bev": stack["train_env_steps_per_s"],
+        "train_learner_busy_fraction.bev": stack["train_learner_busy_fraction"],
+        "train_vs_learner_limit.bev": stack["train_updates_per_s"] / limit,
+    }
 
 
 def learning_phase_s(rows: list[dict]) -> float:
@@ -243,6 +281,8 @@ def run(quick: bool = False) -> dict[str, float]:
         )
         figures["train.sac_single_process_env_steps_per_s"] = single
         figures["train_vs_single_process"] = figures["train_env_steps_per_s"] / single
+        if not quick and os.environ.get("TRAIN_BENCH_BEV", "1") != "0":
+            figures.update(bev_stack(threads))
         return figures
     finally:
         torch.set_num_threads(previous)
