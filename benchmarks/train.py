@@ -32,8 +32,8 @@ thread settings (``TRAIN_BENCH_TORCH_THREADS``, default: the learner's own defau
 ``train_vs_learner_limit.bev`` (and ``learner_limit_updates_per_s.bev``, ``train_*.bev``)
     The same stack with ``OBS=bev`` (the paper's CNN, ~1 update/s on a CPU, so a short run:
     ``BEV_STEPS``), the learner's updates/s over the window (its metrics rows come one per training
-    phase here) against the bev learner's standalone limit before and after (full mode only;
-    ``TRAIN_BENCH_BEV=0`` skips it).
+    phase here) against the bev learner's standalone limit before and after (full mode, with
+    ``TRAIN_BENCH_BEV=1`` only: see ``BEV_STEPS``).
 ``sac_single_process_env_steps_per_s`` / ``train_vs_single_process``
     One process stepping the same env and training the same networks and loss at UTD 1
     (``benchmarks.learner.sac_single_process``), timed over its training part, with the same torch
@@ -183,9 +183,13 @@ def run_stack(
 
 BEV_STEPS = (300, 256)
 """The bev stack's learning starts and learning steps (4 training phases of 64): its CNN learner
-makes ~1 update/s on a CPU, so the run is short (about 7 minutes on 2 cores) and the actors'
-allowance is one phase (``MAX_POLICY_LAG=1``, 64 steps), not four, so that most of the learning
-phase is paced by the learner and its drain is short. ``TRAIN_BENCH_BEV=0`` skips it."""
+makes ~1 update/s on a CPU, so the run is short and the actors' allowance is two phases
+(``MAX_POLICY_LAG=2``: one 64-step chunk per actor), not four, so that most of the learning phase is
+paced by the learner and its drain is short. Opt-in (``TRAIN_BENCH_BEV=1``), meant for a GPU
+learner: on these 2 cores a first try (session 8, ``MAX_POLICY_LAG=1``) made 192 updates in 15
+minutes and hit the stack's time limit. With one phase shared by two actors, each may run 32 steps
+ahead, half a chunk, so the learner seldom saw a phase's worth of new data (docs/learning.md,
+"Where the cores go")."""
 
 
 def bev_stack(threads: int) -> dict[str, float]:
@@ -194,7 +198,7 @@ def bev_stack(threads: int) -> dict[str, float]:
     them within the one-phase allowance)."""
     before = updates_per_s("bev", 12)
     starts, learning = BEV_STEPS
-    stack = run_stack(starts + learning, starts, threads, obs="bev", extra_env={"MAX_POLICY_LAG": "1"})
+    stack = run_stack(starts + learning, starts, threads, obs="bev", extra_env={"MAX_POLICY_LAG": "2"})
     after = updates_per_s("bev", 12)
     limit = (before + after) / 2
     return {
@@ -281,7 +285,7 @@ def run(quick: bool = False) -> dict[str, float]:
         )
         figures["train.sac_single_process_env_steps_per_s"] = single
         figures["train_vs_single_process"] = figures["train_env_steps_per_s"] / single
-        if not quick and os.environ.get("TRAIN_BENCH_BEV", "1") != "0":
+        if not quick and os.environ.get("TRAIN_BENCH_BEV") == "1":
             figures.update(bev_stack(threads))
         return figures
     finally:
