@@ -188,7 +188,7 @@ makes ~1 update/s on a CPU, so the run is short and the actors' allowance is two
 paced by the learner and its drain is short. Opt-in (``TRAIN_BENCH_BEV=1``), meant for a GPU
 learner: on these 2 cores a first try (session 8, ``MAX_POLICY_LAG=1``) made 192 updates in 15
 minutes and hit the stack's time limit. With one phase shared by two actors, each may run 32 steps
-ahead, half a chunk, so the learner seldom saw a phase's worth of new data (docs/learning.md,
+ahead, half a chunk, which likely starved the learner of whole phases of data (docs/learning.md,
 "Where the cores go")."""
 
 
