@@ -183,13 +183,10 @@ def run_stack(
 
 BEV_STEPS = (300, 256)
 """The bev stack's learning starts and learning steps (4 training phases of 64): its CNN learner
-makes ~1 update/s on a CPU, so the run is short and the actors' allowance is two phases
-(``MAX_POLICY_LAG=2``: one 64-step chunk per actor), not four, so that most of the learning phase is
-paced by the learner and its drain is short. Opt-in (``TRAIN_BENCH_BEV=1``), meant for a GPU
-learner: on these 2 cores a first try (session 8, ``MAX_POLICY_LAG=1``) made 192 updates in 15
-minutes and hit the stack's time limit. With one phase shared by two actors, each may run 32 steps
-ahead, half a chunk, which likely starved the learner of whole phases of data (docs/learning.md,
-"Where the cores go")."""
+makes ~1 update/s on a CPU, so the run is short. Opt-in (``TRAIN_BENCH_BEV=1``), meant for a GPU
+learner: on these 2 cores a first try (session 8, with ``MAX_POLICY_LAG=1``) made 192 updates and
+555 env steps in 15 minutes and hit the stack's time limit, for a cause not yet found (docs/learning.md,
+"Where the cores go"); it now runs with the default allowance."""
 
 
 def bev_stack(threads: int) -> dict[str, float]:
@@ -198,7 +195,7 @@ def bev_stack(threads: int) -> dict[str, float]:
     them within the one-phase allowance)."""
     before = updates_per_s("bev", 12)
     starts, learning = BEV_STEPS
-    stack = run_stack(starts + learning, starts, threads, obs="bev", extra_env={"MAX_POLICY_LAG": "2"})
+    stack = run_stack(starts + learning, starts, threads, obs="bev")
     after = updates_per_s("bev", 12)
     limit = (before + after) / 2
     return {
