@@ -192,7 +192,7 @@ learner: on these 2 cores a first try (session 8, with ``MAX_POLICY_LAG=1``) mad
 def bev_stack(threads: int) -> dict[str, float]:
     """The same stack and ratio for ``OBS=bev``, against the bev learner's standalone limit (before
     and after). The figure is the learner's updates/s over the window (at UTD 1 the env steps follow
-    them within the one-phase allowance)."""
+    them within the actors' allowance)."""
     before = updates_per_s("bev", 12)
     starts, learning = BEV_STEPS
     stack = run_stack(starts + learning, starts, threads, obs="bev")
