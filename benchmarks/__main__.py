@@ -7,6 +7,7 @@ import json
 import os
 import platform
 import sys
+import traceback
 from pathlib import Path
 
 import torch
@@ -38,9 +39,17 @@ def main(argv: list[str] | None = None) -> int:
         "machine.torch": torch.__version__,
     }
     targets: dict[str, tuple[str, float]] = {}
+    errors: list[str] = []
     for name in args.only or SUITES:
         print(f"running {name} ...", file=sys.stderr, flush=True)
-        results.update(SUITES[name].run(quick=args.quick))
+        try:
+            results.update(SUITES[name].run(quick=args.quick))
+        except Exception as error:  # one broken suite must not cost the others' figures
+            traceback.print_exc()
+            results[f"{name}.error"] = (
+                f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+            )
+            errors.append(name)
         targets.update(SUITES[name].TARGETS)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -59,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
             target = f"{op} {bound:g}  {'ok' if ok else 'MISSED'}"
         print(f"{key:<{width}}  {shown}  {target}")
     print(f"wrote {out}")
+    if errors:
+        print(f"suites that failed (see their tracebacks above): {', '.join(errors)}", file=sys.stderr)
+        return 1
     return 0
 
 
