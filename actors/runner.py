@@ -246,6 +246,10 @@ class Actor:
             while not self.stop.is_set() and not self.draining.is_set():
                 self._apply_weights()
                 if self._lagging():
+                    # Steps that were in flight when the pause began finish here and go out with the
+                    # rest: an unsent partial chunk would hold back the very data the learner needs
+                    # to train and lift the pause (a deadlock with slow envs or a small allowance).
+                    self._finish_completed()
                     self._flush_partial()
                     self._send()
                     pause = time.monotonic()
@@ -254,10 +258,8 @@ class Actor:
                     continue
                 self._launch_ready()
                 busy = [s.pending for s in self.slots if s.pending is not None]
-                done, _ = wait(busy, timeout=0.05, return_when=FIRST_COMPLETED)
-                for slot in self.slots:
-                    if slot.pending is not None and slot.pending in done:
-                        self._finish_step(slot)
+                wait(busy, timeout=0.05, return_when=FIRST_COMPLETED)
+                self._finish_completed()
                 self._send()
                 if time.monotonic() - last_stats >= self.settings.stats_every_s:
                     self._publish_stats()
@@ -442,6 +444,12 @@ class Actor:
         while len(self.outbox) > self.settings.max_buffered_chunks:
             self.outbox.popleft()
             self.counters.chunks_dropped += 1
+
+    def _finish_completed(self) -> None:
+        """Collect the env steps that have completed, without launching new ones."""
+        for slot in self.slots:
+            if slot.pending is not None and slot.pending.done():
+                self._finish_step(slot)
 
     def _flush_partial(self) -> None:
         """Send what the envs hold so far (a chunk may end anywhere inside an episode)."""

@@ -63,9 +63,10 @@ import torch
 from benchmarks.learner import sac_single_process, updates_per_s
 from learner.config import LearnerSettings
 from proto.bus import ZenohBus
-from proto.cpus import cpu_split, parse_cpu_list, usable_cpus
+from proto.cpus import parse_cpu_list
 from proto.keys import STATS
 from proto.zenoh_session import open_session
+from services.train import pinning_env
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -183,10 +184,9 @@ def run_stack(
 
 BEV_STEPS = (300, 256)
 """The bev stack's learning starts and learning steps (4 training phases of 64): its CNN learner
-makes ~1 update/s on a CPU, so the run is short. Opt-in (``TRAIN_BENCH_BEV=1``), meant for a GPU
-learner: on these 2 cores a first try (session 8, with ``MAX_POLICY_LAG=1``) made 192 updates and
-555 env steps in 15 minutes and hit the stack's time limit, for a cause not yet found (docs/learning.md,
-"Where the cores go"); it now runs with the default allowance."""
+makes ~1 update/s on a CPU, so the run is short. Opt-in (``TRAIN_BENCH_BEV=1``): several minutes on
+these 2 cores. (Its first try, in session 8, stalled on a deadlock in the actors' pacing, since
+mended: docs/learning.md, "Where the cores go".)"""
 
 
 def bev_stack(threads: int) -> dict[str, float]:
@@ -260,9 +260,12 @@ def run(quick: bool = False) -> dict[str, float]:
         figures.update(run_stack(steps, starts, threads))
         # make train's default pins the learner to cores of its own where it can (PIN_CPUS=auto);
         # the same run unpinned, right after, shows what that is worth here (full mode only).
-        split = cpu_split(threads, usable_cpus())
-        if split is not None and not quick:
-            figures["train.learner_cpus"] = float(len(parse_cpu_list(split[0])))
+        pinned = pinning_env(
+            {k: v for k, v in os.environ.items() if k not in ("LEARNER_CPUS", "WORKER_CPUS")}
+            | {"TORCH_THREADS": str(threads), "PIN_CPUS": "auto"}
+        )
+        if pinned and not quick:
+            figures["train.learner_cpus"] = float(len(parse_cpu_list(pinned["LEARNER_CPUS"])))
             unpinned = run_stack(steps, starts, threads, pin_cpus="off")
             figures["train_env_steps_per_s.unpinned"] = unpinned["train_env_steps_per_s"]
             figures["train_learner_busy_fraction.unpinned"] = unpinned["train_learner_busy_fraction"]

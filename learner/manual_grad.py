@@ -12,7 +12,7 @@ critic once over ``[(obs, action); (obs, a~)]`` (``Q`` for the Q loss, ``Q(s, a~
 loss, whose critic is detached: its rows add nothing to the critic's weight gradients).
 
 The math is :meth:`TwinSAC.forward`'s (and so torchrl's ``SACLoss``'s), checked in
-``tests/learner/test_manual_grad.py``: the same noise (drawn in torchrl's order), the same losses,
+``tests/learner/test_networks.py``: the same noise (drawn in torchrl's order), the same losses,
 the same gradient on every parameter, to fp32 rounding in fp32 and to bf16 rounding in bf16. The
 precision follows the loss: in bf16 the hidden layers run on :class:`LowPrecisionCopies`' weights,
 the output layers in fp32 (``proto.policy.fp32_layer``'s rule), the weight gradients of the hidden
@@ -35,13 +35,13 @@ LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
 """``d log_std / d tanh(raw)`` of :class:`~proto.policy.PolicyNet`'s log-std squashing."""
 
 
-def relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """ReLU's input gradient from its output, for bf16 on the int16 bit patterns (as
-    ``proto.policy.relu_``'s backward: a bf16 ReLU output is positive exactly when its int16 is)."""
-    if grad.dtype == torch.bfloat16:
-        bits = torch.ops.aten.threshold_backward(grad.view(torch.int16), out.view(torch.int16), 0)
-        return bits.view(torch.bfloat16)
-    return torch.ops.aten.threshold_backward(grad, out, 0)
+def relu_backward_(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """ReLU's input gradient from its output, written over ``grad``; for bf16 on the int16 bit
+    patterns (as ``proto.policy.relu_``'s backward: a bf16 ReLU output is positive exactly when its
+    int16 is)."""
+    g, o = (grad.view(torch.int16), out.view(torch.int16)) if grad.dtype == torch.bfloat16 else (grad, out)
+    torch.ops.aten.threshold_backward.grad_input(g, o, 0, grad_input=g)
+    return grad
 
 
 def _pairs(tensors: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -95,6 +95,9 @@ class VectorSACGradients:
         self.actor_out_grads = (torch.empty_like(head.weight), torch.empty_like(head.bias))
         self.critic_out_grads = tuple(torch.empty_like(t) for t in self.critic_out)
         self.log_alpha_grad = torch.empty_like(sac.log_alpha)
+        self._workspace: dict[str, torch.Tensor] = {}
+        """Every activation and activation gradient of an update, kept for the next one: a fresh
+        half-MB output costs a matmul more than its math here (first-touch pages, cold cache)."""
         self.param_grads = [
             *zip(actor_masters + critic_masters, master_grads, strict=True),
             *zip(self.actor_out, self.actor_out_grads, strict=True),
@@ -102,6 +105,21 @@ class VectorSACGradients:
             (sac.log_alpha, self.log_alpha_grad),
         ]
         """``(parameter, its gradient buffer)`` for every trainable parameter."""
+
+    def _buffer(
+        self, name: str, shape: tuple[int, ...], dtype: torch.dtype, device: torch.device
+    ) -> torch.Tensor:
+        """The workspace tensor ``name`` (allocated at the first update and when the batch changes)."""
+        buf = self._workspace.get(name)
+        if buf is None or buf.shape != shape or buf.dtype != dtype or buf.device != device:
+            buf = self._workspace[name] = torch.empty(shape, dtype=dtype, device=device)
+        return buf
+
+    def _fp32(self, name: str, t: torch.Tensor) -> torch.Tensor:
+        """``t.float()``, into the workspace."""
+        if t.dtype == torch.float32:
+            return t
+        return self._buffer(name, tuple(t.shape), torch.float32, t.device).copy_(t)
 
     @torch.no_grad()
     def grads(self, batch: TensorDictBase) -> torch.Tensor:
@@ -112,15 +130,21 @@ class VectorSACGradients:
         reward, terminated = batch.get(("next", "reward")), batch.get(("next", "terminated"))
         (n, dim), adim = obs.shape, action.shape[-1]
         device = obs.device
+
+        def buf(name: str, *shape: int, dtype: torch.dtype = lp) -> torch.Tensor:
+            return self._buffer(name, shape, dtype, device)
+
         alpha = sac.log_alpha.exp()
         # The noise in torchrl's order: a' first, then a~ (one draw gives both: the same numbers).
         eps = torch.empty(2 * n, adim, device=device).normal_()
 
         # The actor over [next_obs; obs]: rows :n give a' (no gradient), rows n: give a~.
-        h = [torch.cat([next_obs, obs]).to(lp)]
-        for w, b in self.actor_hidden:
-            h.append(relu_(torch.addmm(b, h[-1], w.t())))
-        top = h[-1].float()  # the output layer in fp32
+        h = [buf("actor_in", 2 * n, dim)]
+        h[0][:n].copy_(next_obs)
+        h[0][n:].copy_(obs)
+        for i, (w, b) in enumerate(self.actor_hidden):
+            h.append(relu_(torch.addmm(b, h[-1], w.t(), out=buf(f"actor_h{i}", 2 * n, w.shape[0]))))
+        top = self._fp32("actor_top", h[-1])  # the output layer in fp32
         out = torch.addmm(self.actor_out[1], top, self.actor_out[0].t())
         loc, raw = out[:, :adim], out[:, adim:]
         tanh_raw = raw.tanh()
@@ -137,23 +161,25 @@ class VectorSACGradients:
         next_log_prob, log_prob_pi = log_prob[:n], log_prob[n:]
 
         # The TD(0) target on terminated (torchrl's td0_return_estimate), the target critic.
-        g = torch.empty(2, n, dim + adim, dtype=lp, device=device)
+        g = buf("target_in", 2, n, dim + adim)
         g[:, :, :dim].copy_(next_obs.expand(2, -1, -1))
         g[:, :, dim:].copy_(act[:n].expand(2, -1, -1))
-        for w, b in self.target_hidden:
-            g = relu_(torch.baddbmm(b, g, w))
-        q_next = torch.baddbmm(self.target_out[1], g.float(), self.target_out[0])  # (2, n, 1)
+        for i, (w, b) in enumerate(self.target_hidden):
+            g = relu_(torch.baddbmm(b, g, w, out=buf(f"target_h{i}", 2, n, w.shape[-1])))
+        q_next = torch.baddbmm(
+            self.target_out[1], self._fp32("target_top", g), self.target_out[0]
+        )  # (2, n, 1)
         next_value = torch.minimum(*(q_next - alpha * next_log_prob.unsqueeze(-1)).unbind(0))
         target = reward + sac.gamma * (~terminated).int() * next_value  # (n, 1)
 
         # The critic over [(obs, action); (obs, a~)] for both heads: (2, 2n, in).
-        c = [torch.empty(2, 2 * n, dim + adim, dtype=lp, device=device)]
+        c = [buf("critic_in", 2, 2 * n, dim + adim)]
         c[0][:, :, :dim].view(2, 2, n, dim).copy_(obs.expand(2, 2, -1, -1))
         c[0][:, :n, dim:].copy_(action.expand(2, -1, -1))
         c[0][:, n:, dim:].copy_(act[n:].expand(2, -1, -1))
-        for w, b in self.critic_hidden:
-            c.append(relu_(torch.baddbmm(b, c[-1], w)))
-        top_q = c[-1].float()
+        for i, (w, b) in enumerate(self.critic_hidden):
+            c.append(relu_(torch.baddbmm(b, c[-1], w, out=buf(f"critic_h{i}", 2, 2 * n, w.shape[-1]))))
+        top_q = self._fp32("critic_top", c[-1])
         q = torch.baddbmm(self.critic_out[1], top_q, self.critic_out[0])  # (2, 2n, 1)
         td_error = q[:, :n] - target
         first = q[0, n:] <= q[1, n:]  # min over the heads of Q(s, a~); its gradient goes to the smaller
@@ -170,16 +196,18 @@ class VectorSACGradients:
         gw, gb = self.critic_out_grads
         torch.bmm(top_q[:, :n].transpose(1, 2), grad_q[:, :n], out=gw)
         torch.sum(grad_q[:, :n], 1, keepdim=True, out=gb)
-        grad_h = torch.empty(2, 2 * n, top_q.shape[-1], dtype=lp, device=device)
+        grad_h = buf("critic_grad_top", 2, 2 * n, top_q.shape[-1])
         torch.mul(grad_q, self.critic_out[0].transpose(1, 2), out=grad_h)  # fp32 product, rounded once
         for i in reversed(range(len(self.critic_hidden))):
-            grad_pre = relu_backward(grad_h, c[i + 1])
+            grad_pre = relu_backward_(grad_h, c[i + 1])
             (w, _), (gw, gb) = self.critic_hidden[i], self.critic_hidden_grads[i]
             for k in range(2):  # per head: a row slice of (2, 2n, .) is not a plain batch for bmm
                 torch.mm(c[i][k, :n].t(), grad_pre[k, :n], out=gw[k])
             torch.sum(grad_pre[:, :n], 1, keepdim=True, out=gb)
             if i > 0:
-                grad_h = torch.bmm(grad_pre, w.transpose(1, 2))
+                grad_h = torch.bmm(
+                    grad_pre, w.transpose(1, 2), out=buf(f"critic_grad_h{i - 1}", 2, 2 * n, w.shape[1])
+                )
             else:  # the input gradient of the action columns only, rows n: (a~), both heads summed
                 grad_act = torch.bmm(grad_pre[:, n:], w[:, dim:].transpose(1, 2)).float().sum(0)
 
@@ -194,14 +222,17 @@ class VectorSACGradients:
         gw, gb = self.actor_out_grads
         torch.mm(grad_out.t(), top[n:], out=gw)
         torch.sum(grad_out, 0, out=gb)
-        grad_h = torch.mm(grad_out, self.actor_out[0]).to(lp)
+        grad_top = torch.mm(
+            grad_out, self.actor_out[0], out=buf("actor_grad_top32", n, top.shape[-1], dtype=torch.float32)
+        )
+        grad_h = grad_top if lp == torch.float32 else buf("actor_grad_top", n, top.shape[-1]).copy_(grad_top)
         for i in reversed(range(len(self.actor_hidden))):
-            grad_pre = relu_backward(grad_h, h[i + 1][n:])
+            grad_pre = relu_backward_(grad_h, h[i + 1][n:])
             (w, _), (gw, gb) = self.actor_hidden[i], self.actor_hidden_grads[i]
             torch.mm(grad_pre.t(), h[i][n:], out=gw)
             torch.sum(grad_pre, 0, out=gb)
             if i > 0:
-                grad_h = torch.mm(grad_pre, w)
+                grad_h = torch.mm(grad_pre, w, out=buf(f"actor_grad_h{i - 1}", n, w.shape[1]))
 
         # The entropy coefficient's loss sees log pi detached.
         torch.neg((log_prob_pi + sac.target_entropy).mean(), out=self.log_alpha_grad)

@@ -151,6 +151,39 @@ def test_the_actor_pauses_when_its_data_runs_ahead_of_training(short_config: str
         slot.env.close()
 
 
+def test_a_paused_actor_sends_every_step_it_made_even_those_in_flight(short_config: str) -> None:
+    """The pause waits for the learner to train on this actor's data, so all of it must go out,
+    including the partial chunk of an env whose step was still running when the pause began: held
+    back, it would leave the learner short of a phase and the actor paused for good."""
+    bus = MemoryBus()
+    scheduler = SchedulerService(bus, Schedule(SchedulerSettings(RATIO=0, SEED=4))).start()
+    learner = FakeLearner(bus)
+    actor = Actor(ActorSettings(actor_id="a0", config=short_config, chunk_steps=64, envs_per_actor=2), bus)
+    slow = actor.slots[1].env
+    real_step = slow.step
+
+    def slow_step(action):  # the other env makes ~50 steps in the time of one of these
+        time.sleep(0.3)
+        return real_step(action)
+
+    slow.step = slow_step
+    spec = actor.policy.spec
+    # Learning, nothing of this actor's ingested or trained on yet: it pauses past one phase of 64.
+    actor.header = WeightsHeader(
+        version=1, learning=True, layout_hash=spec.layout_hash, spec=spec, max_policy_lag=1, train_every=64
+    )
+    thread = threading.Thread(target=actor.run, daemon=True)
+    thread.start()
+    assert wait_for(lambda: actor.counters.paused_s > 1.0, 60)
+    assert wait_for(lambda: sum(c.steps for c in learner.chunks) == actor.counters.steps, 5), (
+        f"paused with {actor.counters.steps - sum(c.steps for c in learner.chunks)} steps unsent"
+    )
+    assert all(slot.pending is None and not slot.actions for slot in actor.slots)
+    actor.stop.set()
+    thread.join(60)
+    scheduler.close()
+
+
 def test_an_env_that_raises_costs_its_episode_not_the_actor(short_config: str) -> None:
     bus = MemoryBus()
     scheduler = SchedulerService(bus, Schedule(SchedulerSettings(RATIO=0, SEED=2))).start()

@@ -195,3 +195,29 @@ def test_the_learner_takes_hand_written_gradients_for_bf16_vector_only(
     assert _trained("vector", vector_chunks, precision="bf16").manual is not None
     assert _trained("vector", vector_chunks, precision="fp32").manual is None
     assert _trained("bev", bev_chunks, precision="bf16").manual is None
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_hand_written_gradients_reuse_their_workspace_without_carrying_anything_over(
+    precision: str, vector_chunks: list[TransitionChunk]
+) -> None:
+    """The activations live in buffers kept from one update to the next: an update on a batch gives
+    exactly what a fresh instance gives on it, whatever ran before, and the buffers are reused."""
+    learner = _trained("vector", vector_chunks, precision=precision)
+    sac: TwinSAC = learner.loss
+    first, other = _batch(learner), learner.replay.sample(16)
+
+    def run(manual: VectorSACGradients, batch: TensorDictBase) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        torch.manual_seed(5)
+        stats = manual.grads(batch.clone())
+        return stats.clone(), [p.grad.clone() for p in sac.parameters() if p.grad is not None]
+
+    fresh_stats, fresh_grads = run(VectorSACGradients(sac), first)
+    manual = VectorSACGradients(sac)
+    run(manual, other)
+    kept = {name: buf.data_ptr() for name, buf in manual._workspace.items()}
+    assert len(kept) >= 8
+    stats, grads = run(manual, first)
+    assert torch.equal(stats, fresh_stats)
+    assert len(grads) == len(fresh_grads) and all(map(torch.equal, grads, fresh_grads))
+    assert {name: buf.data_ptr() for name, buf in manual._workspace.items()} == kept
