@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks import adversary, editor, evaluate, learner, scene, train, world
+from benchmarks import PartlyMeasured, adversary, editor, evaluate, learner, scene, train, world
 from services.analyze import meets
 
 SUITES = {
@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
             results.update(SUITES[name].run(quick=args.quick))
         except Exception as error:  # one broken suite must not cost the others' figures
             traceback.print_exc()
+            if isinstance(error, PartlyMeasured):  # nor its own, measured before it broke
+                results.update(error.figures)
             results[f"{name}.error"] = (
                 f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
             )

@@ -31,9 +31,9 @@ thread settings (``TRAIN_BENCH_TORCH_THREADS``, default: the learner's own defau
     is worth on this machine (full mode only; ``train.learner_cpus`` says how many cores it had).
 ``train_vs_learner_limit.bev`` (and ``learner_limit_updates_per_s.bev``, ``train_*.bev``)
     The same stack with ``OBS=bev`` (the paper's CNN, ~1 update/s on a CPU, so a short run:
-    ``BEV_STEPS``), the learner's updates/s over the window (its metrics rows come one per training
-    phase here) against the bev learner's standalone limit before and after (full mode, with
-    ``TRAIN_BENCH_BEV=1`` only: see ``BEV_STEPS``).
+    ``BEV_STEPS``), the learner's updates/s from its first training phase to its last (its metrics
+    rows come one per phase here: ``training_window``) against the bev learner's standalone limit
+    before and after (full mode; ``TRAIN_BENCH_BEV=0`` skips it: see ``BEV_STEPS``).
 ``sac_single_process_env_steps_per_s`` / ``train_vs_single_process``
     One process stepping the same env and training the same networks and loss at UTD 1
     (``benchmarks.learner.sac_single_process``), timed over its training part, with the same torch
@@ -60,6 +60,7 @@ from pathlib import Path
 
 import torch
 
+from benchmarks import PartlyMeasured
 from benchmarks.learner import sac_single_process, updates_per_s
 from learner.config import LearnerSettings
 from proto.bus import ZenohBus
@@ -101,6 +102,17 @@ def learning_window(rows: list[dict], steps: int) -> tuple[dict, dict] | None:
     return (steady[0], steady[-1]) if len(steady) >= 2 else (learning[0], learning[-1])
 
 
+def training_window(rows: list[dict], steps: int) -> tuple[dict, dict] | None:
+    """From the row of the first training phase to the row of the last (the phases the learner
+    still owes at the step budget included): for a learner whose phases last longer than
+    ``LOG_EVERY_S``, whose rows then come one per phase (``bev`` on a CPU)."""
+    training = [r for r in rows if r.get("updates", 0) > 0]
+    if len(training) < 2 or training[-1]["updates"] == training[0]["updates"]:
+        return None
+    last = next(r for r in training if r["updates"] == training[-1]["updates"])
+    return training[0], last
+
+
 def run_stack(
     steps: int,
     learning_starts: int,
@@ -109,8 +121,10 @@ def run_stack(
     pin_cpus: str = "auto",
     obs: str = "vector",
     extra_env: dict[str, str] | None = None,
+    window=learning_window,
 ) -> dict[str, float]:
-    """One finite ``make train`` through the launcher; the learning-phase figures from its files."""
+    """One finite ``make train`` through the launcher; the figures over ``window`` of its metrics
+    rows (:func:`learning_window` or :func:`training_window`) from its files."""
     keep = os.environ.get("TRAIN_BENCH_KEEP")  # a folder to keep the run in (for a closer look)
     with tempfile.TemporaryDirectory(prefix="vilta-bench-train-") as tmp:
         if keep:
@@ -160,10 +174,12 @@ def run_stack(
             raise RuntimeError(f"make train failed (exit {code}):\n{log.read_text()[-3000:]}")
         rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
         summary = json.loads((run_dir / "summary.json").read_text())
-        window = learning_window(rows, steps)
-        if window is None:
-            raise RuntimeError(f"too few metrics rows in the learning phase: {len(rows)} rows")
-        a, b = window
+        span = window(rows, steps)
+        if span is None:
+            raise RuntimeError(
+                f"too few metrics rows in the learning phase for {window.__name__}: {len(rows)} rows"
+            )
+        a, b = span
         dt = b["time"] - a["time"]
         figures = {
             "train_env_steps_per_s": (b["env_steps"] - a["env_steps"]) / dt,
@@ -184,18 +200,18 @@ def run_stack(
 
 BEV_STEPS = (300, 256)
 """The bev stack's learning starts and learning steps (4 training phases of 64): its CNN learner
-makes ~1 update/s on a CPU, so the run is short. Opt-in (``TRAIN_BENCH_BEV=1``): several minutes on
-these 2 cores. (Its first try, in session 8, stalled on a deadlock in the actors' pacing, since
+makes ~1 update/s on a CPU, so the run is short: ~7 minutes on these 2 cores (``TRAIN_BENCH_BEV=0``
+skips it). (Its first try, in session 8, stalled on a deadlock in the actors' pacing, since
 mended: docs/learning.md, "Where the cores go".)"""
 
 
 def bev_stack(threads: int) -> dict[str, float]:
     """The same stack and ratio for ``OBS=bev``, against the bev learner's standalone limit (before
-    and after). The figure is the learner's updates/s over the window (at UTD 1 the env steps follow
-    them within the actors' allowance)."""
+    and after). The figure is the learner's updates/s over :func:`training_window` (at UTD 1 the env
+    steps follow them within the actors' allowance)."""
     before = updates_per_s("bev", 12)
     starts, learning = BEV_STEPS
-    stack = run_stack(starts + learning, starts, threads, obs="bev")
+    stack = run_stack(starts + learning, starts, threads, obs="bev", window=training_window)
     after = updates_per_s("bev", 12)
     limit = (before + after) / 2
     return {
@@ -285,8 +301,11 @@ def run(quick: bool = False) -> dict[str, float]:
         )
         figures["train.sac_single_process_env_steps_per_s"] = single
         figures["train_vs_single_process"] = figures["train_env_steps_per_s"] / single
-        if not quick and os.environ.get("TRAIN_BENCH_BEV") == "1":
-            figures.update(bev_stack(threads))
+        if not quick and os.environ.get("TRAIN_BENCH_BEV", "1") != "0":
+            try:
+                figures.update(bev_stack(threads))
+            except Exception as error:
+                raise PartlyMeasured(f"the bev stack: {error}", figures) from error
         return figures
     finally:
         torch.set_num_threads(previous)

@@ -30,3 +30,15 @@ def test_a_failing_suite_keeps_the_others_figures(monkeypatch, tmp_path: Path, c
     captured = capsys.readouterr()
     assert "suites that failed (see their tracebacks above): broken" in captured.err
     assert "good_per_s" in captured.out and "ok" in captured.out
+
+
+def test_a_suite_that_breaks_part_way_keeps_what_it_measured(monkeypatch, tmp_path: Path) -> None:
+    def part_way(quick: bool = False) -> dict[str, float]:
+        raise bench.PartlyMeasured("the bev stack: too few rows", {"train_vs_learner_limit": 0.9})
+
+    monkeypatch.setattr(bench, "SUITES", {"train": SimpleNamespace(run=part_way, TARGETS={})})
+    out = tmp_path / "results.json"
+    assert bench.main(["--out", str(out)]) == 1
+    results = json.loads(out.read_text())
+    assert results["train_vs_learner_limit"] == pytest.approx(0.9)
+    assert results["train.error"] == "PartlyMeasured: the bev stack: too few rows"
