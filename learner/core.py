@@ -89,9 +89,9 @@ class Learner:
         their weights (``TwinSAC.low_precision``); ``torch.float32``: plain fp32."""
         if self.dtype != torch.float32:
             self.loss.low_precision(self.dtype)  # bf16 copies of the hidden layers' weights
-        # Hand-written gradients where they measured faster: bf16 vector updates (fp32's matmuls
-        # dominate, it measured no faster; bev's CNN dominates). docs/learning.md has the figures.
-        by_hand = self.dtype == torch.bfloat16 and VectorSACGradients.applies(spec)
+        # Hand-written gradients where they measured faster: vector updates, in both precisions
+        # (bev's CNN dominates its update). docs/learning.md has the figures.
+        by_hand = VectorSACGradients.applies(spec)
         self.manual = VectorSACGradients(self.loss) if by_hand else None
         """The update's gradients by hand (``learner.manual_grad``); None: autograd."""
         # One fused Adam over every parameter, one param group per loss part (each may take its own

@@ -187,14 +187,15 @@ def test_hand_written_bf16_gradients_are_autocasts_to_bf16_rounding(
     assert not torch.equal(values["loss_qvalue"], fp32_values["loss_qvalue"])
 
 
-def test_the_learner_takes_hand_written_gradients_for_bf16_vector_only(
+def test_the_learner_takes_hand_written_gradients_for_vector_only(
     vector_chunks: list[TransitionChunk], bev_chunks: list[TransitionChunk]
 ) -> None:
-    """bf16 vector updates skip autograd (measured faster); fp32 (measured no faster) and bev (its
-    CNN dominates) keep it."""
-    assert _trained("vector", vector_chunks, precision="bf16").manual is not None
-    assert _trained("vector", vector_chunks, precision="fp32").manual is None
+    """Vector updates skip autograd in both precisions (measured faster); bev (its CNN dominates)
+    keeps it."""
+    assert _trained("vector", vector_chunks, precision="bf16").manual.dtype == torch.bfloat16
+    assert _trained("vector", vector_chunks, precision="fp32").manual.dtype == torch.float32
     assert _trained("bev", bev_chunks, precision="bf16").manual is None
+    assert _trained("bev", bev_chunks, precision="fp32").manual is None
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
