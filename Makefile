@@ -47,8 +47,9 @@ export $(foreach v,$(TRAIN_VARS),$(if $(filter-out undefined,$(origin $(v))),$(v
 train: setup
 	$(PY) -m services.train
 
+# The same launcher as train (the same CPU split, a named run folder), with no step limit.
 up: setup
-	STEPS=$(or $(STEPS),0) $(PY) -m services.up -f docker-compose.yml
+	STEPS=$(or $(STEPS),0) $(PY) -m services.train
 
 # Make splits function arguments on commas, so the default list is spelled with a $(comma).
 comma := ,

@@ -1,4 +1,5 @@
-"""``make train RATIO=8``: one finite training run of the whole topology, as local processes.
+"""``make train RATIO=8``: one finite training run of the whole topology, as local processes
+(``make up`` is the same launcher with ``STEPS=0``: a standing stack, until Ctrl-C).
 
 It names the run (``RUN_ID``, or the one ``RESUME=runs/<id>`` continues), launches
 ``docker-compose.yml`` with ``services.up`` until the learner exits (``--exit-code-from learner``,
@@ -109,15 +110,16 @@ def summary_lines(summary: dict) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     environ = dict(os.environ)
+    name = "make up" if environ.get("STEPS", "").strip() == "0" else "make train"
     try:
         run_id = run_id_from_env(environ)
     except ValueError as err:
-        print(f"make train: {err}", file=sys.stderr)
+        print(f"{name}: {err}", file=sys.stderr)
         return 2
     try:
         pinning = pinning_env(environ)
     except ValueError as err:
-        print(f"make train: {err}", file=sys.stderr)
+        print(f"{name}: {err}", file=sys.stderr)
         return 2
     environ.update(pinning)
     runs_dir = Path(environ.get("RUNS_DIR", "runs"))
@@ -136,10 +138,10 @@ def main(argv: list[str] | None = None) -> int:
         "--log-dir",
         str(run_dir / "logs"),
     ]
-    print(f"make train: run {run_id} -> {run_dir}/", flush=True)
+    print(f"{name}: run {run_id} -> {run_dir}/", flush=True)
     if pinning:
         print(
-            f"make train: the learner runs on CPU {pinning['LEARNER_CPUS']}, the other services on CPU "
+            f"{name}: the learner runs on CPU {pinning['LEARNER_CPUS']}, the other services on CPU "
             f"{pinning['WORKER_CPUS']} (PIN_CPUS=off: the OS places them)",
             flush=True,
         )
