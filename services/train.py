@@ -157,6 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nfiles: {run_dir}/ (config.json, checkpoints/, policy.bin, metrics.jsonl, tb/, logs/)")
     if code == 0:
         print(f"next: make eval RUN={run_dir}   |   tensorboard --logdir {run_dir}/tb")
+    elif code == 130:  # Ctrl-C: every service stopped cleanly and the learner wrote its checkpoint
+        print(
+            f"stopped by Ctrl-C; evaluate: make eval RUN={run_dir}   |   resume: make train RESUME={run_dir}"
+        )
     else:
         print(
             f"the run stopped with exit code {code}; see {run_dir}/logs/; resume: make train RESUME={run_dir}"
