@@ -56,6 +56,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -121,7 +122,7 @@ def run_stack(
     pin_cpus: str = "auto",
     obs: str = "vector",
     extra_env: dict[str, str] | None = None,
-    window=learning_window,
+    window: Callable[[list[dict], int], tuple[dict, dict] | None] = learning_window,
 ) -> dict[str, float]:
     """One finite ``make train`` through the launcher; the figures over ``window`` of its metrics
     rows (:func:`learning_window` or :func:`training_window`) from its files."""
