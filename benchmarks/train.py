@@ -34,6 +34,15 @@ thread settings (``TRAIN_BENCH_TORCH_THREADS``, default: the learner's own defau
     ``BEV_STEPS``), the learner's updates/s from its first training phase to its last (its metrics
     rows come one per phase here: ``training_window``) against the bev learner's standalone limit
     before and after (full mode; ``TRAIN_BENCH_BEV=0`` skips it: see ``BEV_STEPS``).
+``learner_limit_updates_per_s.vector.pinned_idle`` / ``.loaded``, ``learner_loaded_vs_idle``,
+``train_vs_loaded_limit``
+    Where the stack pins (``PIN_CPUS=auto``), the standalone learner once more on the learner's
+    cores, first with the other cores idle and then while two processes (the stack's two actors)
+    step the town with random actions on the workers' cores (:func:`env_load`: the actors' env
+    work, without transport, editor or router). ``learner_loaded_vs_idle`` is what the other
+    cores' work costs the learner's core on this machine, which no topology can avoid;
+    ``train_vs_loaded_limit`` is the stack's rate against that loaded limit, so what is left of the
+    gap is the stack's own (full mode only).
 ``sac_single_process_env_steps_per_s`` / ``train_vs_single_process``
     One process stepping the same env and training the same networks and loss at UTD 1
     (``benchmarks.learner.sac_single_process``), timed over its training part, with the same torch
@@ -48,6 +57,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import multiprocessing
 import os
 import signal
 import socket
@@ -57,12 +67,15 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from multiprocessing.synchronize import Barrier
 from pathlib import Path
 
+import gymnasium
+import numpy as np
 import torch
 
 from benchmarks import PartlyMeasured
-from benchmarks.learner import sac_single_process, updates_per_s
+from benchmarks.learner import sac_single_process, updates_per_s  # (it registers vilta/Town-v0)
 from learner.config import LearnerSettings
 from proto.bus import ZenohBus
 from proto.cpus import parse_cpu_list
@@ -224,6 +237,62 @@ def bev_stack(threads: int) -> dict[str, float]:
     }
 
 
+LOADED_UPDATES = 400
+"""Updates timed for each side of :func:`loaded_limit` (the same as the limit before and after)."""
+
+
+def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[str, float]:
+    """The standalone learner on ``learner_cpus`` with the ``worker_cpus`` idle, then while
+    ``processes`` :func:`env_load` processes step the town there: what the workers' load alone costs
+    the learner's core (shared caches, memory bandwidth, a host's sibling threads)."""
+    own = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, parse_cpu_list(learner_cpus))  # this thread: torch runs 1 thread here
+    try:
+        idle = updates_per_s("vector", LOADED_UPDATES)
+        spawn = multiprocessing.get_context("spawn")
+        ready = spawn.Barrier(processes + 1)
+        loads = [
+            spawn.Process(target=env_load, args=(worker_cpus, ready), daemon=True) for _ in range(processes)
+        ]
+        for load in loads:
+            load.start()
+        try:
+            try:
+                ready.wait(timeout=300)  # every env made and stepping
+            except threading.BrokenBarrierError:
+                codes = [load.exitcode for load in loads]
+                message = f"the env load did not start stepping the town (exit codes: {codes})"
+                raise RuntimeError(message) from None
+            loaded = updates_per_s("vector", LOADED_UPDATES)
+        finally:
+            for load in loads:
+                load.terminate()
+                load.join(timeout=30)
+    finally:
+        os.sched_setaffinity(0, own)
+    return {
+        "learner_limit_updates_per_s.vector.pinned_idle": idle,
+        "learner_limit_updates_per_s.vector.loaded": loaded,
+        "learner_loaded_vs_idle": loaded / idle,
+    }
+
+
+def env_load(cpus: str, ready: Barrier) -> None:
+    """Step the training town (vector obs, random actions) on ``cpus`` until terminated: an actor's
+    env work without its transport. Passes ``ready`` once the env steps."""
+    os.sched_setaffinity(0, parse_cpu_list(cpus))
+    torch.set_num_threads(1)
+    env = gymnasium.make("vilta/Town-v0", config={"map": "town-a", "obs": "vector"})
+    rng = np.random.default_rng(os.getpid())
+    env.reset(seed=int(rng.integers(1 << 16)))
+    env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+    ready.wait(timeout=300)
+    while True:
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        if terminated or truncated:
+            env.reset(seed=int(rng.integers(1 << 16)))
+
+
 def learning_phase_s(rows: list[dict]) -> float:
     """From the last row before the first update to the last row (the end of the run)."""
     first = next((i for i, r in enumerate(rows) if r.get("updates", 0) > 0), len(rows) - 1)
@@ -283,6 +352,10 @@ def run(quick: bool = False) -> dict[str, float]:
         )
         if pinned and not quick:
             figures["train.learner_cpus"] = float(len(parse_cpu_list(pinned["LEARNER_CPUS"])))
+            figures.update(loaded_limit(pinned["LEARNER_CPUS"], pinned["WORKER_CPUS"], processes=2))
+            figures["train_vs_loaded_limit"] = (
+                figures["train_env_steps_per_s"] / figures["learner_limit_updates_per_s.vector.loaded"]
+            )
             unpinned = run_stack(steps, starts, threads, pin_cpus="off")
             figures["train_env_steps_per_s.unpinned"] = unpinned["train_env_steps_per_s"]
             figures["train_learner_busy_fraction.unpinned"] = unpinned["train_learner_busy_fraction"]

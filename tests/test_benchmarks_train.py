@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+
+import pytest
+
+from benchmarks import train as bench_train
 from benchmarks.train import learning_window, training_window
+from proto.cpus import usable_cpus
 
 
 def _rows(points: list[tuple[float, int, int]]) -> list[dict]:
@@ -24,3 +31,21 @@ def test_the_training_window_spans_the_phases_when_rows_come_one_per_phase() -> 
     a, b = training_window(rows, steps=556)
     assert (a["updates"], b["updates"], b["time"] - a["time"]) == (64, 256, 240)
     assert training_window(rows[:3], steps=556) is None
+
+
+@pytest.mark.skipif(len(usable_cpus()) < 2, reason="needs a core for the learner and one for the load")
+def test_the_loaded_limit_times_the_learner_beside_real_env_stepping(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(bench_train, "LOADED_UPDATES", 30)
+    own = os.sched_getaffinity(0)
+    cpus = usable_cpus()
+    # loaded_limit waits (at a barrier) until the load has made its env and stepped it, so a load
+    # that cannot step the town fails here
+    figures = bench_train.loaded_limit(str(cpus[0]), str(cpus[1]), processes=1)
+    assert os.sched_getaffinity(0) == own  # the bench's own affinity is given back
+    assert figures["learner_limit_updates_per_s.vector.pinned_idle"] > 0
+    assert figures["learner_limit_updates_per_s.vector.loaded"] > 0
+    assert figures["learner_loaded_vs_idle"] == pytest.approx(
+        figures["learner_limit_updates_per_s.vector.loaded"]
+        / figures["learner_limit_updates_per_s.vector.pinned_idle"]
+    )
+    assert not multiprocessing.active_children()  # the load processes are gone
