@@ -38,8 +38,8 @@ thread settings (``TRAIN_BENCH_TORCH_THREADS``, default: the learner's own defau
 ``train_vs_loaded_limit``
     Where the stack pins (``PIN_CPUS=auto``), the standalone learner once more on the learner's
     cores, first with the other cores idle and then while two processes (the stack's two actors)
-    step the town with random actions on the workers' cores (:func:`env_load`: the actors' env
-    work, without transport, editor or router). ``learner_loaded_vs_idle`` is what the other
+    step two towns each, acting with a policy forward, on the workers' cores (:func:`env_load`: the
+    actors' work without transport, editor or router). ``learner_loaded_vs_idle`` is what the other
     cores' work costs the learner's core on this machine, which no topology can avoid;
     ``train_vs_loaded_limit`` is the stack's rate against that loaded limit, so what is left of the
     gap is the stack's own (full mode only).
@@ -74,12 +74,14 @@ import gymnasium
 import numpy as np
 import torch
 
+from actors.runner import policy_spec_of
 from benchmarks import PartlyMeasured
-from benchmarks.learner import sac_single_process, updates_per_s  # (it registers vilta/Town-v0)
+from benchmarks.learner import sac_single_process, updates_per_s
 from learner.config import LearnerSettings
 from proto.bus import ZenohBus
 from proto.cpus import parse_cpu_list
 from proto.keys import STATS
+from proto.policy import PolicyRunner
 from proto.zenoh_session import open_session
 from services.train import pinning_env
 
@@ -243,7 +245,7 @@ LOADED_UPDATES = 400
 
 def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[str, float]:
     """The standalone learner on ``learner_cpus`` with the ``worker_cpus`` idle, then while
-    ``processes`` :func:`env_load` processes step the town there: what the workers' load alone costs
+    ``processes`` :func:`env_load` processes act and step there: what the actors' work alone costs
     the learner's core (shared caches, memory bandwidth, a host's sibling threads)."""
     own = os.sched_getaffinity(0)
     os.sched_setaffinity(0, parse_cpu_list(learner_cpus))  # this thread: torch runs 1 thread here
@@ -277,20 +279,27 @@ def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[st
     }
 
 
-def env_load(cpus: str, ready: Barrier) -> None:
-    """Step the training town (vector obs, random actions) on ``cpus`` until terminated: an actor's
-    env work without its transport. Passes ``ready`` once the env steps."""
+def env_load(cpus: str, ready: Barrier, envs: int = 2) -> None:
+    """An actor's work without its transport, on ``cpus`` until terminated: ``envs`` towns (vector
+    obs) stepped with actions from one batched forward of an untrained policy (``PolicyRunner``,
+    1 torch thread), as ``actors.runner`` acts. Passes ``ready`` once the envs step."""
     os.sched_setaffinity(0, parse_cpu_list(cpus))
     torch.set_num_threads(1)
-    env = gymnasium.make("vilta/Town-v0", config={"map": "town-a", "obs": "vector"})
+    town = [gymnasium.make("vilta/Town-v0", config={"map": "town-a", "obs": "vector"}) for _ in range(envs)]
+    policy = PolicyRunner(policy_spec_of(town[0]), seed=os.getpid())
     rng = np.random.default_rng(os.getpid())
-    env.reset(seed=int(rng.integers(1 << 16)))
-    env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+    obs = [env.reset(seed=int(rng.integers(1 << 16)))[0] for env in town]
+
+    def step() -> None:
+        actions = policy.act({"vector": np.stack(obs)}, deterministic=False)
+        for i, (env, action) in enumerate(zip(town, actions, strict=True)):
+            o, _, terminated, truncated, _ = env.step(action)
+            obs[i] = env.reset(seed=int(rng.integers(1 << 16)))[0] if terminated or truncated else o
+
+    step()
     ready.wait(timeout=300)
     while True:
-        _, _, terminated, truncated, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
-        if terminated or truncated:
-            env.reset(seed=int(rng.integers(1 << 16)))
+        step()
 
 
 def learning_phase_s(rows: list[dict]) -> float:
