@@ -84,6 +84,7 @@ from proto.keys import STATS
 from proto.policy import PolicyRunner
 from proto.zenoh_session import open_session
 from services.train import pinning_env
+from services.up.supervise import pin
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -247,8 +248,8 @@ def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[st
     """The standalone learner on ``learner_cpus`` with the ``worker_cpus`` idle, then while
     ``processes`` :func:`env_load` processes act and step there: what the actors' work alone costs
     the learner's core (shared caches, memory bandwidth, a host's sibling threads)."""
-    own = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, parse_cpu_list(learner_cpus))  # this thread: torch runs 1 thread here
+    own = sorted(os.sched_getaffinity(0))
+    pin(os.getpid(), parse_cpu_list(learner_cpus))  # every thread: torch's pool too, where threads > 1
     try:
         idle = updates_per_s("vector", LOADED_UPDATES)
         spawn = multiprocessing.get_context("spawn")
@@ -271,7 +272,7 @@ def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[st
                 load.terminate()
                 load.join(timeout=30)
     finally:
-        os.sched_setaffinity(0, own)
+        pin(os.getpid(), own)
     return {
         "learner_limit_updates_per_s.vector.pinned_idle": idle,
         "learner_limit_updates_per_s.vector.loaded": loaded,
@@ -283,7 +284,7 @@ def env_load(cpus: str, ready: Barrier, envs: int = 2) -> None:
     """An actor's work without its transport, on ``cpus`` until terminated: ``envs`` towns (vector
     obs) stepped with actions from one batched forward of an untrained policy (``PolicyRunner``,
     1 torch thread), as ``actors.runner`` acts. Passes ``ready`` once the envs step."""
-    os.sched_setaffinity(0, parse_cpu_list(cpus))
+    pin(os.getpid(), parse_cpu_list(cpus))
     torch.set_num_threads(1)
     town = [gymnasium.make("vilta/Town-v0", config={"map": "town-a", "obs": "vector"}) for _ in range(envs)]
     policy = PolicyRunner(policy_spec_of(town[0]), seed=os.getpid())
