@@ -379,12 +379,25 @@ def test_production_acl_lets_actors_do_their_job_and_nothing_more(tmp_path: Path
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline and not ("vilta/transitions/1=chunk" in at_service and at_actor):
             time.sleep(0.05)
-        alive = [str(r.ok.key_expr) for r in service.liveliness().get("vilta/alive/**", timeout=3) if r.ok]
-        actor_sees = [str(r.ok.key_expr) for r in actor.liveliness().get("vilta/alive/**", timeout=3) if r.ok]
+
+        # Liveliness travels through the router too; on a loaded machine a token can take longer
+        # than one query's timeout to reach the other session, so ask again until the deadline.
+        def alive_seen_by(session: zenoh.Session) -> list[str]:
+            return [str(r.ok.key_expr) for r in session.liveliness().get("vilta/alive/**", timeout=3) if r.ok]
+
+        learner = "vilta/alive/learner/run-1"
+        both = {"vilta/alive/actor/1", learner}
+        deadline = time.monotonic() + 15
+        while True:
+            alive, actor_sees = alive_seen_by(service), alive_seen_by(actor)
+            seen = set(alive) == both and learner in actor_sees and learner in seen_alive
+            if seen or time.monotonic() >= deadline:
+                break
+            time.sleep(0.2)
         assert "vilta/transitions/1=chunk" in at_service  # actors put transitions
         assert replies == [b"episode"]  # ... query the schedule
         assert "policy=weights" in at_actor  # ... receive the policy
-        assert set(alive) == {"vilta/alive/actor/1", "vilta/alive/learner/run-1"}  # ... declare liveliness
+        assert set(alive) == both  # ... declare liveliness
         # ... and see who lives: an actor sends its chunks only while a learner is alive
         assert "vilta/alive/learner/run-1" in actor_sees
         assert "vilta/alive/learner/run-1" in seen_alive
