@@ -66,7 +66,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from multiprocessing.synchronize import Barrier
 from pathlib import Path
 
@@ -240,8 +240,8 @@ def bev_stack(threads: int) -> dict[str, float]:
     }
 
 
-LOADED_UPDATES = 400
-"""Updates timed for each side of :func:`loaded_limit` (the same as the limit before and after)."""
+LIMIT_UPDATES = 400
+"""Updates timed for each standalone limit of the full suite (before, after, pinned idle, loaded)."""
 
 
 def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[str, float]:
@@ -251,26 +251,9 @@ def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[st
     own = sorted(os.sched_getaffinity(0))
     pin(os.getpid(), parse_cpu_list(learner_cpus))  # every thread: torch's pool too, where threads > 1
     try:
-        idle = updates_per_s("vector", LOADED_UPDATES)
-        spawn = multiprocessing.get_context("spawn")
-        ready = spawn.Barrier(processes + 1)
-        loads = [
-            spawn.Process(target=env_load, args=(worker_cpus, ready), daemon=True) for _ in range(processes)
-        ]
-        for load in loads:
-            load.start()
-        try:
-            try:
-                ready.wait(timeout=300)  # every env made and stepping
-            except threading.BrokenBarrierError:
-                codes = [load.exitcode for load in loads]
-                message = f"the env load did not start stepping the town (exit codes: {codes})"
-                raise RuntimeError(message) from None
-            loaded = updates_per_s("vector", LOADED_UPDATES)
-        finally:
-            for load in loads:
-                load.terminate()
-                load.join(timeout=30)
+        idle = updates_per_s("vector", LIMIT_UPDATES)
+        with env_loads(worker_cpus, processes):
+            loaded = updates_per_s("vector", LIMIT_UPDATES)
     finally:
         pin(os.getpid(), own)
     return {
@@ -278,6 +261,28 @@ def loaded_limit(learner_cpus: str, worker_cpus: str, processes: int) -> dict[st
         "learner_limit_updates_per_s.vector.loaded": loaded,
         "learner_loaded_vs_idle": loaded / idle,
     }
+
+
+@contextlib.contextmanager
+def env_loads(cpus: str, processes: int) -> Iterator[None]:
+    """``processes`` :func:`env_load` processes on ``cpus``, every one stepping when the block
+    starts, terminated when it ends."""
+    spawn = multiprocessing.get_context("spawn")
+    ready = spawn.Barrier(processes + 1)
+    loads = [spawn.Process(target=env_load, args=(cpus, ready), daemon=True) for _ in range(processes)]
+    for load in loads:
+        load.start()
+    try:
+        try:
+            ready.wait(timeout=300)  # every env made and stepping
+        except threading.BrokenBarrierError:
+            codes = [load.exitcode for load in loads]
+            raise RuntimeError(f"the env load did not start stepping the town (exit codes {codes})") from None
+        yield
+    finally:
+        for load in loads:
+            load.terminate()
+            load.join(timeout=30)
 
 
 def env_load(cpus: str, ready: Barrier, envs: int = 2) -> None:
@@ -351,7 +356,7 @@ def run(quick: bool = False) -> dict[str, float]:
         figures: dict[str, float] = {"train.torch_threads": float(threads)}
         # The limit is measured just before and just after the stack and averaged: on a shared
         # machine one short measurement drifts by +-10%, more than the effect we look for.
-        before = updates_per_s("vector", 60 if quick else 400)
+        before = updates_per_s("vector", 60 if quick else LIMIT_UPDATES)
         steps, starts = (2_000, 500) if quick else (5_000, 1_000)
         figures.update(run_stack(steps, starts, threads))
         # make train's default pins the learner to cores of its own where it can (PIN_CPUS=auto);
@@ -372,7 +377,7 @@ def run(quick: bool = False) -> dict[str, float]:
             figures["train_pinned_vs_unpinned"] = (
                 figures["train_env_steps_per_s"] / unpinned["train_env_steps_per_s"]
             )
-        after = updates_per_s("vector", 60 if quick else 400)
+        after = updates_per_s("vector", 60 if quick else LIMIT_UPDATES)
         limit = (before + after) / 2
         figures["learner_limit_updates_per_s.vector"] = limit
         figures["learner_limit_updates_per_s.vector.before"] = before

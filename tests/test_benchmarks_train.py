@@ -35,7 +35,7 @@ def test_the_training_window_spans_the_phases_when_rows_come_one_per_phase() -> 
 
 @pytest.mark.skipif(len(usable_cpus()) < 2, reason="needs a core for the learner and one for the load")
 def test_the_loaded_limit_times_the_learner_beside_real_env_stepping(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(bench_train, "LOADED_UPDATES", 30)
+    monkeypatch.setattr(bench_train, "LIMIT_UPDATES", 30)
     own = os.sched_getaffinity(0)
     cpus = usable_cpus()
     # loaded_limit waits (at a barrier) until the load has made its env and stepped it, so a load
