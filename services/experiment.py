@@ -58,6 +58,8 @@ PAPER_STEPS = 1_000_000
 fraction of it."""
 TRAIN_MAP = "town-a"
 """The paper trains in one town (Town 02) and evaluates in three; ours trains in town-a."""
+ABLATION_REFERENCE = "vilta-x2"
+"""The paper's ablation table varies one thing at a time from its main VILTA, x2."""
 ARTEFACTS = ("config.json", "summary.json", "metrics.jsonl", "policy.bin")
 """The files of a finished run that are kept (and committed); checkpoints and replay never are."""
 
@@ -108,14 +110,40 @@ def reusable(report_dir: Path, run: PlannedRun, steps: int | None) -> Path | Non
     Training is what costs (hours on these 2 cores); ``make experiment CONFIGS=sac,sac-bf16`` after
     the main comparison takes its ``sac`` seeds from there instead of training them again."""
     for art in sorted(report_dir.glob(f"*/runs/exp-*-{run.config}-s{run.seed}")):
-        if not collected(art):
-            continue
-        provenance = (
-            json.loads((art / "provenance.json").read_text()) if (art / "provenance.json").is_file() else {}
-        )
-        if provenance.get("config") == run.config and steps is not None and trained_steps_of(art) == steps:
+        if trained_as(art, run.config, steps):
             return art
     return None
+
+
+def trained_as(art: Path, config: str, steps: int | None) -> bool:
+    """A collected run of ``config`` trained with ``STEPS=steps``."""
+    if not collected(art) or steps is None:
+        return False
+    provenance = (
+        json.loads((art / "provenance.json").read_text()) if (art / "provenance.json").is_file() else {}
+    )
+    return provenance.get("config") == config and trained_steps_of(art) == steps
+
+
+def seed_yardstick(
+    report_dir: Path, config: str, steps: int | None, settings: dict[str, Any]
+) -> list[TableRow]:
+    """``config``'s table rows over every seed that an experiment under ``report_dir`` trained at
+    ``steps`` and evaluated with ``settings``, one run per seed (a reused copy counts once); none
+    where fewer than 2 seeds are there.
+
+    The ablations train one seed per configuration; the comparison holds three of ``vilta-x2``,
+    whose spread between seeds is what the ablations' one-seed differences are read against."""
+    by_seed: dict[int, Path] = {}
+    for art in sorted(report_dir.glob(f"*/runs/exp-*-{config}-s*")):
+        seed = art.name.rpartition("-s")[2]
+        fresh = seed.isdigit() and int(seed) not in by_seed
+        if fresh and trained_as(art, config, steps) and evaluated(art, settings):
+            by_seed[int(seed)] = art
+    if len(by_seed) < 2:
+        return []
+    runs = [(PlannedRun(config, seed, f"{config}-s{seed}"), art) for seed, art in sorted(by_seed.items())]
+    return table([e for run, art in runs for e in load_artefacts(art, run)])
 
 
 def ended(run: Path) -> bool:
@@ -366,21 +394,41 @@ def training_end(runs: dict[str, list[Path]]) -> list[str]:
 
 
 def differences(
-    rows: list[TableRow], candidate: str, baseline: str, map_name: str, metrics: tuple[str, ...]
+    rows: list[TableRow],
+    candidate: str,
+    baseline: str,
+    map_name: str,
+    metrics: tuple[str, ...],
+    yardstick: list[TableRow] | None = None,
 ) -> list[dict[str, Any]]:
     """Per traffic kind and metric: the two means, their difference, and the seeds' spread.
 
     The spread is sqrt(std_a^2 + std_b^2) of the two rows' stds over seeds (the std of the
-    difference of two independent means of one seed each); ``ratio`` = |difference| / spread."""
+    difference of two independent means of one seed each); ``ratio`` = |difference| / spread.
+    Where either row has one seed, the spread comes from ``yardstick`` if it is given: the
+    baseline's rows over its seeds in other experiments (``seed_yardstick``), sqrt(2) x its std,
+    the spread of a difference of two one-seed runs that vary between seeds as the baseline does."""
     out = []
     for traffic in ("challenging", "normal"):
         pair = {r.model: r for r in rows if (r.map, r.traffic) == (map_name, traffic)}
         if candidate not in pair or baseline not in pair:
             continue
         a, b = pair[candidate], pair[baseline]
+        runs = min(a.runs, b.runs)
+        yard = next(
+            (
+                r
+                for r in yardstick or []
+                if (r.map, r.traffic, r.model) == (map_name, traffic, baseline) and r.runs >= 2
+            ),
+            None,
+        )
         for m in metrics:
             delta = a.mean[m] - b.mean[m]
+            spread_seeds = runs
             spread = math.hypot(a.std[m], b.std[m])
+            if runs < 2 and yard is not None:
+                spread_seeds, spread = yard.runs, math.sqrt(2.0) * yard.std[m]
             out.append(
                 {
                     "traffic": traffic,
@@ -391,7 +439,10 @@ def differences(
                     "relative": delta / b.mean[m] if b.mean[m] else math.nan,
                     "spread": spread,
                     "ratio": abs(delta) / spread if spread > 0 else math.inf if delta else 0.0,
-                    "runs": min(a.runs, b.runs),
+                    "runs": runs,
+                    # the seeds the spread was measured over (the yardstick's where it stood in
+                    # for one-seed rows); under 2 there is no spread
+                    "spread_seeds": spread_seeds,
                 }
             )
     return out
@@ -408,7 +459,7 @@ def _direction(d: dict[str, Any]) -> str:
 
 
 def _verdict(d: dict[str, Any]) -> str:
-    if d["runs"] < 2:
+    if d["spread_seeds"] < 2:
         return "one seed: no spread to compare with"
     if d["ratio"] < 1:
         return "within the seeds' spread"
@@ -418,9 +469,16 @@ def _verdict(d: dict[str, Any]) -> str:
 
 
 def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: str) -> list[str]:
-    lines = [
-        f"**{candidate} against {baseline}**:",
-        "",
+    lines = [f"**{candidate} against {baseline}**:", ""]
+    if any(d["runs"] < 2 <= d["spread_seeds"] for d in diffs):
+        seeds = max(d["spread_seeds"] for d in diffs)
+        lines += [
+            f"One seed of each: the spread is {baseline}'s own between its {seeds} seeds at this "
+            "budget (other experiments' runs, `seed_yardstick`), x sqrt(2), what a difference of two "
+            f"one-seed runs spreads by if {candidate} varies between seeds as {baseline} does.",
+            "",
+        ]
+    lines += [
         f"| traffic | metric | {candidate} | {baseline} | Δ | Δ relative | seed spread | abs(Δ) / spread "
         f"| {candidate} is |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -432,11 +490,12 @@ def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: 
             f"; paper (x2 vs {baseline}): {paper:+.1%}" if paper is not None else ""
         )
         relative = "n/a" if math.isnan(d["relative"]) else f"{d['relative']:+.1%}"  # a zero baseline
+        spread, ratio = (f"{d['spread']:.3f}", f"{d['ratio']:.2f}") if d["spread_seeds"] >= 2 else ("—", "—")
         lines.append(
             f"| {d['traffic']} | {d['metric']} | {d['candidate']:.3f} | {d['baseline']:.3f} | "
-            f"{d['delta']:+.3f} | {relative} | {d['spread']:.3f} | {d['ratio']:.2f} | {note} |"
+            f"{d['delta']:+.3f} | {relative} | {spread} | {ratio} | {note} |"
         )
-    beyond = [d for d in diffs if d["runs"] >= 2 and d["ratio"] >= 1]
+    beyond = [d for d in diffs if d["spread_seeds"] >= 2 and d["ratio"] >= 1]
     worse = [f"{d['traffic']} {d['metric']}" for d in diffs if _direction(d) == "worse"]
     lines += [
         "",
@@ -447,8 +506,11 @@ def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: 
     return lines
 
 
-def statement_skeleton(rows: list[TableRow], configs: list[str], train_map: str) -> list[str]:
-    """Facts the plain statement rests on, computed: differences against the seeds' spread."""
+def statement_skeleton(
+    rows: list[TableRow], configs: list[str], train_map: str, yardstick: list[TableRow] | None = None
+) -> list[str]:
+    """Facts the plain statement rests on, computed: differences against the seeds' spread (for
+    the ablations' one-seed rows, ``yardstick``'s: the reference's rows over its seeds elsewhere)."""
     lines = [
         "## What the numbers show",
         "",
@@ -477,11 +539,11 @@ def statement_skeleton(rows: list[TableRow], configs: list[str], train_map: str)
             diffs = differences(rows, candidate, baseline, TOTAL, ("RC", "CR", "CPM", "CS"))
             if diffs:
                 lines += differences_markdown(diffs, candidate, baseline)
-    reference = "vilta-x2"
+    reference = ABLATION_REFERENCE
     if reference in configs:
         for other in configs:
             if other != reference and other.startswith("vilta"):
-                diffs = differences(rows, other, reference, train_map, ABLATION_METRICS)
+                diffs = differences(rows, other, reference, train_map, ABLATION_METRICS, yardstick)
                 if diffs:
                     lines += [f"Ablation on {train_map} (the shape of the paper's ablation table):", ""]
                     lines += differences_markdown(diffs, other, reference)
@@ -599,7 +661,18 @@ def build_report(
             lines += [f"({err})", ""]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]
         lines += training_end({c: p for c, p in by_config.items() if p})
-        facts = statement_skeleton(rows, configs, train_map)
+        reference_runs = [r for r in done if r.config == ABLATION_REFERENCE]
+        yardstick = (
+            seed_yardstick(
+                report_dir,
+                ABLATION_REFERENCE,
+                trained_steps_of(out / "runs" / reference_runs[0].name),
+                settings,
+            )
+            if len(reference_runs) == 1
+            else []
+        )
+        facts = statement_skeleton(rows, configs, train_map, yardstick)
         lines += facts[:2] + written_statement(out, done) + facts[2:]
     lines += runs_section(done, out)
     report = report_dir / f"{name}.md"

@@ -6,9 +6,11 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from editor_service.prompt import build_prompt
+from services.evaluate import read_results, write_results
 from services.experiment import (
     CHARS_PER_TOKEN,
     EXAMPLE_PRICES,
@@ -18,6 +20,7 @@ from services.experiment import (
     differences_markdown,
     edit_log_digest,
     estimated_cost_usd,
+    seed_yardstick,
     statement_skeleton,
     training_end,
     training_wall,
@@ -147,3 +150,68 @@ def test_training_end_averages_the_last_tenth_of_each_runs_curves(tmp_path: Path
     # rows 90..100 (>= 0.9 * 100k): return means 95 and 97, RC 0.95; crash rate from rows 95..100 only
     assert "| sac | 2 | 96.000 ± 1.000 | 0.950 ± 0.000 | 0.050 ± 0.050 | 30.000 ± 0.000 |" in lines
     assert "| cat | 0 | — | — | — | — |" in lines
+
+
+def _collected_run(art: Path, config: str, steps: int, crashes: int, eval_meta: dict) -> None:
+    """An artefact folder as `collect` and `evaluate_run` leave it: 4 challenging and 4 normal
+    town-a episodes, ``crashes`` of the challenging ones crashed."""
+    art.mkdir(parents=True)
+    (art / "config.json").write_text(json.dumps({"settings": {"steps": steps}}))
+    (art / "summary.json").write_text("{}")
+    (art / "metrics.jsonl").write_text("")
+    (art / "policy.bin").write_bytes(b"")
+    (art / "provenance.json").write_text(json.dumps({"config": config}))
+    episodes = [
+        result(
+            model=config,
+            seed_run=art.name,
+            traffic=traffic,
+            index=i,
+            collided=traffic == "challenging" and i < crashes,
+        )
+        for traffic in ("challenging", "normal")
+        for i in range(4)
+    ]
+    write_results(episodes, art / "eval", {"eval": eval_meta})
+
+
+def test_one_seed_ablations_are_read_against_the_references_spread_over_its_seeds(tmp_path: Path) -> None:
+    """The ablations train one seed per configuration; the comparison's three seeds of vilta-x2 (at
+    the same budget, evaluated the same way) give the spread their differences are measured by."""
+    settings = {"maps": ["town-a"], "episodes": 4}
+    runs = tmp_path / "comparison" / "runs"
+    for seed, crashes in enumerate((1, 2, 3)):  # CR 0.25, 0.5, 0.75: std (ddof 0) 0.2041
+        _collected_run(runs / f"exp-comparison-vilta-x2-s{seed}", "vilta-x2", 100, crashes, settings)
+    # not the same run: another budget, another evaluation, a reused copy of seed 0
+    _collected_run(runs / "exp-comparison-vilta-x2-s3", "vilta-x2", 200, 4, settings)
+    _collected_run(runs / "exp-comparison-vilta-x2-s4", "vilta-x2", 100, 4, {"maps": ["town-b"]})
+    ablation = tmp_path / "ablations" / "runs"
+    _collected_run(ablation / "exp-ablations-vilta-x2-s0", "vilta-x2", 100, 1, settings)
+    _collected_run(ablation / "exp-ablations-vilta-no-pp-s0", "vilta-no-pp", 100, 3, settings)
+
+    yardstick = seed_yardstick(tmp_path, "vilta-x2", 100, settings)
+    row = next(r for r in yardstick if (r.map, r.traffic) == ("town-a", "challenging"))
+    std = float(np.std([0.25, 0.5, 0.75]))
+    assert row.runs == 3 and row.mean["CR"] == pytest.approx(0.5) and row.std["CR"] == pytest.approx(std)
+    assert seed_yardstick(tmp_path, "vilta-x2", 300, settings) == []  # no seeds at that budget
+
+    episodes = [
+        e for run in sorted(ablation.iterdir()) for e in read_results(run / "eval" / "results.json")[0]
+    ]
+    rows = table(episodes)
+    alone = differences(rows, "vilta-no-pp", "vilta-x2", "town-a", ("CR",))
+    assert [d["spread_seeds"] for d in alone] == [1, 1]  # one seed each, no yardstick: no spread
+    diffs = differences(rows, "vilta-no-pp", "vilta-x2", "town-a", ("CR",), yardstick)
+    cr = next(d for d in diffs if d["traffic"] == "challenging")
+    assert cr["delta"] == pytest.approx(0.5) and cr["spread_seeds"] == 3
+    assert cr["spread"] == pytest.approx(math.sqrt(2) * std) and cr["ratio"] == pytest.approx(
+        0.5 / (math.sqrt(2) * std)
+    )
+    text = "\n".join(differences_markdown(diffs, "vilta-no-pp", "vilta-x2"))
+    assert "vilta-x2's own between its 3 seeds" in text
+    assert (
+        f"| challenging | CR | 0.750 | 0.250 | +0.500 | +200.0% | {math.sqrt(2) * std:.3f} | 1.73 "
+        "| worse, 1-2x the spread |" in text
+    )
+    plain = "\n".join(differences_markdown(alone, "vilta-no-pp", "vilta-x2"))
+    assert "| — | — | worse, one seed: no spread to compare with |" in plain
