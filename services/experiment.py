@@ -72,6 +72,9 @@ GEMINI_IMAGE_TOKENS = 258
 EXAMPLE_PRICES = {"input_per_mtok": 0.30, "output_per_mtok": 2.50}
 """[USD per million tokens] used when no ``VILTA_PRICE_*`` is set: gemini-2.5-flash's published
 standard paid tier, as the README quotes it (the editor has no built-in price table)."""
+NO_VLM_BACKENDS = frozenset({"resample"})
+"""Editor backends that never ask a VLM (CAT's resampler): their edits have no VLM cost to estimate.
+The offline ``scripted`` backend stands where the paper's VLM answers, so its edits are estimated."""
 PAPER_CLAIMS = {
     ("vilta-x2", "sac", "CR"): -0.285,
     ("vilta-x2", "cat", "CR"): -0.394,
@@ -453,7 +456,7 @@ HIGHER_IS_BETTER = {"RC": True, "TD": True, "CR": False, "CPM": False, "CS": Fal
 
 
 def _direction(d: dict[str, Any]) -> str:
-    if d["delta"] == 0:
+    if abs(d["delta"]) < 5e-4:  # what the tables print as +0.000
         return "equal"
     return "better" if (d["delta"] > 0) == HIGHER_IS_BETTER[d["metric"]] else "worse"
 
@@ -497,10 +500,12 @@ def differences_markdown(diffs: list[dict[str, Any]], candidate: str, baseline: 
         )
     beyond = [d for d in diffs if d["spread_seeds"] >= 2 and d["ratio"] >= 1]
     worse = [f"{d['traffic']} {d['metric']}" for d in diffs if _direction(d) == "worse"]
+    beyond_named = ", ".join(f"{d['traffic']} {d['metric']} ({_direction(d)})" for d in beyond)
     lines += [
         "",
-        f"{len(beyond)} of {len(diffs)} differences are at least the seeds' spread; {candidate} is worse "
-        f"than {baseline} in: {', '.join(worse) or 'none'}.",
+        f"{len(beyond)} of {len(diffs)} differences are at least the seeds' spread"
+        f"{': ' + beyond_named if beyond else ''}. In the direction alone, whatever the spread, "
+        f"{candidate} is worse than {baseline} in: {', '.join(worse) or 'none'}.",
         "",
     ]
     return lines
@@ -721,7 +726,8 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
     ]
     hardware_seen: dict[str, list[str]] = {}
     total_train = total_est = 0.0
-    total_edits = total_steps = 0
+    total_edits = 0
+    vlm_configs: dict[str, list[tuple[float, int, int]]] = {}  # config: (est. USD, edits, env steps)
     for r in done:
         art = out / "runs" / r.name
         summary = json.loads((art / "summary.json").read_text())
@@ -740,12 +746,21 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
             status = usage["by_status"]
             edits = f"{status.get('edited', 0)} / {status.get('fallback', 0)}"
             tokens, cost = str(usage["recorded_total_tokens"]), f"{usage['recorded_cost_usd']:.4f}"
-            est = estimated_cost_usd(usage, price)
-            total_est += est
-            total_edits += usage["edits"]
-            total_steps += int(summary.get("env_steps", 0))
-            est_tokens = f"{usage['estimated_prompt_tokens']:,} / {usage['estimated_completion_tokens']:,}"
-            est_cost = f"{est:.4f}"
+            backends = set(usage.get("by_backend") or {})
+            if backends and backends <= NO_VLM_BACKENDS:
+                est_tokens = est_cost = f"— (no VLM: {', '.join(sorted(backends))})"
+            else:
+                est = estimated_cost_usd(usage, price)
+                total_est += est
+                total_edits += usage["edits"]
+                if usage["edits"]:
+                    vlm_configs.setdefault(r.config, []).append(
+                        (est, usage["edits"], int(summary.get("env_steps", 0)))
+                    )
+                est_tokens = (
+                    f"{usage['estimated_prompt_tokens']:,} / {usage['estimated_completion_tokens']:,}"
+                )
+                est_cost = f"{est:.4f}"
         lines.append(
             f"| {r.name} | {summary.get('env_steps', '?')} | {shown_wall} | {eval_meta.get('wall_s', '?')} | "
             f"{summary.get('device', '?')} | {provenance.get('editor_backend', '?')} | {edits} | {tokens} | "
@@ -763,13 +778,19 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
     ]
     lines += [f"- {hw}: {len(names)} run(s)" for hw, names in hardware_seen.items()]
     per_edit = total_est / total_edits if total_edits else 0.0
-    at_paper = per_edit * total_edits / total_steps * PAPER_STEPS if total_steps else 0.0
+    at_paper = [
+        f"`{config}` about {sum(e for e, _, _ in runs) / sum(n for _, _, n in runs) * PAPER_STEPS:.2f} USD "
+        f"({sum(k for _, k, _ in runs) / len(runs):.0f} edits per run of ~{runs[0][2]:,} steps)"
+        for config, runs in vlm_configs.items()
+        if sum(n for _, _, n in runs)
+    ]
     lines += [
         "",
         f"**Estimated VLM cost** (the recorded tokens are 0 where no VLM key was used): what the paper's "
         f"Gemini would have cost for the same {total_edits} edit requests, {total_est:.4f} USD over these "
-        f"runs, {per_edit:.5f} USD per edit; at these runs' edits per env step, a run of the paper's "
-        f"{PAPER_STEPS:,} steps would cost about {at_paper:.2f} USD. How: prompt tokens are the prompt "
+        f"runs, {per_edit:.5f} USD per edit (CAT's resampled futures never go to a VLM and are left out). "
+        f"A run of the paper's {PAPER_STEPS:,} steps, at each configuration's edits per env step here: "
+        f"{'; '.join(at_paper) or 'no configuration made VLM edits'}. How: prompt tokens are the prompt "
         f"the editor builds for each recorded request (`build_prompt`) at {CHARS_PER_TOKEN:g} characters "
         f"per token, plus {GEMINI_IMAGE_TOKENS} per BEV image (<= 384 px a side); completion tokens are "
         f"the recorded answer's JSON at the same rate, no thinking tokens (the editor's default model, "

@@ -47,7 +47,9 @@ DEFINITIONS = {
     "RC": "route completion, mean over the cell's episodes, in [0, 1]",
     "TD": "total distance: the sum of the distances driven in the cell's episodes [m] (as VLM-RL)",
     "CR": "crash rate: share of the cell's episodes that ended in a collision",
-    "CPM": f"collisions per km, mean over episodes of collisions / max(km, {MIN_KM}) (as VLM-RL)",
+    "CPM": f"collisions per km, mean over episodes of collisions / max(km, {MIN_KM}) (as VLM-RL); an "
+    "episode ends at its first collision, so one that crashes in its first 10 m counts 100 /km and a "
+    "few early crashes outweigh the rest of the cell (CPM_pooled is the steadier figure)",
     "CS": "speed at collision [km/h], mean over episodes with 0 for clean ones (as VLM-RL)",
     "AS": "mean speed [km/h], mean over episodes",
     "RC_pooled": "pooled (not the paper's): RC averaged over every episode of the row",

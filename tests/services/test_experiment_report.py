@@ -86,7 +86,11 @@ def test_differences_compare_the_means_with_the_seeds_spread() -> None:
         "| challenging | CR | 1.000 | 2.000 | -1.000 | -50.0% | 1.000 | 1.00 | better, 1-2x the spread"
         in text
     )
-    assert "3 of 4 differences are at least the seeds' spread; vilta-x2 is worse than sac in: none." in text
+    assert (
+        "3 of 4 differences are at least the seeds' spread: challenging CR (better), challenging CPM "
+        "(better), challenging CS (better). In the direction alone, whatever the spread, vilta-x2 is "
+        "worse than sac in: none." in text
+    )
     assert "met the adversary: 100%" in text
     # the paper's table compares its x2 only: another configuration's rows carry no claim
     other = "\n".join(differences_markdown(list(by_metric.values()), "vilta", "sac"))
@@ -215,3 +219,39 @@ def test_one_seed_ablations_are_read_against_the_references_spread_over_its_seed
     )
     plain = "\n".join(differences_markdown(alone, "vilta-no-pp", "vilta-x2"))
     assert "| — | — | worse, one seed: no spread to compare with |" in plain
+
+
+def test_the_vlm_cost_is_estimated_per_configuration_without_cats_resampled_futures(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A VILTA run's scripted edits stand where the paper's VLM answers and are priced; CAT's
+    resampled futures never go to a VLM and are left out; a 1M-step run is priced per configuration
+    at its own edits per env step."""
+    from services.experiment import PlannedRun, runs_section
+
+    for name in ("VILTA_PRICE_INPUT_PER_MTOK", "VILTA_PRICE_OUTPUT_PER_MTOK"):
+        monkeypatch.delenv(name, raising=False)
+    settings = {"maps": ["town-a"], "episodes": 4}
+    done = [PlannedRun("vilta-x2", 0, "exp-x-vilta-x2-s0"), PlannedRun("cat", 0, "exp-x-cat-s0")]
+    for run, backend, edits, prompt_tokens in (
+        (done[0], "scripted", 10, 1_000_000),
+        (done[1], "resample", 20, 2_000_000),
+    ):
+        art = tmp_path / "runs" / run.name
+        _collected_run(art, run.config, 100, 0, settings)
+        (art / "summary.json").write_text(json.dumps({"env_steps": 100_000, "wall_s": 60.0}))
+        usage = {
+            "edits": edits,
+            "by_status": {"edited": edits},
+            "by_backend": {backend: edits},
+            "recorded_total_tokens": 0,
+            "recorded_cost_usd": 0.0,
+            "estimated_prompt_tokens": prompt_tokens,
+            "estimated_completion_tokens": 0,
+        }
+        (art / "usage.json").write_text(json.dumps(usage))
+    text = "\n".join(runs_section(done, tmp_path))
+    per_mtok = EXAMPLE_PRICES["input_per_mtok"]  # 1M prompt tokens for vilta-x2's 10 edits
+    assert f"for the same 10 edit requests, {per_mtok:.4f} USD over these runs" in text
+    assert f"`vilta-x2` about {per_mtok * 10:.2f} USD (10 edits per run of ~100,000 steps)" in text
+    assert "| exp-x-cat-s0 |" in text and "— (no VLM: resample)" in text and "`cat` about" not in text
