@@ -91,9 +91,6 @@ class TownNetwork(RoadNetwork):
         """
         return list(self._route_cache(start_node, goal_node, lane_id))
 
-    def route_length(self, route: list[LaneIndex]) -> float:
-        return float(sum(self.get_lane(index).length for index in route))
-
 
 CONFLICT_DISTANCE = 3.2
 """[m] Two connectors conflict where their centre lines come closer than this (cars 2 m wide)."""

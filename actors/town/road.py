@@ -149,10 +149,6 @@ class TownRoad(RegulatedRoad):
                 break
         return v_front, v_rear
 
-    def is_inside_intersection(self, vehicle: RoadObject) -> bool:
-        index = vehicle.lane_index
-        return index is not None and (index[0], index[1]) in self.network.connectors
-
     def _intersection_state(self, v: RoadObject) -> tuple[str, LaneIndex | None, bool] | None:
         """(intersection, connector or None, inside?) for a vehicle at or near an intersection."""
         obeys = getattr(v, "obeys_rules", False)
