@@ -74,9 +74,8 @@ def d_opt(speed_ms: float, c: Mapping[str, float]) -> float:
 def r_follow(gap_m: float | None, speed_ms: float, c: Mapping[str, float]) -> float:
     """The paper's R_follow; 0 without a leader in range, the formula's limit as the gap grows.
 
-    A reward of 1 on a free road paid ``reward_beta`` per step for standing still: SAC learnt exactly
-    that (a 38k-step run idled at 1-2 km/h for 600 steps, RC 0.13, return 320 against 213 for an
-    episode driven to its destination), see docs/learning.md.
+    On a free road, then, standing still earns nothing (``R_style`` is 0 at standstill); why:
+    docs/learning.md, "R_follow without a leader".
     """
     if gap_m is None:
         return 0.0

@@ -218,8 +218,7 @@ def run_stack(
 BEV_STEPS = (300, 256)
 """The bev stack's learning starts and learning steps (4 training phases of 64): its CNN learner
 makes ~1 update/s on a CPU, so the run is short: ~7 minutes on these 2 cores (``TRAIN_BENCH_BEV=0``
-skips it). (Its first try, in session 8, stalled on a deadlock in the actors' pacing, since
-mended: docs/learning.md, "Where the cores go".)"""
+skips it)."""
 
 
 def bev_stack(threads: int) -> dict[str, float]:

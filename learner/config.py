@@ -44,10 +44,8 @@ class LearnerSettings(BaseSettings):
     """Arithmetic of the gradient steps: ``bf16`` runs the forward passes under autocast (matmuls on
     AMX / tensor cores; weights, optimizer state and losses stay fp32), ``fp32`` runs everything in
     fp32. ``auto`` = bf16 where the hardware has fast bf16 matmuls (a CPU with AMX, a CUDA device
-    with bf16 support), else fp32; measured by ``make bench`` (``learner_updates_per_s.*``) and by
-    the fp32-vs-bf16 learning comparison (``reports/experiments/precision.md``). The default is
-    ``fp32`` by that comparison: bf16 trained ~24% more updates/s, but its policies drove
-    measurably worse at 100k env steps (3 seeds each, by the rule fixed before the runs)."""
+    with bf16 support), else fp32. ``make bench`` measures each one's speed
+    (``learner_updates_per_s.*``); why the default is ``fp32``: reports/experiments/precision.md."""
     seed: int = Field(0, validation_alias=_alias("SEED"))
     """Seeds torch, numpy (replay sampling) and the network init."""
     run_id: str = Field("", validation_alias=_alias("RUN_ID"))
