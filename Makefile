@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test
+.PHONY: setup test browser lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test
 
 setup: $(STAMP)
 
@@ -24,8 +24,15 @@ format: setup
 	$(PY) -m ruff format .
 	$(PY) -m ruff check --fix .
 
-test: lint
+test: lint browser
 	$(PY) -m pytest
+
+# The browser for the /ui test (tests/editor_service/test_ui.py): Debian's chromium, installed where
+# apt-get can (as root); elsewhere that test skips and says why.
+browser:
+	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+		apt-get update -qq && apt-get install -y -qq chromium >/dev/null; } || \
+		echo "make: no chromium (and no root apt-get to install it): the /ui browser test will skip"
 
 bench: setup
 	$(PY) -m benchmarks

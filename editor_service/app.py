@@ -22,7 +22,7 @@ from fastapi.responses import JSONResponse
 from editor_service.backends import build_backend
 from editor_service.deps import EditorState, ErrorMessage
 from editor_service.metrics import EditorMetrics
-from editor_service.routers import edits, health
+from editor_service.routers import edits, health, ui
 from editor_service.service import BadRequest, parse_edit_payload, serve_edit, served_versions_note
 from editor_service.settings import EditorSettings
 from editor_service.store import EditStore
@@ -162,6 +162,7 @@ def create_app(
     )
     app.include_router(edits.router)
     app.include_router(health.router)
+    app.include_router(ui.router)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app

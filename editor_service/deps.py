@@ -6,7 +6,7 @@ import hmac
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Header, HTTPException, Request, status
+from fastapi import Cookie, Depends, Header, HTTPException, Request, status
 from pydantic import BaseModel
 
 from editor_service.backends import EditorBackend
@@ -47,13 +47,30 @@ AUTH_RESPONSES: dict[int | str, dict] = {
 """The OpenAPI responses of a route that depends on :data:`Authorized`."""
 
 
-def require_token(state: State, authorization: Annotated[str | None, Header()] = None) -> None:
-    """With ``VILTA_API_TOKEN`` set: ``Authorization: Bearer <token>``, compared in constant time."""
+TOKEN_COOKIE = "vilta_token"
+"""The cookie a browser carries the token in (set by ``POST /ui/login``): an ``<img>`` of
+``/edits/{id}.png`` on the ``/ui`` page cannot send an ``Authorization`` header."""
+
+
+def token_ok(state: EditorState, authorization: str | None, cookie: str | None) -> bool:
+    """Whether a request may pass: no ``VILTA_API_TOKEN`` set, or ``Authorization: Bearer <token>``,
+    or the :data:`TOKEN_COOKIE` holding the token; compared in constant time."""
     token = state.settings.api_token
     if token is None:
-        return
-    expected = f"Bearer {token.get_secret_value()}".encode()
-    if authorization is None or not hmac.compare_digest(authorization.encode(), expected):
+        return True
+    secret = token.get_secret_value().encode()
+    header_ok = authorization is not None and hmac.compare_digest(authorization.encode(), b"Bearer " + secret)
+    cookie_ok = cookie is not None and hmac.compare_digest(cookie.encode(), secret)
+    return header_ok or cookie_ok
+
+
+def require_token(
+    state: State,
+    authorization: Annotated[str | None, Header()] = None,
+    vilta_token: Annotated[str | None, Cookie(include_in_schema=False)] = None,
+) -> None:
+    """With ``VILTA_API_TOKEN`` set: ``Authorization: Bearer <token>`` (or the browser's cookie)."""
+    if not token_ok(state, authorization, vilta_token):
         state.metrics.rejected.labels("unauthorized").inc()
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,

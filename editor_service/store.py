@@ -15,7 +15,7 @@ import json
 import pickle
 import threading
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,8 +29,51 @@ class StoredEdit:
     outcome: EditOutcome
 
 
+@dataclass(frozen=True)
+class EditSummary:
+    """What a list of edits shows of one (``/ui``), kept beside the pickled edit so that listing
+    the recent edits unpickles none of them."""
+
+    request_id: str
+    time: float
+    """[s] Unix time the edit was stored."""
+    transport: str
+    status: str
+    reason: str | None
+    backend: str
+    maneuver: str
+    latency_ms: float | None
+    """The edit's ``timings_ms["total"]``, when the pipeline timed it."""
+    tokens: int | None
+    """The VLM's total tokens; ``None`` for a backend that reports no usage (scripted, resample)."""
+    cost_usd: float | None
+
+    @classmethod
+    def of(cls, request: EditRequest, outcome: EditOutcome, transport: str) -> EditSummary:
+        response = outcome.response
+        usage = response.usage
+        return cls(
+            request_id=request.request_id,
+            time=time.time(),
+            transport=transport,
+            status=response.status,
+            reason=response.reason,
+            backend=response.backend,
+            maneuver=request.maneuver,
+            latency_ms=response.timings_ms.get("total"),
+            tokens=usage.total_tokens if usage is not None else None,
+            cost_usd=usage.cost_usd if usage is not None else None,
+        )
+
+
 class EditStore:
-    """The last ``keep`` edits by request id, and an append-only JSONL log when a path is given.
+    """The last ``keep`` edits by request id, and an append-only JSONL log when a path is given::
+
+        store.add(request, outcome, transport="zenoh")
+        store.get(request_id)               # the StoredEdit, or None once it is older than ``keep``
+        store.recent(50, status="fallback")  # the newest summaries first
+        store.counts()                      # edits by status since the service started
+        store.log_to(Path("runs/<id>/edits.jsonl"))  # the following edits go to that log
 
     Edits are kept pickled: a thousand live request/response object trees made every full garbage
     collection of the service walk them all (p99 latency 60-90 ms instead of under 20 ms at 100
@@ -40,14 +83,26 @@ class EditStore:
     def __init__(self, keep: int = 1000, log_path: Path | None = None) -> None:
         self.keep = keep
         self.log_path = log_path
-        self._edits: OrderedDict[str, bytes] = OrderedDict()
+        self._edits: OrderedDict[str, tuple[EditSummary, bytes]] = OrderedDict()
+        self._counts: Counter[str] = Counter()
         self._lock = threading.Lock()
         if log_path is not None:
             log_path.parent.mkdir(parents=True, exist_ok=True)
 
-    def add(self, request: EditRequest, outcome: EditOutcome, *, transport: str = "rest") -> None:
+    def log_to(self, log_path: Path) -> None:
+        """Append the following edits to ``log_path`` (its folder is made)."""
+        log_path.parent.mkdir(parents=True, exist_ok=True)
         with self._lock:
-            self._edits[request.request_id] = pickle.dumps(StoredEdit(request, outcome), protocol=5)
+            self.log_path = log_path
+
+    def add(self, request: EditRequest, outcome: EditOutcome, *, transport: str = "rest") -> None:
+        summary = EditSummary.of(request, outcome, transport)
+        with self._lock:
+            self._counts[summary.status] += 1
+            self._edits[request.request_id] = (
+                summary,
+                pickle.dumps(StoredEdit(request, outcome), protocol=5),
+            )
             self._edits.move_to_end(request.request_id)
             while len(self._edits) > self.keep:
                 self._edits.popitem(last=False)
@@ -65,4 +120,16 @@ class EditStore:
     def get(self, request_id: str) -> StoredEdit | None:
         with self._lock:
             stored = self._edits.get(request_id)
-        return pickle.loads(stored) if stored is not None else None
+        return pickle.loads(stored[1]) if stored is not None else None
+
+    def recent(self, limit: int, status: str | None = None) -> list[EditSummary]:
+        """Up to ``limit`` kept edits, the newest first; only those with ``status`` when given."""
+        with self._lock:
+            summaries = [summary for summary, _ in self._edits.values()]
+        picked = [s for s in reversed(summaries) if status is None or s.status == status]
+        return picked[:limit]
+
+    def counts(self) -> dict[str, int]:
+        """Edits by status since the service started (kept or not)."""
+        with self._lock:
+            return dict(self._counts)

@@ -1,1 +1,2 @@
-"""Routes by resource: ``edits`` (POST /edit, GET /edits/...) and ``health`` (probes, metrics)."""
+"""Routes by resource: ``edits`` (POST /edit, GET /edits/...), ``health`` (probes, metrics) and
+``ui`` (the /ui page of recent edits)."""

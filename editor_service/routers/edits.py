@@ -87,7 +87,7 @@ def _stored(state: State, request_id: str):
 
 
 @router.get(
-    "/edits/{request_id}.png",
+    "/edits/{request_id:path}.png",
     response_class=Response,
     responses={
         200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}}},
@@ -100,7 +100,7 @@ async def edit_picture(request_id: str, state: State, _: Authorized) -> Response
     return Response(overlay_png(stored.request, stored.outcome), media_type="image/png")
 
 
-@router.get("/edits/{request_id}", response_model=EditRecord, responses=_NOT_FOUND)
+@router.get("/edits/{request_id:path}", response_model=EditRecord, responses=_NOT_FOUND)
 async def edit_record(request_id: str, state: State, _: Authorized) -> EditRecord:
     """A recent edit: the request (without its image) and the response."""
     stored = _stored(state, request_id)
