@@ -92,7 +92,8 @@ campaign: setup
 # Does a trained run drive? Its checkpoints and final policy on town-a's evaluation routes, written
 # under reports/learning/<run>/ ready to commit (services/learning.py).
 learning: setup
-	$(PY) -m services.learning --run $(RUN) $(if $(EVERY),--every $(EVERY)) $(if $(EPISODES),--episodes $(EPISODES))
+	$(PY) -m services.learning --run $(RUN) $(if $(EVERY),--every $(EVERY)) $(if $(EPISODES),--episodes $(EPISODES)) \
+		$(if $(TRAFFIC),--traffic $(TRAFFIC))
 
 # The compose files in real containers (needs a Docker engine; not part of `make test`): builds the
 # image, runs the stack on one host, then remote actors from a second project (tests/compose/).

@@ -42,6 +42,7 @@ import numpy as np
 from proto.logs import setup_logging
 from proto.runconfig import available_configs, load_run_config
 from proto.source import source_commit
+from services.evalnoise import noise_markdown, noise_rows
 from services.evaluate import eval_settings, evaluate, read_results, write_results
 from services.metrics_table import (
     ABLATION_METRICS,
@@ -664,6 +665,11 @@ def build_report(
             lines += [ablation_markdown(rows, train_map)]
         except ValueError as err:
             lines += [f"({err})", ""]
+        lines += [
+            "## Evaluation noise against the seeds' spread (Total rows)",
+            "",
+            noise_markdown(noise_rows(results)),
+        ]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]
         lines += training_end({c: p for c, p in by_config.items() if p})
         reference_runs = [r for r in done if r.config == ABLATION_REFERENCE]

@@ -75,10 +75,21 @@ def env_steps_at(metrics: list[dict[str, Any]], updates: int) -> int:
 
 
 def evaluate_checkpoints(
-    run: Path, art: Path, map_name: str, episodes: int, every: int, workers: int
+    run: Path,
+    art: Path,
+    map_name: str,
+    episodes: int,
+    every: int,
+    workers: int,
+    traffic: tuple[str, ...] = ("normal",),
 ) -> list[dict[str, Any]]:
-    """Each chosen checkpoint's normal-traffic figures, reusing ``checkpoints.json`` where it applies."""
-    settings = eval_settings([map_name], episodes, None) | {"traffic": ["normal"]}
+    """Each chosen checkpoint's figures, reusing ``checkpoints.json`` where it applies.
+
+    The normal-traffic figures sit at the top of a point (``RC``, ``CR``, ``AS``, ``arrived``); with
+    challenging traffic in ``traffic`` too, its figures sit under ``point["challenging"]``."""
+    if "normal" not in traffic or not set(traffic) <= {"normal", "challenging"}:
+        raise ValueError(f"checkpoint traffic {traffic}: 'normal', optionally with 'challenging'")
+    settings = eval_settings([map_name], episodes, None) | {"traffic": list(traffic)}
     cache_path = art / "checkpoints.json"
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     points = {p["updates"]: p for p in cache.get("points", [])} if cache.get("eval") == settings else {}
@@ -88,15 +99,16 @@ def evaluate_checkpoints(
     for updates, path in todo:
         start = time.monotonic()
         model = replace(base, name=f"{base.name}@{updates}", weights=path.read_bytes())
-        results = evaluate_models([model], [map_name], episodes, workers=workers, traffic_kinds=("normal",))
-        figures = cell_metrics(results)
+        results = evaluate_models([model], [map_name], episodes, workers=workers, traffic_kinds=traffic)
+        by_kind = {k: point_figures([r for r in results if r.traffic == k]) for k in traffic}
         points[updates] = {
             "updates": updates,
             "env_steps": env_steps_at(metrics, updates),
-            **{m: figures[m] for m in CURVE_METRICS},
-            "end_reasons": _count(r.end_reason for r in results),
+            **by_kind["normal"],
+            **({"challenging": by_kind["challenging"]} if "challenging" in by_kind else {}),
             "wall_s": round(time.monotonic() - start, 1),
         }
+        figures = by_kind["normal"]
         print(
             f"learning: checkpoint {updates} updates ({points[updates]['env_steps']} env steps): "
             f"RC {figures['RC']:.2f} CR {figures['CR']:.2f}",
@@ -106,6 +118,17 @@ def evaluate_checkpoints(
             cache_path, {"eval": settings, "points": sorted(points.values(), key=lambda p: p["updates"])}
         )
     return sorted(points.values(), key=lambda p: p["updates"])
+
+
+def point_figures(results: list[EpisodeResult]) -> dict[str, Any]:
+    """One traffic kind's figures of a policy: RC, CR, AS, the share of routes completed, the ends."""
+    figures = cell_metrics(results)
+    ends = _count(r.end_reason for r in results)
+    return {
+        **{m: figures[m] for m in CURVE_METRICS},
+        "arrived": ends.get("arrived", 0) / len(results),
+        "end_reasons": ends,
+    }
 
 
 def _count(values) -> dict[str, int]:
@@ -136,7 +159,7 @@ def learning_curve(
     panels = (
         ("episode.return", None, "episode return"),
         ("episode.route_completion", "RC", "route completion"),
-        ("crash_rate.normal", "CR", "crash rate (normal traffic)"),
+        ("crash_rate.normal", "CR", "crash rate"),
     )
     for ax, (train_key, eval_key, label) in zip(axes, panels, strict=True):
         rows = [r for r in metrics if train_key in r]
@@ -153,8 +176,17 @@ def learning_curve(
                 [p[eval_key] for p in points],
                 "o-",
                 color="C3",
-                label="evaluation (fixed routes, deterministic)",
+                label="evaluation, normal traffic (fixed routes, deterministic)",
             )
+            hard = [p for p in points if "challenging" in p]
+            if hard:
+                ax.plot(
+                    [p["env_steps"] for p in hard],
+                    [p["challenging"][eval_key] for p in hard],
+                    "s--",
+                    color="C1",
+                    label="evaluation, challenging traffic",
+                )
             goal = RC_GOAL if eval_key == "RC" else CR_GOAL
             ax.axhline(goal, color="grey", linestyle="--", linewidth=1, label=f"goal {goal}")
             ax.set_ylim(-0.02, 1.02)
@@ -188,6 +220,8 @@ def report(
         "",
         "![learning curve](learning_curve.png)",
         "",
+        "Normal traffic:",
+        "",
         "| policy | env steps | updates | RC | CR | AS [km/h] | meets the goal | episode ends |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -198,6 +232,23 @@ def report(
             + ", ".join(f"{k} {v}" for k, v in p["end_reasons"].items())
             + " |"
         )
+    hard = [p for p in [*points, final] if "challenging" in p]
+    if hard:
+        lines += [
+            "",
+            "Challenging traffic, the same routes:",
+            "",
+            "| policy | env steps | updates | RC | CR | AS [km/h] | episode ends |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for p in hard:
+            c = p["challenging"]
+            lines.append(
+                f"| {p.get('label', 'checkpoint')} | {p['env_steps']} | {p['updates']} | {c['RC']:.2f} "
+                f"| {c['CR']:.2f} | {c['AS']:.1f} | "
+                + ", ".join(f"{k} {v}" for k, v in c["end_reasons"].items())
+                + " |"
+            )
     lines += [
         "",
         (
@@ -232,6 +283,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--map", default="town-a", help="the evaluation town (the training town)")
     parser.add_argument("--out", default="reports/learning", help="where <run>/ is written")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--traffic",
+        default="normal",
+        help="checkpoints' traffic kinds: normal, or normal,challenging (the final policy gets both)",
+    )
     args = parser.parse_args(argv)
     run = Path(args.run)
     if not ended(run):
@@ -253,20 +309,26 @@ def main(argv: list[str] | None = None) -> int:
         PlannedRun(settings.get("config") or "default", int(settings.get("seed", 0)), run.name),
         args.map,
     )
-    points = evaluate_checkpoints(run, art, args.map, args.episodes, args.every, args.workers)
+    traffic = tuple(t for t in args.traffic.split(",") if t)
+    try:
+        points = evaluate_checkpoints(run, art, args.map, args.episodes, args.every, args.workers, traffic)
+    except ValueError as err:
+        print(f"make learning: TRAFFIC={args.traffic}: {err}", file=sys.stderr)
+        return 2
     eval_config = eval_settings([args.map], args.episodes, None)
     if not evaluated(art, eval_config):
         evaluate_run(art, eval_config, args.workers)
     final_results = json.loads((art / "eval" / "results.json").read_text())["episodes"]
-    normal = [r for r in final_results if r["traffic"] == "normal"]
-    figures = cell_metrics([EpisodeResult(**r) for r in normal])
+    by_kind = {
+        k: point_figures([EpisodeResult(**r) for r in final_results if r["traffic"] == k]) for k in traffic
+    }
     summary = json.loads((art / "summary.json").read_text())
     final = {
         "label": "final (policy.bin)",
         "env_steps": summary.get("env_steps", 0),
         "updates": summary.get("updates", 0),
-        **{m: figures[m] for m in CURVE_METRICS},
-        "end_reasons": _count(r["end_reason"] for r in normal),
+        **by_kind["normal"],
+        **({"challenging": by_kind["challenging"]} if "challenging" in by_kind else {}),
     }
     metrics = read_metrics(art / "metrics.jsonl")
     learning_curve(

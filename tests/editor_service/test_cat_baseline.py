@@ -32,6 +32,16 @@ def test_the_cat_config_runs_the_resample_backend_with_the_lqr_only():
     assert cat_stages() == PostprocessStages(bspline=False, fusion=False, lqr=True)
 
 
+def test_cat_x2_is_cat_at_vilta_x2s_ratio_and_nothing_else_differs():
+    cat, cat_x2, vilta_x2 = (load_run_config(n) for n in ("cat", "cat-x2", "vilta-x2"))
+    assert cat_x2.scheduler["ratio"] == vilta_x2.scheduler["ratio"] == 2
+    assert cat.scheduler["ratio"] == 8
+    assert (cat_x2.env, cat_x2.editor, cat_x2.learner) == (cat.env, cat.editor, cat.learner)
+    assert {k: v for k, v in cat_x2.scheduler.items() if k != "ratio"} == {
+        k: v for k, v in cat.scheduler.items() if k != "ratio"
+    }
+
+
 @pytest.mark.parametrize(("relative_mode", "maneuver"), MANEUVERS)
 @pytest.mark.parametrize("speed", [2.0, 6.0, 12.0])
 def test_the_pick_is_driven_within_the_limits_and_close_to_itself(relative_mode, maneuver, speed):

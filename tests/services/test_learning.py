@@ -90,3 +90,28 @@ def test_an_unfinished_run_is_refused_with_what_to_do(tmp_path: Path, capsys) ->
     (tmp_path / "run").mkdir()
     assert learning.main(["--run", str(tmp_path / "run")]) == 2
     assert "make train RESUME=" in capsys.readouterr().err
+
+
+def test_checkpoints_in_both_traffic_kinds_for_the_budget_study(tmp_path: Path) -> None:
+    run, out = tmp_path / "runs" / "sac-s0", tmp_path / "reports"
+    _fake_run(run)
+    argv = ["--run", str(run), "--every", "200", "--episodes", "1", "--workers", "1", "--out", str(out)]
+    assert learning.main([*argv, "--traffic", "normal,challenging"]) == 0
+    art = out / "sac-s0"
+    cache = json.loads((art / "checkpoints.json").read_text())
+    assert cache["eval"]["traffic"] == ["normal", "challenging"]
+    (point,) = cache["points"]
+    for figures in (point, point["challenging"]):
+        assert sum(figures["end_reasons"].values()) == 1
+        assert figures["arrived"] == figures["end_reasons"].get("arrived", 0)
+    readme = (art / "README.md").read_text()
+    assert "Challenging traffic, the same routes:" in readme
+    assert "| final (policy.bin) | 300 | 250 |" in readme.split("Challenging traffic")[1]
+
+
+def test_checkpoint_traffic_must_include_normal(tmp_path: Path, capsys) -> None:
+    run = tmp_path / "runs" / "sac-s0"
+    _fake_run(run)
+    argv = ["--run", str(run), "--episodes", "1", "--out", str(tmp_path / "r"), "--traffic", "challenging"]
+    assert learning.main(argv) == 2
+    assert "'normal', optionally with 'challenging'" in capsys.readouterr().err

@@ -1,0 +1,99 @@
+"""The campaign's decision rules, in code, as docs/experiments.md writes them down before the runs.
+
+>>> campaign_budget(points, spread)                # the budget B from the budget study's checkpoints
+>>> more_seeds_needed(vilta_x2_totals, cat_x2_totals)   # the sequential rule after 3 seeds
+
+Neither reads a result to pick its own thresholds: the thresholds are constants here, committed
+before the runs they decide.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+BUDGET_FLOOR = 200_000
+"""The smallest campaign budget [env steps], whatever the curves show."""
+BUDGET_CEILING = 300_000
+"""The budget study's length: B where nothing has flattened by then."""
+FLAT_MEASURES = ("RC", "arrived", "AS")
+"""`sac`'s town-a normal-traffic measures that must stop improving: route completion, the share of
+routes completed (arrivals), mean speed [km/h]."""
+SEQUENTIAL_SPREADS = 2.0
+"""Under this many spreads apart on Total challenging CR after 3 seeds, a pair gets seeds 3 and 4."""
+SEQUENTIAL_FIRST_SEEDS = 3
+SEQUENTIAL_MORE_SEEDS = 2
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """One evaluated checkpoint of the budget study's `sac` run (town-a, normal traffic)."""
+
+    env_steps: int
+    figures: Mapping[str, float]
+    """At least :data:`FLAT_MEASURES`."""
+
+
+def campaign_budget(points: Sequence[Checkpoint], spread: Mapping[str, float]) -> tuple[int, str]:
+    """B: the smallest checkpoint budget >= :data:`BUDGET_FLOOR` after which no later checkpoint
+    improves any of :data:`FLAT_MEASURES` by more than ``spread`` (the 100k campaign's `sac` seed sd
+    of that measure); :data:`BUDGET_CEILING` where none does. Returns B and the reason in words."""
+    missing = [m for m in FLAT_MEASURES if m not in spread]
+    if missing:
+        raise ValueError(f"spread lacks {', '.join(missing)}: it needs one value per {FLAT_MEASURES}")
+    ordered = sorted(points, key=lambda p: p.env_steps)
+    for i, at in enumerate(ordered):
+        if at.env_steps < BUDGET_FLOOR or at.env_steps >= BUDGET_CEILING:
+            continue
+        later = ordered[i + 1 :]
+        if not later:
+            break
+        gains = {m: max(p.figures[m] for p in later) - at.figures[m] for m in FLAT_MEASURES}
+        if all(gains[m] <= spread[m] for m in FLAT_MEASURES):
+            gained = ", ".join(f"{m} +{max(0.0, g):.2f} <= {spread[m]:.2f}" for m, g in gains.items())
+            return at.env_steps, (
+                f"flat from {at.env_steps:,} env steps: no later checkpoint improved beyond the "
+                f"seed spread ({gained})"
+            )
+    return BUDGET_CEILING, f"nothing flattened before {BUDGET_CEILING:,} env steps: B = {BUDGET_CEILING:,}"
+
+
+@dataclass(frozen=True)
+class SequentialDecision:
+    """The sequential rule's answer for one pair of configurations."""
+
+    delta: float
+    """Mean Total challenging CR of the first minus the second."""
+    spread: float
+    """sqrt(std_a^2 + std_b^2) over seeds, ddof 0 (the reports' spread)."""
+    more_seeds: bool
+    reason: str
+
+    @property
+    def ratio(self) -> float:
+        return abs(self.delta) / self.spread if self.spread > 0 else math.inf if self.delta else 0.0
+
+
+def more_seeds_needed(a: Sequence[float], b: Sequence[float]) -> SequentialDecision:
+    """After :data:`SEQUENTIAL_FIRST_SEEDS` seeds each (``a``, ``b``: per-seed Total challenging CR),
+    whether both configurations get :data:`SEQUENTIAL_MORE_SEEDS` more: where they differ by under
+    :data:`SEQUENTIAL_SPREADS` spreads. With more seeds than the first three the rule has been
+    applied already and asks for none."""
+    if len(a) < SEQUENTIAL_FIRST_SEEDS or len(b) < SEQUENTIAL_FIRST_SEEDS:
+        raise ValueError(
+            f"the sequential rule reads {SEQUENTIAL_FIRST_SEEDS} seeds of each configuration; "
+            f"got {len(a)} and {len(b)}"
+        )
+    delta = float(np.mean(a) - np.mean(b))
+    spread = math.hypot(float(np.std(a)), float(np.std(b)))
+    ratio = abs(delta) / spread if spread > 0 else math.inf if delta else 0.0
+    if len(a) > SEQUENTIAL_FIRST_SEEDS or len(b) > SEQUENTIAL_FIRST_SEEDS:
+        return SequentialDecision(delta, spread, False, f"{ratio:.2f} spreads after the added seeds: final")
+    if ratio < SEQUENTIAL_SPREADS:
+        return SequentialDecision(
+            delta, spread, True, f"{ratio:.2f} < {SEQUENTIAL_SPREADS:g} spreads: train seeds 3 and 4 of both"
+        )
+    return SequentialDecision(delta, spread, False, f"{ratio:.2f} >= {SEQUENTIAL_SPREADS:g} spreads: decided")

@@ -1,0 +1,72 @@
+"""The campaign's rules decide as docs/experiments.md writes them: the budget B from the budget
+study's checkpoints, and the sequential rule's extra seeds."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.campaign_rules import (
+    BUDGET_CEILING,
+    Checkpoint,
+    campaign_budget,
+    more_seeds_needed,
+)
+
+SPREAD = {"RC": 0.05, "arrived": 0.1, "AS": 1.0}
+
+
+def _curve(*values: tuple[float, float, float]) -> list[Checkpoint]:
+    return [
+        Checkpoint(50_000 * (i + 1), {"RC": rc, "arrived": arr, "AS": speed})
+        for i, (rc, arr, speed) in enumerate(values)
+    ]
+
+
+def test_the_budget_is_the_first_flat_checkpoint_from_200k() -> None:
+    # still rising to 150k, flat (within the spread) from 200k on
+    points = _curve(
+        (0.4, 0.2, 6), (0.6, 0.4, 10), (0.8, 0.6, 14), (0.85, 0.7, 15), (0.88, 0.75, 15.5), (0.86, 0.7, 15.8)
+    )
+    budget, why = campaign_budget(points, SPREAD)
+    assert budget == 200_000
+    assert "flat from 200,000" in why
+
+
+def test_flat_before_200k_still_gives_200k() -> None:
+    points = _curve(*[(0.9, 0.8, 15)] * 6)
+    assert campaign_budget(points, SPREAD)[0] == 200_000
+
+
+def test_a_later_gain_beyond_the_spread_moves_the_budget_on() -> None:
+    # 200k is not flat: speed gains 3 km/h by 300k; 250k is flat against 300k
+    points = _curve(
+        (0.4, 0.2, 6), (0.6, 0.4, 10), (0.8, 0.6, 12), (0.85, 0.7, 13), (0.86, 0.7, 15.5), (0.87, 0.72, 16)
+    )
+    assert campaign_budget(points, SPREAD)[0] == 250_000
+
+
+def test_nothing_flat_by_300k_gives_300k_and_says_so() -> None:
+    points = _curve((0.1, 0, 2), (0.2, 0.1, 4), (0.3, 0.2, 6), (0.4, 0.3, 8), (0.5, 0.4, 10), (0.6, 0.5, 12))
+    budget, why = campaign_budget(points, SPREAD)
+    assert budget == BUDGET_CEILING
+    assert "nothing flattened" in why
+
+
+def test_the_budget_rule_needs_every_measures_spread() -> None:
+    with pytest.raises(ValueError, match="arrived"):
+        campaign_budget(_curve((0.5, 0.5, 10)), {"RC": 0.1, "AS": 1.0})
+
+
+def test_close_pairs_get_two_more_seeds_and_clear_ones_do_not() -> None:
+    close = more_seeds_needed([1.0, 1.2, 0.9], [1.1, 1.0, 1.3])
+    assert close.more_seeds and close.ratio < 2
+    clear = more_seeds_needed([0.6, 0.65, 0.7], [1.2, 1.25, 1.3])
+    assert not clear.more_seeds and clear.ratio >= 2
+    assert clear.delta == pytest.approx(-0.6)
+
+
+def test_the_sequential_rule_applies_once_and_needs_three_seeds() -> None:
+    after = more_seeds_needed([1.0, 1.2, 0.9, 1.1, 1.0], [1.1, 1.0, 1.3, 1.2, 1.0])
+    assert not after.more_seeds and "final" in after.reason
+    with pytest.raises(ValueError, match="3 seeds"):
+        more_seeds_needed([1.0, 1.1], [1.0, 1.2])
