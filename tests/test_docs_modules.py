@@ -1,0 +1,56 @@
+"""Every module of the rooms has its line in docs/architecture.md's room tables ("Every module,
+room by room"): a row whose first cell is the module's path (a package's ``__init__.py`` is its
+folder, ``actors/town/``)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
+ROOMS = ("proto", "actors", "editor_service", "learner", "services", "benchmarks")
+ROW = re.compile(r"^\|\s*`([^`]+)`\s*\|", re.MULTILINE)
+
+
+def module_names(root: Path) -> list[str]:
+    """The name each module of the rooms goes by in the tables: its path, or its folder's for an
+    ``__init__.py``."""
+    names = []
+    for room in ROOMS:
+        for path in sorted((root / room).rglob("*.py")):
+            relative = path.relative_to(root)
+            if "__pycache__" in relative.parts:
+                continue
+            names.append(
+                f"{relative.parent.as_posix()}/" if path.name == "__init__.py" else relative.as_posix()
+            )
+    return names
+
+
+def rows_of(page: str) -> set[str]:
+    """The first cells of the table rows of the section "The rooms" (up to the next ``## ``)."""
+    start = page.index("\n## The rooms\n")
+    end = page.find("\n## ", start + 1)
+    return set(ROW.findall(page[start : end if end != -1 else None]))
+
+
+def unnamed_modules(root: Path, page: str) -> list[str]:
+    return [name for name in module_names(root) if name not in rows_of(page)]
+
+
+def test_every_module_of_the_rooms_has_its_line() -> None:
+    missing = unnamed_modules(ROOT, ARCHITECTURE.read_text(encoding="utf-8"))
+    assert missing == [], f"docs/architecture.md, 'Every module, room by room', lacks a row for: {missing}"
+
+
+def test_a_new_module_without_a_line_is_found(tmp_path: Path) -> None:
+    (tmp_path / "proto" / "sub").mkdir(parents=True)
+    for name in ("__init__.py", "named.py", "sub/__init__.py", "sub/new.py"):
+        (tmp_path / "proto" / name).write_text("")
+    page = (
+        "# Architecture\n\n## The rooms\n\n| module | what |\n|---|---|\n"
+        "| `proto/` | contracts |\n| `proto/named.py` | named |\n| `proto/sub/` | a package |\n\n"
+        "## Next\n\n| `proto/sub/new.py` | named outside the rooms' section: does not count |\n"
+    )
+    assert unnamed_modules(tmp_path, page) == ["proto/sub/new.py"]
