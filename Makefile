@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test browser lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test
+.PHONY: setup test browser lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test vlm-check
 
 setup: $(STAMP)
 
@@ -45,6 +45,12 @@ inspect: setup
 
 analyze: setup
 	$(PY) -m services.analyze --n $(or $(N),100) --backend $(or $(BACKEND),scripted)
+
+# One recorded scene through the configured VLM backend, before a long training (docs/vlm.md): exits
+# non-zero, with the reason, when the VLM is unreachable or answers badly.
+vlm-check: setup
+	$(PY) -m services.vlm_check $(if $(BACKEND),--backend $(BACKEND)) $(if $(SCENE),--scene $(SCENE)) \
+		$(if $(OUT),--out $(OUT))
 
 # The run's knobs. Unset ones stay unset, so a named CONFIG (configs/<name>.yaml) can supply them;
 # the services' own defaults apply last (RATIO 8, OBS vector, BACKEND scripted, ACTORS 2, ...).

@@ -92,14 +92,17 @@ def server_retry_delay(response: httpx.Response, body: Any) -> float | None:
 
 
 def error_message(body: Any, fallback: str) -> str:
-    """``error.message`` (with ``error.status`` / ``error.type``) from a Gemini or OpenAI error body."""
+    """``error.message`` (with ``error.status`` / ``error.type``) from a Gemini or OpenAI error body, or
+    ``message`` (with ``type``) from a flat ``{"object": "error", ...}`` one (vLLM before 0.10)."""
     error = body.get("error") if isinstance(body, dict) else None
+    if isinstance(error, str):
+        return error
+    if error is None and isinstance(body, dict) and body.get("object") == "error":
+        error = body  # vLLM before 0.10 sends the error's fields flat
     if isinstance(error, dict):
         kind = error.get("status") or error.get("type") or error.get("code")
         message = str(error.get("message", "")).strip() or fallback
         return f"{kind}: {message}" if kind else message
-    if isinstance(error, str):
-        return error
     return fallback
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -143,12 +144,16 @@ class _Server(ThreadingHTTPServer):
 
 
 class FakeVlmServer:
-    """Serves ``replies`` in order on 127.0.0.1 (random port); ``calls`` records what arrived."""
+    """Serves ``replies`` in order on 127.0.0.1 (random port); ``calls`` records what arrived.
 
-    def __init__(self, replies: list[Reply]) -> None:
+    ``replies`` may instead be a function of the call, for a stand-in that answers what it is asked
+    (``tests.editor_service.vlm_dialects``)."""
+
+    def __init__(self, replies: list[Reply] | Callable[[Call], Reply]) -> None:
         if not replies:
             raise ValueError("give at least one reply")
-        self.replies = list(replies)
+        self.respond = replies if callable(replies) else None
+        self.replies = [] if callable(replies) else list(replies)
         self.calls: list[Call] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -167,14 +172,15 @@ class FakeVlmServer:
                     body = json.loads(raw)
                 except ValueError:
                     body = raw
+                headers = {k.lower(): v for k, v in self.headers.items()}
+                call = Call(self.path, headers, body, time.monotonic())
                 with outer._lock:
                     index = len(outer.calls)
-                    outer.calls.append(
-                        Call(
-                            self.path, {k.lower(): v for k, v in self.headers.items()}, body, time.monotonic()
-                        )
-                    )
-                    reply = outer.replies[min(index, len(outer.replies) - 1)]
+                    outer.calls.append(call)
+                    if outer.respond is None:
+                        reply = outer.replies[min(index, len(outer.replies) - 1)]
+                if outer.respond is not None:
+                    reply = outer.respond(call)
                 if reply.delay_s and outer._stop.wait(reply.delay_s):
                     return
                 payload = reply.body
