@@ -77,6 +77,7 @@ experiment: setup
 	$(PY) -m services.experiment --configs $(or $(CONFIGS),sac$(comma)vilta) --seeds $(or $(SEEDS),1) \
 		$(if $(STEPS),--steps $(STEPS)) $(if $(LEARNING_STARTS),--learning-starts $(LEARNING_STARTS)) \
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(MAPS),--maps $(MAPS)) $(if $(NAME),--name $(NAME)) \
+		$(if $(CHECKPOINT_EVERY),--checkpoint-every $(CHECKPOINT_EVERY)) $(if $(ANALYZE),--analyze $(ANALYZE)) \
 		$(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only)
 
 # The project's committed experiments, in the order they are worth having (docs/experiments.md): one

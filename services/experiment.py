@@ -42,6 +42,7 @@ import numpy as np
 from proto.logs import setup_logging
 from proto.runconfig import available_configs, load_run_config
 from proto.source import source_commit
+from services.checkpoints import checkpoint_curves, evaluate_checkpoints, read_metrics
 from services.evalnoise import noise_markdown, noise_rows
 from services.evaluate import eval_settings, evaluate, read_results, write_results
 from services.metrics_table import (
@@ -52,6 +53,7 @@ from services.metrics_table import (
     ablation_markdown,
     table,
 )
+from services.threat_summary import analyze_once, threat_markdown
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_STEPS = 1_000_000
@@ -670,7 +672,23 @@ def build_report(
             "",
             noise_markdown(noise_rows(results)),
         ]
+        if (out / "analyze").is_dir():
+            lines += ["## The adversary it trained against", "", threat_markdown(out / "analyze")]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]
+        points = {
+            c: [json.loads((p / "checkpoints.json").read_text())["points"] for p in paths]
+            for c, paths in by_config.items()
+            if paths and all((p / "checkpoints.json").is_file() for p in paths)
+        }
+        if points:
+            ckpt = checkpoint_curves(points, out / "checkpoint_curves.png")
+            lines += [
+                f"Evaluation of the runs' checkpoints on {train_map}'s fixed routes, both kinds of "
+                "traffic (mean over seeds at each checkpoint; `checkpoints.json` of each run):",
+                "",
+                f"![checkpoint curves]({name}/{ckpt.name})",
+                "",
+            ]
         lines += training_end({c: p for c, p in by_config.items() if p})
         reference_runs = [r for r in done if r.config == ABLATION_REFERENCE]
         yardstick = (
@@ -690,11 +708,6 @@ def build_report(
     report.parent.mkdir(parents=True, exist_ok=True)
     report.write_text("\n".join(lines).rstrip() + "\n")
     return report
-
-
-def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """A run's ``metrics.jsonl``: one dict per row the learner wrote."""
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 RESTART_GAP_S = 300.0
@@ -827,6 +840,21 @@ def main(argv: list[str] | None = None) -> int:
         help="evaluation episode time limit [s] (default: the env's, 120; env EVAL_DURATION)",
     )
     parser.add_argument("--eval-workers", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        help="after training, evaluate the run's checkpoints about every N updates (0: none)",
+    )
+    parser.add_argument(
+        "--analyze",
+        type=int,
+        default=0,
+        help="first, `make analyze N=<this>` at this commit into <name>/analyze/ (0: none)",
+    )
+    parser.add_argument(
+        "--checkpoint-episodes", type=int, default=20, help="checkpoint evaluation routes (training map)"
+    )
     # Environment defaults, so that `make experiment` (which passes neither flag) can be pointed
     # elsewhere too: RUNS_DIR as for `make train`, REPORTS_DIR for the report.
     parser.add_argument("--runs-dir", default=os.environ.get("RUNS_DIR") or "runs")
@@ -849,6 +877,8 @@ def main(argv: list[str] | None = None) -> int:
     settings = eval_settings(args.maps_list, args.episodes, args.eval_duration)
     failed = 0
     train_map = args.train_maps.split(",")[0]
+    if args.analyze and not args.report_only:
+        analyze_once(report_dir / name / "analyze", args.analyze)
     for run in planned:
         work, art = runs_dir / run.name, report_dir / name / "runs" / run.name
         changed = False
@@ -878,6 +908,17 @@ def main(argv: list[str] | None = None) -> int:
                     break
             collect(work, art, run, args.train_maps)
             changed = True
+        if args.checkpoint_every and not args.report_only and (work / "checkpoints").is_dir():
+            # while the training folder (not committed) is here: its checkpoints' curve, both kinds
+            evaluate_checkpoints(
+                work,
+                art,
+                train_map,
+                args.checkpoint_episodes,
+                args.checkpoint_every,
+                args.eval_workers,
+                ("normal", "challenging"),
+            )
         if not evaluated(art, settings):
             if args.report_only:
                 print(f"experiment {name}: {run.name} has no evaluation with these settings", flush=True)

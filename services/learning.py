@@ -21,15 +21,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
-import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from proto.logs import setup_logging
-from services.evaluate import eval_settings, evaluate_models, load_model
+from services.checkpoints import evaluate_checkpoints, point_figures, read_metrics
+from services.evaluate import eval_settings
 from services.experiment import (
     PlannedRun,
     collect,
@@ -37,109 +35,14 @@ from services.experiment import (
     evaluate_run,
     evaluated,
     hardware,
-    read_metrics,
     training_wall,
 )
-from services.metrics_table import EpisodeResult, cell_metrics
+from services.metrics_table import EpisodeResult
 
 RC_GOAL = 0.8
 """Route completion a driving policy reaches (the learning issue's goal)."""
 CR_GOAL = 0.2
 """Crash rate a driving policy stays under."""
-CURVE_METRICS = ("RC", "CR", "AS")
-CHECKPOINT = re.compile(r"policy-(\d+)\.bin$")
-
-
-def checkpoint_files(run: Path, every: int) -> list[tuple[int, Path]]:
-    """``(updates, file)`` of the first checkpoint at or past each multiple of ``every`` updates."""
-    found = sorted(
-        (int(m.group(1)), p)
-        for p in (run / "checkpoints").glob("policy-*.bin")
-        if (m := CHECKPOINT.search(p.name))
-    )
-    chosen: list[tuple[int, Path]] = []
-    target = every
-    for updates, path in found:
-        if updates >= target:
-            chosen.append((updates, path))
-            target = (updates // every + 1) * every
-    return chosen
-
-
-def env_steps_at(metrics: list[dict[str, Any]], updates: int) -> int:
-    """The env steps the learner had ingested when it reached ``updates`` (first metrics row past it)."""
-    for row in metrics:
-        if row.get("updates", 0) >= updates:
-            return int(row["env_steps"])
-    return int(metrics[-1]["env_steps"]) if metrics else 0
-
-
-def evaluate_checkpoints(
-    run: Path,
-    art: Path,
-    map_name: str,
-    episodes: int,
-    every: int,
-    workers: int,
-    traffic: tuple[str, ...] = ("normal",),
-) -> list[dict[str, Any]]:
-    """Each chosen checkpoint's figures, reusing ``checkpoints.json`` where it applies.
-
-    The normal-traffic figures sit at the top of a point (``RC``, ``CR``, ``AS``, ``arrived``); with
-    challenging traffic in ``traffic`` too, its figures sit under ``point["challenging"]``."""
-    if "normal" not in traffic or not set(traffic) <= {"normal", "challenging"}:
-        raise ValueError(f"checkpoint traffic {traffic}: 'normal', optionally with 'challenging'")
-    settings = eval_settings([map_name], episodes, None) | {"traffic": list(traffic)}
-    cache_path = art / "checkpoints.json"
-    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
-    points = {p["updates"]: p for p in cache.get("points", [])} if cache.get("eval") == settings else {}
-    metrics = read_metrics(art / "metrics.jsonl")
-    base = load_model(art)
-    todo = [(u, p) for u, p in checkpoint_files(run, every) if u not in points]
-    for updates, path in todo:
-        start = time.monotonic()
-        model = replace(base, name=f"{base.name}@{updates}", weights=path.read_bytes())
-        results = evaluate_models([model], [map_name], episodes, workers=workers, traffic_kinds=traffic)
-        by_kind = {k: point_figures([r for r in results if r.traffic == k]) for k in traffic}
-        points[updates] = {
-            "updates": updates,
-            "env_steps": env_steps_at(metrics, updates),
-            **by_kind["normal"],
-            **({"challenging": by_kind["challenging"]} if "challenging" in by_kind else {}),
-            "wall_s": round(time.monotonic() - start, 1),
-        }
-        figures = by_kind["normal"]
-        print(
-            f"learning: checkpoint {updates} updates ({points[updates]['env_steps']} env steps): "
-            f"RC {figures['RC']:.2f} CR {figures['CR']:.2f}",
-            flush=True,
-        )
-        _write_json(
-            cache_path, {"eval": settings, "points": sorted(points.values(), key=lambda p: p["updates"])}
-        )
-    return sorted(points.values(), key=lambda p: p["updates"])
-
-
-def point_figures(results: list[EpisodeResult]) -> dict[str, Any]:
-    """One traffic kind's figures of a policy: RC, CR, AS, the share of routes completed, the ends."""
-    figures = cell_metrics(results)
-    ends = _count(r.end_reason for r in results)
-    return {
-        **{m: figures[m] for m in CURVE_METRICS},
-        "arrived": ends.get("arrived", 0) / len(results),
-        "end_reasons": ends,
-    }
-
-
-def _count(values) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for v in values:
-        out[str(v)] = out.get(str(v), 0) + 1
-    return dict(sorted(out.items()))
-
-
-def _write_json(path: Path, data: Any) -> None:
-    path.write_text(json.dumps(data, indent=2) + "\n")
 
 
 def drives(point: dict[str, Any]) -> bool:

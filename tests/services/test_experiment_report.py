@@ -255,3 +255,36 @@ def test_the_vlm_cost_is_estimated_per_configuration_without_cats_resampled_futu
     assert f"for the same 10 edit requests, {per_mtok:.4f} USD over these runs" in text
     assert f"`vilta-x2` about {per_mtok * 10:.2f} USD (10 edits per run of ~100,000 steps)" in text
     assert "| exp-x-cat-s0 |" in text and "— (no VLM: resample)" in text and "`cat` about" not in text
+
+
+def test_the_report_shows_the_evaluation_noise_and_the_checkpoint_curves(tmp_path: Path) -> None:
+    """A run with ``checkpoints.json`` (evaluated while its training folder was there) gets its
+    configuration's checkpoint curve; every report gets the evaluation-noise table of its Totals."""
+    from services.evaluate import eval_settings
+    from services.experiment import PlannedRun, build_report
+
+    settings = eval_settings(["town-a"], 4, None)
+    planned = [PlannedRun("sac", s, f"exp-study-sac-s{s}") for s in range(2)]
+    for seed, run in enumerate(planned):
+        art = tmp_path / "study" / "runs" / run.name
+        _collected_run(art, "sac", 100, seed + 1, settings)
+        points = [
+            {
+                "updates": u,
+                "env_steps": u + 50,
+                "RC": 0.1 * k,
+                "CR": 0.5,
+                "AS": 5.0,
+                "arrived": 0.0,
+                "challenging": {"RC": 0.05 * k, "CR": 0.6, "AS": 4.0, "arrived": 0.0},
+            }
+            for k, u in enumerate((100, 200), start=1)
+        ]
+        (art / "checkpoints.json").write_text(json.dumps({"eval": {}, "points": points}))
+    report = build_report("study", planned, tmp_path, settings).read_text()
+    assert "**Runs done: 2 of 2 planned**" in report
+    assert "## Evaluation noise against the seeds' spread (Total rows)" in report
+    assert "| Challenging | sac | CR | 2 | 4 |" in report
+    assert "](study/checkpoint_curves.png)" in report
+    png = tmp_path / "study" / "checkpoint_curves.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

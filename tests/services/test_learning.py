@@ -9,8 +9,9 @@ from pathlib import Path
 import torch
 
 from proto.policy import PolicyNet, PolicySpec, WeightsHeader, encode_weights
-from services import learning
-from services.learning import checkpoint_files, drives, env_steps_at
+from services import checkpoints, learning
+from services.checkpoints import checkpoint_files, env_steps_at
+from services.learning import drives
 
 
 def _touch(path: Path) -> Path:
@@ -81,7 +82,7 @@ def test_make_learning_evaluates_the_checkpoints_once(tmp_path: Path, monkeypatc
     assert "| final (policy.bin) | 300 | 250 |" in (art / "README.md").read_text()
 
     evaluated = []
-    monkeypatch.setattr(learning, "evaluate_models", lambda *a, **k: evaluated.append(a) or [])
+    monkeypatch.setattr(checkpoints, "evaluate_models", lambda *a, **k: evaluated.append(a) or [])
     assert learning.main(argv) == 0  # everything is there: nothing is evaluated again
     assert evaluated == []
 
