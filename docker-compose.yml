@@ -91,7 +91,11 @@ services:
       OPENAI_API_KEY:
       VILTA_OPENAI_URL:
       VILTA_API_TOKEN:
-      VILTA_EDIT_LOG: ${VILTA_EDIT_LOG:-${RUNS_DIR:-runs}/${RUN_ID:-local}/edits.jsonl}
+      # Empty = the run's own log, <RUNS_DIR>/<RUN_ID>/edits.jsonl; without RUN_ID the editor follows
+      # the run the learner names (its liveliness token, proto/runs.py).
+      VILTA_EDIT_LOG: ${VILTA_EDIT_LOG:-}
+      RUN_ID:
+      RUNS_DIR:
       ZENOH_CONNECT: tcp/router:${ZENOH_PORT:-7447}
       VILTA_EXIT_ON_STOP: "1"
     ports:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
@@ -29,7 +30,10 @@ from editor_service.store import EditStore
 from editor_service.zenoh_link import ZenohLink
 from proto.bus import QueryHandler
 from proto.edit import SCHEMA_VERSION
+from proto.runs import run_edit_log
 from proto.zenoh_session import ZenohSettings
+
+log = logging.getLogger(__name__)
 
 
 class BodyLimit:
@@ -102,6 +106,18 @@ def query_handler(state: EditorState) -> QueryHandler:
     return handle
 
 
+def follow_run(state: EditorState) -> Callable[[str], None]:
+    """``on_run`` for the Zenoh link: the edit log moves to the announced run's folder."""
+
+    def on_run(run_id: str) -> None:
+        path = run_edit_log(state.settings.runs_dir, run_id)
+        if path != state.store.log_path:
+            log.info("learner of run %s is alive: the edit log is %s", run_id, path)
+            state.store.log_to(path)
+
+    return on_run
+
+
 async def _validation_error(request: Request, error: Exception) -> JSONResponse:
     """FastAPI's 422, counted, and with the served versions named on a ``schema_version`` error."""
     assert isinstance(error, RequestValidationError)
@@ -133,7 +149,7 @@ def create_app(
             state = EditorState(
                 settings=settings,
                 backend=build_backend(settings, client),
-                store=EditStore(settings.keep_edits, settings.edit_log),
+                store=EditStore(settings.keep_edits, settings.fixed_edit_log, hold=settings.follows_run),
                 metrics=EditorMetrics(),
             )
             app.state.editor = state
@@ -144,6 +160,7 @@ def create_app(
                     editor_id=settings.editor_id,
                     loop=asyncio.get_running_loop(),
                     on_stop=shutdown if settings.exit_on_stop else None,
+                    on_run=follow_run(state) if settings.follows_run else None,
                 )
                 state.zenoh.start()
             try:

@@ -7,11 +7,12 @@ import socket
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import AliasChoices, Field, SecretStr
+from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from editor_service.backends import BackendName
 from proto.runconfig import apply_section, load_run_config
+from proto.runs import is_run_id, run_edit_log
 
 
 class EditorSettings(BaseSettings):
@@ -50,7 +51,14 @@ class EditorSettings(BaseSettings):
     """When set, ``/edit`` and ``/edits/*`` need ``Authorization: Bearer <token>``."""
     max_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, validation_alias="VILTA_MAX_BODY_BYTES")
     edit_log: Path | None = Field(None, validation_alias="VILTA_EDIT_LOG")
-    """A JSONL file: every edit (request, raw answer, response, timings)."""
+    """A JSONL file: every edit (request, raw answer, response, timings). Unset: the run's own log
+    (:meth:`fixed_edit_log`, :attr:`follows_run`)."""
+    run_id: str = Field("", validation_alias="RUN_ID")
+    """The run this editor serves: its edit log is ``<RUNS_DIR>/<RUN_ID>/edits.jsonl`` unless
+    ``VILTA_EDIT_LOG`` names one. Empty, with Zenoh on: the log follows the learner's run
+    (``proto.runs``), and the edits made before a learner is seen are held until then."""
+    runs_dir: Path = Field(Path("runs"), validation_alias="RUNS_DIR")
+    """Where runs live (the learner's ``RUNS_DIR``)."""
     keep_edits: int = Field(1000, ge=1, validation_alias=AliasChoices("VILTA_KEEP_EDITS", "keep_edits"))
     """How many recent edits ``GET /edits/{id}`` can show."""
     replay_log: Path | None = Field(None, validation_alias="VILTA_REPLAY_LOG")
@@ -79,12 +87,31 @@ class EditorSettings(BaseSettings):
     """A named run configuration (``configs/<name>.yaml``): its ``editor:`` section fills what the
     environment leaves unset (``make train CONFIG=cat`` runs the resample backend)."""
 
+    @field_validator("run_id")
+    @classmethod
+    def _one_folder(cls, value: str) -> str:
+        if value and not is_run_id(value):
+            raise ValueError(f"RUN_ID {value!r} must be one folder name: letters, digits, '_', '.', '-'")
+        return value
+
     @classmethod
     def load(cls) -> EditorSettings:
         """The environment over the named configuration's ``editor:`` section over the defaults."""
         base = cls()
         section = load_run_config(base.config).editor
         return apply_section(base, section, f"config {base.config!r} editor")  # type: ignore[return-value]
+
+    @property
+    def fixed_edit_log(self) -> Path | None:
+        """``VILTA_EDIT_LOG``, else the ``RUN_ID``'s log, else ``None`` (follow the learner, or none)."""
+        if self.edit_log is not None:
+            return self.edit_log
+        return run_edit_log(self.runs_dir, self.run_id) if self.run_id else None
+
+    @property
+    def follows_run(self) -> bool:
+        """Whether the edit log waits for the learner's run id (no log named, no ``RUN_ID``, Zenoh on)."""
+        return self.fixed_edit_log is None and self.zenoh
 
     @property
     def prices(self) -> dict[str, float] | None:

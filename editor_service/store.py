@@ -15,7 +15,7 @@ import json
 import pickle
 import threading
 import time
-from collections import Counter, OrderedDict
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,27 +73,34 @@ class EditStore:
         store.get(request_id)               # the StoredEdit, or None once it is older than ``keep``
         store.recent(50, status="fallback")  # the newest summaries first
         store.counts()                      # edits by status since the service started
-        store.log_to(Path("runs/<id>/edits.jsonl"))  # the following edits go to that log
+        store.log_to(Path("runs/<id>/edits.jsonl"))  # the held and the following edits go there
 
     Edits are kept pickled: a thousand live request/response object trees made every full garbage
     collection of the service walk them all (p99 latency 60-90 ms instead of under 20 ms at 100
     edits/s); bytes are not traversed, and ``get`` is rare.
     """
 
-    def __init__(self, keep: int = 1000, log_path: Path | None = None) -> None:
+    def __init__(self, keep: int = 1000, log_path: Path | None = None, *, hold: bool = False) -> None:
+        """``hold``: with no log yet, keep the last ``keep`` log lines until :meth:`log_to` names one
+        (an editor waiting for the learner's run id)."""
         self.keep = keep
         self.log_path = log_path
         self._edits: OrderedDict[str, tuple[EditSummary, bytes]] = OrderedDict()
         self._counts: Counter[str] = Counter()
+        self._held: deque[str] | None = deque(maxlen=keep) if hold else None
         self._lock = threading.Lock()
         if log_path is not None:
             log_path.parent.mkdir(parents=True, exist_ok=True)
 
     def log_to(self, log_path: Path) -> None:
-        """Append the following edits to ``log_path`` (its folder is made)."""
+        """Append the following edits to ``log_path`` (its folder is made), the held ones first."""
         log_path.parent.mkdir(parents=True, exist_ok=True)
         with self._lock:
             self.log_path = log_path
+            if self._held:
+                with log_path.open("a", encoding="utf-8") as log:
+                    log.writelines(self._held)
+                self._held.clear()
 
     def add(self, request: EditRequest, outcome: EditOutcome, *, transport: str = "rest") -> None:
         summary = EditSummary.of(request, outcome, transport)
@@ -106,16 +113,21 @@ class EditStore:
             self._edits.move_to_end(request.request_id)
             while len(self._edits) > self.keep:
                 self._edits.popitem(last=False)
-            if self.log_path is not None:
-                record = {
-                    "time": time.time(),
-                    "transport": transport,
-                    "request": request.model_dump(mode="json"),
-                    "answer": outcome.answer.model_dump(mode="json") if outcome.answer else None,
-                    "response": outcome.response.model_dump(mode="json"),
-                }
-                with self.log_path.open("a", encoding="utf-8") as log:
-                    log.write(json.dumps(record) + "\n")
+            if self.log_path is None and self._held is None:
+                return
+            record = {
+                "time": summary.time,
+                "transport": transport,
+                "request": request.model_dump(mode="json"),
+                "answer": outcome.answer.model_dump(mode="json") if outcome.answer else None,
+                "response": outcome.response.model_dump(mode="json"),
+            }
+            line = json.dumps(record) + "\n"
+            if self.log_path is None:
+                self._held.append(line)  # type: ignore[union-attr]
+                return
+            with self.log_path.open("a", encoding="utf-8") as log:
+                log.write(line)
 
     def get(self, request_id: str) -> StoredEdit | None:
         with self._lock:

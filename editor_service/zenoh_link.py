@@ -13,7 +13,9 @@ queryable (declared complete: queriers pick one best-matching editor) and the to
     await link.close(drain_s=10)   # no new queries; in-flight ones get their replies; session closed
 
 With ``on_stop`` it also listens on ``vilta/control`` and calls it (on the loop) when a ``stop``
-comes: the learner's word that the run has finished.
+comes: the learner's word that the run has finished. With ``on_run`` it watches the learner's
+liveliness token (``proto.runs``, with history) and calls ``on_run(run_id)`` (on the loop) for
+each learner that appears: the run the edit log belongs to.
 
 ``handler(key, payload) -> bytes`` raises ``ValueError`` for a bad payload, which becomes an error
 reply with its message (``proto.bus.AsyncQueryable``).
@@ -34,6 +36,7 @@ import zenoh
 from proto.bus import AsyncQueryable, QueryHandler
 from proto.chunks import ControlMessage
 from proto.keys import CONTROL, EDIT_ALL, alive_key
+from proto.runs import LEARNER_ALIVE, run_id_of
 from proto.zenoh_session import ZenohSettings, open_session
 
 log = logging.getLogger(__name__)
@@ -66,10 +69,12 @@ class ZenohLink:
         loop: asyncio.AbstractEventLoop,
         retry_s: float = 2.0,
         on_stop: Callable[[], None] | None = None,
+        on_run: Callable[[str], None] | None = None,
     ) -> None:
         self.settings, self.handler, self.editor_id, self.retry_s = settings, handler, editor_id, retry_s
-        self.on_stop = on_stop
+        self.on_stop, self.on_run = on_stop, on_run
         self._control: zenoh.Subscriber | None = None
+        self._learners: zenoh.Subscriber | None = None
         self._loop = loop
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -114,6 +119,10 @@ class ZenohLink:
             token = session.liveliness().declare_token(alive_key("editor", self.editor_id))
             if self.on_stop is not None:
                 self._control = session.declare_subscriber(CONTROL, self._on_control)
+            if self.on_run is not None:
+                self._learners = session.liveliness().declare_subscriber(
+                    LEARNER_ALIVE, self._on_learner, history=True
+                )
         except Exception as err:
             with self._lock:
                 self._error = f"declaring the queryable failed: {type(err).__name__}: {err}"
@@ -132,6 +141,16 @@ class ZenohLink:
         if self.on_stop is not None and not self._stop.is_set():
             log.info("stop on %s (%s): shutting down", CONTROL, message.reason or "no reason given")
             self._loop.call_soon_threadsafe(self.on_stop)
+
+    def _on_learner(self, sample: zenoh.Sample) -> None:
+        """On Zenoh's thread: a learner's token that appears hands its run id to ``on_run``."""
+        if sample.kind != zenoh.SampleKind.PUT or self.on_run is None or self._stop.is_set():
+            return
+        run_id = run_id_of(str(sample.key_expr))
+        if run_id is None:
+            log.warning("a learner's token %s names no usable run id: the edit log stays", sample.key_expr)
+            return
+        self._loop.call_soon_threadsafe(self.on_run, run_id)
 
     def status(self) -> ZenohStatus:
         """Ready when the queryable is declared and, in client mode, a router is connected."""
@@ -169,7 +188,8 @@ class ZenohLink:
                 log.warning("%d Zenoh queries still being edited at shutdown", queryable.in_flight)
         if token is not None:
             token.undeclare()
-        if self._control is not None:
-            self._control.undeclare()
+        for subscriber in (self._control, self._learners):
+            if subscriber is not None:
+                subscriber.undeclare()
         if session is not None:
             await asyncio.to_thread(session.close)

@@ -172,6 +172,8 @@ class LearnerProcess:
         s, learner = self.settings, self.learner
         started = time.monotonic()
         closers = [
+            # The token's id is the run id: the run's announcement, which the editor's log follows
+            # (proto/runs.py).
             self.bus.declare_alive("learner", s.run_id),
             self.bus.subscribe(TRANSITIONS_ALL, lambda _key, payload: self.inbox.put(payload)),
             self.bus.subscribe(CONTROL, lambda _key, payload: self.control.put(payload)),
