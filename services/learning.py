@@ -31,10 +31,10 @@ from services.evaluate import eval_settings
 from services.experiment import (
     PlannedRun,
     collect,
-    ended,
     evaluate_run,
     evaluated,
     hardware,
+    has_end_files,
     training_wall,
 )
 from services.metrics_table import EpisodeResult
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     run = Path(args.run)
-    if not ended(run):
+    if not has_end_files(run):
         print(
             f"make learning: {run} is not a finished run (it needs summary.json and policy.bin); "
             f"finish it with `make train RESUME={run}`",

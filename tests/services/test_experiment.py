@@ -154,15 +154,15 @@ def test_make_experiment_trains_evaluates_reports_and_resumes(tmp_path: Path) ->
 
 def test_a_training_stopped_before_its_budget_is_not_finished(tmp_path: Path) -> None:
     """A run cut off by SIGTERM writes its summary and policy too; it is resumed, not collected."""
-    from services.experiment import ended, finished
+    from services.experiment import has_end_files, reached_budget
 
     run = tmp_path / "exp-x-vilta-s0"
     run.mkdir()
-    assert not ended(run) and not finished(run)
+    assert not has_end_files(run) and not reached_budget(run)
     (run / "policy.bin").write_bytes(b"weights")
     (run / "summary.json").write_text(json.dumps({"stop_reason": "SIGTERM", "env_steps": 10214}))
-    assert ended(run) and not finished(run)
+    assert has_end_files(run) and not reached_budget(run)
     (run / "summary.json").write_text(json.dumps({"stop_reason": "finished", "env_steps": 100115}))
-    assert finished(run)
+    assert reached_budget(run)
     (run / "summary.json").write_text(json.dumps({"stop_reason": "finished (drain incomplete)"}))
-    assert finished(run)
+    assert reached_budget(run)

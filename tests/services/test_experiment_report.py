@@ -11,20 +11,17 @@ import pytest
 
 from editor_service.prompt import build_prompt
 from services.evaluate import read_results, write_results
-from services.experiment import (
+from services.experiment.artefacts import (
     CHARS_PER_TOKEN,
     EXAMPLE_PRICES,
     GEMINI_IMAGE_TOKENS,
     RESTART_GAP_S,
-    differences,
-    differences_markdown,
     edit_log_digest,
     estimated_cost_usd,
-    seed_yardstick,
-    statement_skeleton,
-    training_end,
     training_wall,
 )
+from services.experiment.report import differences_markdown, statement_skeleton, training_end
+from services.experiment.stats import differences, seed_yardstick
 from services.metrics_table import table
 from tests.editor_service.test_backends import make_request
 from tests.editor_service.test_replay import record
@@ -98,7 +95,8 @@ def test_differences_compare_the_means_with_the_seeds_spread() -> None:
 
 
 def test_the_written_statement_is_flagged_when_runs_came_after_it(tmp_path: Path) -> None:
-    from services.experiment import STATEMENT, PlannedRun, written_statement
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import STATEMENT, written_statement
 
     a, b = PlannedRun("sac", 0, "exp-x-sac-s0"), PlannedRun("vilta-x2", 0, "exp-x-vilta-x2-s0")
     assert written_statement(tmp_path, [a]) == []  # none written: nothing shown
@@ -227,7 +225,8 @@ def test_the_vlm_cost_is_estimated_per_configuration_without_cats_resampled_futu
     """A VILTA run's scripted edits stand where the paper's VLM answers and are priced; CAT's
     resampled futures never go to a VLM and are left out; a 1M-step run is priced per configuration
     at its own edits per env step."""
-    from services.experiment import PlannedRun, runs_section
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import runs_section
 
     for name in ("VILTA_PRICE_INPUT_PER_MTOK", "VILTA_PRICE_OUTPUT_PER_MTOK"):
         monkeypatch.delenv(name, raising=False)
@@ -261,7 +260,8 @@ def test_the_report_shows_the_evaluation_noise_and_the_checkpoint_curves(tmp_pat
     """A run with ``checkpoints.json`` (evaluated while its training folder was there) gets its
     configuration's checkpoint curve; every report gets the evaluation-noise table of its Totals."""
     from services.evaluate import eval_settings
-    from services.experiment import PlannedRun, build_report
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import build_report
 
     settings = eval_settings(["town-a"], 4, None)
     planned = [PlannedRun("sac", s, f"exp-study-sac-s{s}") for s in range(2)]

@@ -1,0 +1,93 @@
+"""The statistics a report states: differences against the seeds' spread, one-seed yardsticks."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from services.experiment.artefacts import evaluated, load_artefacts
+from services.experiment.plan import PlannedRun, trained_as
+from services.metrics_table import (
+    TableRow,
+    table,
+)
+
+ABLATION_REFERENCE = "vilta-x2"
+"""The paper's ablation table varies one thing at a time from its main VILTA, x2."""
+
+
+def seed_yardstick(
+    report_dir: Path, config: str, steps: int | None, settings: dict[str, Any]
+) -> list[TableRow]:
+    """``config``'s table rows over every seed that an experiment under ``report_dir`` trained at
+    ``steps`` and evaluated with ``settings``, one run per seed (a reused copy counts once); none
+    where fewer than 2 seeds are there.
+
+    The ablations train one seed per configuration; the comparison holds three of ``vilta-x2``,
+    whose spread between seeds is what the ablations' one-seed differences are read against."""
+    by_seed: dict[int, Path] = {}
+    for art in sorted(report_dir.glob(f"*/runs/exp-*-{config}-s*")):
+        seed = art.name.rpartition("-s")[2]
+        fresh = seed.isdigit() and int(seed) not in by_seed
+        if fresh and trained_as(art, config, steps) and evaluated(art, settings):
+            by_seed[int(seed)] = art
+    if len(by_seed) < 2:
+        return []
+    runs = [(PlannedRun(config, seed, f"{config}-s{seed}"), art) for seed, art in sorted(by_seed.items())]
+    return table([e for run, art in runs for e in load_artefacts(art, run)])
+
+
+def differences(
+    rows: list[TableRow],
+    candidate: str,
+    baseline: str,
+    map_name: str,
+    metrics: tuple[str, ...],
+    yardstick: list[TableRow] | None = None,
+) -> list[dict[str, Any]]:
+    """Per traffic kind and metric: the two means, their difference, and the seeds' spread.
+
+    The spread is sqrt(std_a^2 + std_b^2) of the two rows' stds over seeds (the std of the
+    difference of two independent means of one seed each); ``ratio`` = |difference| / spread.
+    Where either row has one seed, the spread comes from ``yardstick`` if it is given: the
+    baseline's rows over its seeds in other experiments (``seed_yardstick``), sqrt(2) x its std,
+    the spread of a difference of two one-seed runs that vary between seeds as the baseline does."""
+    out = []
+    for traffic in ("challenging", "normal"):
+        pair = {r.model: r for r in rows if (r.map, r.traffic) == (map_name, traffic)}
+        if candidate not in pair or baseline not in pair:
+            continue
+        a, b = pair[candidate], pair[baseline]
+        runs = min(a.runs, b.runs)
+        yard = next(
+            (
+                r
+                for r in yardstick or []
+                if (r.map, r.traffic, r.model) == (map_name, traffic, baseline) and r.runs >= 2
+            ),
+            None,
+        )
+        for m in metrics:
+            delta = a.mean[m] - b.mean[m]
+            spread_seeds = runs
+            spread = math.hypot(a.std[m], b.std[m])
+            if runs < 2 and yard is not None:
+                spread_seeds, spread = yard.runs, math.sqrt(2.0) * yard.std[m]
+            out.append(
+                {
+                    "traffic": traffic,
+                    "metric": m,
+                    "candidate": a.mean[m],
+                    "baseline": b.mean[m],
+                    "delta": delta,
+                    "relative": delta / b.mean[m] if b.mean[m] else math.nan,
+                    "spread": spread,
+                    "ratio": abs(delta) / spread if spread > 0 else math.inf if delta else 0.0,
+                    "runs": runs,
+                    # the seeds the spread was measured over (the yardstick's where it stood in
+                    # for one-seed rows); under 2 there is no spread
+                    "spread_seeds": spread_seeds,
+                }
+            )
+    return out
