@@ -21,13 +21,12 @@ from editor_service.postprocess import (
     LQR_R,
     MOTION_LIMITS,
     MotionLimits,
-    _reference_profile,
-    _riccati_gains,
     bicycle_step,
     bspline_smooth,
     lqr_track,
     postprocess,
 )
+from editor_service.postprocess.lqr import _reference_profile, _riccati_gains
 from proto.edit import PostprocessStages, VehicleSpec, VehicleState
 
 FIELDS = ("x", "y", "heading", "speed", "steering", "acceleration")
