@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test browser lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test vlm-check
+.PHONY: setup test browser lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test vlm-check metadrive export
 
 setup: $(STAMP)
 
@@ -24,7 +24,7 @@ format: setup
 	$(PY) -m ruff format .
 	$(PY) -m ruff check --fix .
 
-test: lint browser
+test: lint browser metadrive
 	$(PY) -m pytest
 
 # The browser for the /ui test (tests/editor_service/test_ui.py): Debian's chromium, installed where
@@ -33,6 +33,22 @@ browser:
 	@command -v chromium >/dev/null || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
 		apt-get update -qq && apt-get install -y -qq chromium >/dev/null; } || \
 		echo "make: no chromium (and no root apt-get to install it): the /ui browser test will skip"
+
+# MetaDrive (pyproject's sd-check extra) in a virtualenv of its own, for the test that runs its
+# sanity_check on exported scenarios: in .venv its opencv-python would replace opencv-python-headless.
+# Where it cannot install, that test skips and says why.
+MD_VENV := .venv-metadrive
+metadrive: $(MD_VENV)/.installed
+
+$(MD_VENV)/.installed: pyproject.toml | setup
+	@$(PYTHON) -m venv $(MD_VENV) && if $(MD_VENV)/bin/pip install --quiet $$($(PY) -c "import tomllib; \
+		print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['sd-check'])"); \
+		then touch $@; else echo "make: MetaDrive did not install: the SD sanity_check test will skip"; fi
+
+# Every edited encounter of a run's edit log as ScenarioNet SD scenarios (<run>/export/sd/).
+export: setup
+	$(PY) -m services.export --run $(RUN) --format $(or $(FORMAT),sd) $(if $(OUT),--out $(OUT)) \
+		$(if $(MAP),--map $(MAP))
 
 bench: setup
 	$(PY) -m benchmarks
