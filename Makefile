@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test browser lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test vlm-check metadrive export
+.PHONY: setup test browser lint format bench train up eval experiment campaign learning render inspect analyze clean compose-test swarm-up vlm-check metadrive export
 
 setup: $(STAMP)
 
@@ -123,6 +123,13 @@ learning: setup
 # UID/GID exported (bash keeps UID unexported): the remote check runs with them, the one-host check
 # without, as a plain `docker compose up` does; both check that runs/ is written as the caller.
 # ONLY=stack or ONLY=remote runs one check.
+# Docker Swarm: the compose file rendered as a stack file (services/up/swarm.py, with
+# docker-compose.swarm.yml) and deployed; the actors scale with `docker service scale vilta_actor=N`
+# while the run trains, `docker stack rm vilta` ends it (docs/deploy.md, "Docker Swarm").
+swarm-up: setup
+	mkdir -p runs && $(PY) -m services.up.swarm -f docker-compose.yml -f docker-compose.swarm.yml -o runs/stack.yml
+	docker stack deploy -c runs/stack.yml $(or $(STACK),vilta)
+
 compose-test: setup
 	env UID=$$(id -u) GID=$$(id -g) $(PY) -m tests.compose $(if $(ONLY),--only $(ONLY))
 

@@ -3,6 +3,7 @@
     python -m tests.compose                 # build the image once, then both checks
     python -m tests.compose --only stack    # one host: docker-compose.yml (tests/compose/stack.py)
     python -m tests.compose --only remote   # two projects, remote actors (tests/compose/remote.py)
+    python -m tests.compose --only swarm    # a stack on a single-node swarm, actors scaled 1 -> 3 -> 1
 
 Build settings come from the environment as compose reads them (BASE_IMAGE, TORCH_INDEX_URL,
 PIP_FIND_LINKS, BUILD_NETWORK, DOCKER_BUILDKIT; on these machines ``eval "$(docker-engine.sh env)"``).
@@ -17,10 +18,10 @@ import json
 import sys
 import time
 
-from tests.compose import remote, stack
+from tests.compose import remote, stack, swarm
 from tests.compose.harness import CheckFailed, build_env, build_image, docker_answers, say
 
-CHECKS = {"stack": stack.run, "remote": remote.run}
+CHECKS = {"stack": stack.run, "remote": remote.run, "swarm": swarm.run}
 
 
 def main(argv: list[str] | None = None) -> int:
