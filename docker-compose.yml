@@ -126,7 +126,14 @@ services:
       SEED: ${SEED:-0}
       MAPS: ${MAPS:-}
       CONFIG: ${CONFIG:-}
+      # Learned threat selection's and the adaptive ratio's state, read back on RESUME.
+      SCHEDULER_STATE: ${SCHEDULER_STATE:-${RUNS_DIR:-runs}/${RUN_ID:-local}/scheduler.json}
+      RESUME:
       ZENOH_CONNECT: tcp/router:${ZENOH_PORT:-7447}
+    volumes:
+      - ./runs:/app/runs
+      # Read-only, for its owner only: as the editor's and the learner's (the state file is the user's).
+      - ./docker-compose.yml:/app/deploy/project-owner:ro
     depends_on:
       router:
         condition: service_started

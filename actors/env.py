@@ -290,6 +290,7 @@ class TownEnv(AbstractEnv):
                 if arrived
                 else "time_limit"
             )
+            self.adversary.finish()  # an encounter still under way is measured for its outcome
         info = self._info(obs, action)
         info["reward_terms"] = terms
         return obs, float(reward), terminated, truncated, info

@@ -42,9 +42,19 @@ from proto.bus import Bus
 from proto.chunks import ControlMessage, EpisodeSummary, TransitionChunk
 from proto.edit import EditRequest, EditResponse
 from proto.episode import EpisodeSpec
-from proto.keys import CONTROL, POLICY, SCHEDULE, drained_key, edit_key, stats_key, transitions_key
+from proto.keys import (
+    CONTROL,
+    POLICY,
+    SCHEDULE,
+    drained_key,
+    edit_key,
+    outcomes_key,
+    stats_key,
+    transitions_key,
+)
 from proto.policy import PolicyRunner, PolicySpec
 from proto.runconfig import load_run_config
+from proto.threats import EncounterOutcome, EpisodeOutcome
 
 log = logging.getLogger(__name__)
 
@@ -355,6 +365,7 @@ class Actor:
             if ended:
                 summary = self._episode_summary(slot, info)
                 self._count_episode(summary)
+                self._report_outcome(slot, info)
             self._emit(slot, terminated=terminated, truncated=truncated, summary=summary)
             if ended and next_episode:
                 self._begin_episode(slot)
@@ -410,6 +421,36 @@ class Actor:
             edits=edits,
             policy_version=min(slot.versions) if slot.versions else 0,
         )
+
+    def _report_outcome(self, slot: EnvSlot, info: dict) -> None:
+        """An ended episode's outcome to the scheduler, where its spec asks (learned threat
+        selection and the adaptive ratio, ``proto/threats.py``): route completion, crash, and each
+        measured encounter."""
+        if slot.episode is None or not slot.episode.report_outcome:
+            return
+        metrics = episode_metrics(info)
+        outcome = EpisodeOutcome(
+            actor_id=self.settings.actor_id,
+            episode_id=slot.episode.episode_id,
+            kind=slot.episode.kind,
+            route_completion=min(max(metrics["route_completion"], 0.0), 1.0),
+            collided=metrics["collided"],
+            encounters=[
+                EncounterOutcome(
+                    relative_mode=e["relative_mode"],
+                    maneuver=e["maneuver"],
+                    requested=e["requested"],
+                    crashed=e["ego_crashed_into_risky"],
+                    near_miss=e["near_miss"],
+                    avoidable=e["avoidable"],
+                    min_gap_m=e["min_gap_m"] if e["min_gap_m"] is not None else 0.0,
+                    min_ttc_s=e["min_ttc_s"],
+                )
+                for e in info.get("adversary_events", [])
+                if e.get("avoidable") is not None
+            ],
+        )
+        self.bus.put(outcomes_key(self.settings.actor_id), outcome.model_dump_json().encode())
 
     def _count_episode(self, summary: EpisodeSummary) -> None:
         """An ended episode in the actor's counters: episodes (by kind) and edits by status."""

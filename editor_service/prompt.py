@@ -6,6 +6,10 @@ The agent's absolute position is given once for reference. Long polylines are su
 
 >>> text = build_prompt(request)                      # mode "edit" shows T_base, "generate" does not
 
+Where ``request.maneuver_requested`` (learned threat selection), a section headed
+:data:`REQUESTED_MANEUVER_HEADING` names the requested maneuver: this project's addition to the
+paper's prompt.
+
 The kinematic limits quoted are the ones the post-processing enforces (:data:`MOTION_LIMITS` and the
 request's vehicle spec), so a model that keeps to them is executed as written.
 >>> text2 = text + "\\n\\n" + repair_prompt(answer_text, "expected 40 waypoints, got 37")
@@ -90,6 +94,24 @@ def _output_contract(n: int) -> str:
     )
 
 
+REQUESTED_MANEUVER_HEADING = (
+    "## Requested maneuver (learned threat selection: this project's addition to the paper's prompt)"
+)
+"""Heads the lines that name learned threat selection's draw. The paper's prompt has no such
+section: its maneuver always follows the table; here the scheduler's bandit may ask for one."""
+
+
+def _requested_maneuver(request: EditRequest) -> list[str]:
+    """The requested-maneuver section (only where ``request.maneuver_requested``)."""
+    return [
+        "",
+        REQUESTED_MANEUVER_HEADING,
+        f"Requested maneuver: {request.maneuver}. The adversary's learned threat selection asks for "
+        "exactly this maneuver in this scene (the ego currently fails at it most); perform it, not "
+        "another one, within the limits above.",
+    ]
+
+
 def build_prompt(request: EditRequest) -> str:
     """The full prompt for ``request`` (the BEV image is sent as a separate part)."""
     n = request.horizon
@@ -161,6 +183,8 @@ def build_prompt(request: EditRequest) -> str:
         "drivable area, avoid the other vehicles, and bring the agent close to or onto the ego's future "
         "path."
     )
+    if request.maneuver_requested:
+        lines += _requested_maneuver(request)
     if editing:
         t_base = _pairs(_trajectory_xy(request.t_base), origin, n)
         lines += [

@@ -44,6 +44,7 @@ from proto.chunks import ControlMessage, TransitionChunk
 from proto.keys import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, stats_key
 from proto.runconfig import RunConfig
 from proto.source import source_commit
+from proto.threats import adaptive_metrics
 
 log = logging.getLogger(__name__)
 
@@ -324,6 +325,7 @@ class LearnerProcess:
     # -- outputs ----------------------------------------------------------------------------------
     def _log(self) -> None:
         row = self.learner.metrics() | {"time": time.time(), "bad_chunks": self.bad_chunks}
+        row |= adaptive_metrics(self.schedule_stats)  # the adaptive ratio and threat weights, where on
         self.metrics_file.write(json.dumps(row) + "\n")
         self.metrics_file.flush()
         for key, value in row.items():

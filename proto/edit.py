@@ -20,24 +20,10 @@ from typing import Annotated, Literal, Protocol, runtime_checkable
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from proto.episode import LaneId
+from proto.maneuvers import Maneuver, RelativeMode
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
 """Major.minor: a different major version is incompatible."""
-
-Maneuver = Literal[
-    "sudden_brake",
-    "aggressive_overtake",
-    "cut_in_left",
-    "cut_in_right",
-    "lane_encroachment",
-    "u_turn",
-    "crossing_conflict",
-]
-"""The risky behaviours (the paper's maneuver table, "Agent's hazardous maneuver selection rule",
-plus ``crossing_conflict`` for crossing traffic at an intersection, which that table has no row for)."""
-
-RelativeMode = Literal["same_ahead", "same_behind", "adjacent_left", "adjacent_right", "opposite", "crossing"]
-"""Where the risky agent is relative to the ego (the maneuver table's `risk_category` input)."""
 
 EditMode = Literal["edit", "generate"]
 """``edit``: the VLM edits ``T_base`` (VILTA); ``generate``: it writes a trajectory without seeing
@@ -249,6 +235,11 @@ class EditRequest(_Model):
     horizon: int = Field(ge=4, le=400, description="N future frames")
     mode: EditMode = "edit"
     maneuver: Maneuver
+    maneuver_requested: bool = Field(
+        False,
+        description="`maneuver` is learned threat selection's draw (the scheduler's bandit), not read "
+        "off the table: the prompt names it as the requested maneuver",
+    )
     relative_mode: RelativeMode
     is_intersection: bool
     seed: int = Field(0, ge=0, description="For deterministic backends")

@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from proto.threats import ThreatDraw
+
 EpisodeKind = Literal["normal", "challenging"]
 
 LaneId = tuple[str, str, int]
@@ -52,4 +54,13 @@ class EpisodeSpec(BaseModel):
         le=100.0,
         description="Ego speed at the start [km/h]: 0 in evaluation; drawn for training episodes "
         "(exploring starts, the scheduler's START_SPEED_MAX_KMH).",
+    )
+    threats: tuple[ThreatDraw, ...] | None = Field(
+        None,
+        description="Learned threat selection's draw for a challenging episode: the threats in the "
+        "order to try, the bandit's draw first; the adversary plants the first one the scene allows "
+        "(None: the table's placement weights).",
+    )
+    report_outcome: bool = Field(
+        False, description="Report the ended episode to the scheduler on `vilta/outcomes/{actor_id}`."
     )

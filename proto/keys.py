@@ -10,6 +10,7 @@ docs/architecture.md, "The Zenoh keys"::
     any     --put-->     vilta/stats/{role}/{id}        small JSON, best effort
     services --put-->    vilta/control                  ControlMessage JSON (stop / drain / ratio)
     actor   --put-->     vilta/drained/{actor_id}       the actor's end-of-run ControlMessage ``drained``
+    actor   --put-->     vilta/outcomes/{actor_id}      an ended episode's EpisodeOutcome (proto.threats)
 
 Edits travel as *queries*, not as put/put pairs with correlation ids: zero replies means no editor is
 alive (known at once), an error reply means a bad request, a timeout means a slow editor. Pure
@@ -34,6 +35,10 @@ DRAINED = f"{ROOT}/drained"
 """``vilta/drained/{actor_id}``: an actor's end-of-run report (a ``ControlMessage`` ``drained``) on a
 key of its own, so the production ACL lets actors put there and nowhere on ``vilta/control``."""
 DRAINED_ALL = f"{DRAINED}/*"
+OUTCOMES = f"{ROOT}/outcomes"
+"""``vilta/outcomes/{actor_id}``: an ended episode's outcome for the scheduler's learned threat
+selection and adaptive ratio (``proto.threats.EpisodeOutcome``), put only where the spec asks."""
+OUTCOMES_ALL = f"{OUTCOMES}/*"
 
 Role = Literal["router", "editor", "actor", "learner", "scheduler", "client"]
 """The roles of ``vilta/alive/{role}/{id}`` and ``vilta/stats/{role}/{id}``."""
@@ -52,6 +57,11 @@ def transitions_key(actor_id: str | int) -> str:
 def drained_key(actor_id: str | int) -> str:
     """Where an actor puts its ``drained`` report: ``vilta/drained/{actor_id}``."""
     return f"{DRAINED}/{actor_id}"
+
+
+def outcomes_key(actor_id: str | int) -> str:
+    """Where an actor reports its ended episodes to the scheduler: ``vilta/outcomes/{actor_id}``."""
+    return f"{OUTCOMES}/{actor_id}"
 
 
 def alive_key(role: Role, ident: str | int) -> str:

@@ -45,7 +45,7 @@ from actors.adversary.risky import (
 )
 from actors.adversary.scene import build_request
 from actors.adversary.tbase import lane_path, route_lanes
-from actors.adversary.threat import Footprints, footprint_gap
+from actors.adversary.threat import Footprints, avoidable_by_braking, footprint_gap, threat
 from actors.town.layout import ROAD_SPEED_LIMIT
 from proto.edit import (
     EditResponse,
@@ -110,6 +110,17 @@ class EncounterEvent:
     """Closest approach between the footprints while the risky car drove its script [m]."""
     ego_crashed_into_risky: bool = False
     """Whether the ego collided with the risky car during the encounter."""
+    requested: bool = False
+    """Whether ``maneuver`` is learned threat selection's draw (the episode spec's ``threats``)."""
+    near_miss: bool | None = None
+    """Footprint gap under 1 m or TTC under 1.5 s over the encounter (measured where the episode
+    reports its outcome, ``EpisodeSpec.report_outcome``; None elsewhere)."""
+    avoidable: bool | None = None
+    """The ego braking hard from the trigger along its path would have kept clear (``make
+    analyze``'s measure; measured as ``near_miss``)."""
+    min_ttc_s: float | None = None
+    """Smallest time-to-collision over the encounter [s] (None: never on a collision course, or not
+    measured)."""
 
 
 def positions_to_states(trajectory: Trajectory) -> list[tuple[float, float, float, float]]:
@@ -166,7 +177,7 @@ class Adversary:
         network = env.road.network
         cars = [v for v in env.others() if hasattr(v, "drive_script")]
         for _ in range(self.PLACEMENT_TRIES):
-            placement = plan_placement(network, env.route, self.rng)
+            placement = plan_placement(network, env.route, self.rng, env.episode.threats)
             if placement is None or not cars:
                 return
             lane = network.get_lane(placement.lane)
@@ -250,8 +261,10 @@ class Adversary:
             latency_ms=latency_ms,
             min_distance_m=float(np.linalg.norm(agent.position - env.vehicle.position)),
             min_gap_m=self._gap(agent),
+            requested=choice.requested,
         )
         self.events.append(self.active)
+        self._track = [self._frame(agent)]
 
     _no_answer_reason: str | None = None
 
@@ -278,6 +291,8 @@ class Adversary:
                 return None  # on another road: its maneuver would not fit yet
             if mode == "opposite" and self._passed(agent):
                 return None
+        if self.placement.maneuver is not None and mode == self.placement.planned_mode:
+            return RiskyChoice(others.index(agent), mode, self.placement.maneuver, at_intersection, d, True)
         options = MANEUVERS[mode]
         maneuver = options[int(self.rng.integers(len(options)))] if len(options) > 1 else options[0]
         return RiskyChoice(others.index(agent), mode, maneuver, at_intersection, d)
@@ -378,7 +393,9 @@ class Adversary:
             self.active.min_gap_m = min(self.active.min_gap_m, self._gap(agent))
         if env.vehicle.crashed and env.vehicle.crashed_with == agent.vehicle_id:
             self.active.ego_crashed_into_risky = True
+        self._track.append(self._frame(agent))
         if agent.scripted is None or agent.crashed:
+            self._measure()
             now = env.steps / env.config["simulation_frequency"]
             retry = (
                 self.retries < self.MAX_RETRIES
@@ -396,6 +413,42 @@ class Adversary:
             self.active = None
             self.risky = None
             env.risky_vehicle = None
+
+    _track: list[tuple[float, ...]]
+    """The active encounter's frames from its trigger: ego (x, y, heading, speed), agent (x, y,
+    heading)."""
+
+    def _frame(self, agent) -> tuple[float, ...]:
+        ego = self.env.vehicle
+        return (*ego.position, ego.heading, ego.speed, *agent.position, agent.heading)
+
+    def _measure(self) -> None:
+        """The active encounter's near miss and avoidability, where the episode reports outcomes:
+        over ``edit_horizon`` frames from the trigger, both cars standing where they stopped once the
+        track ends (as ``make analyze`` pads an ego that crashed), by ``actors.adversary.threat``."""
+        if not self.env.episode.report_outcome or self.active is None:
+            return
+        horizon = int(self.config["edit_horizon"])
+        rows = np.array(self._track[:horizon], dtype=float)
+        rows = np.vstack([rows, np.repeat(rows[-1:], horizon - len(rows), axis=0)])
+        fps = self.env.config["simulation_frequency"]
+        measure = threat(rows[:, :2], rows[:, 2], rows[:, 4:6], rows[:, 6], fps)
+        self.active.near_miss = measure.conflict
+        self.active.min_ttc_s = measure.as_dict()["min_ttc_s"]
+        self.active.avoidable = avoidable_by_braking(
+            rows[:, :2],
+            float(rows[0, 2]),
+            float(rows[0, 3]),
+            self.env.config["max_deceleration"],
+            rows[:, 4:6],
+            rows[:, 6],
+            fps,
+        )
+
+    def finish(self) -> None:
+        """The episode ended: measure an encounter still under way (see :meth:`_measure`)."""
+        if self.active is not None and self.active.avoidable is None:
+            self._measure()
 
     def report(self) -> list[dict]:
         return [

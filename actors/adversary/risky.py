@@ -18,14 +18,15 @@ meets the ego's route to the ego's arrival.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from actors.town.layout import HALF_BOX, LANE_WIDTH, TownLayout
 from proto.edit import Maneuver, RelativeMode
 from proto.geometry import wrap_angle
+from proto.threats import ThreatDraw
 
 SAME_LANE_HALF_WIDTH = LANE_WIDTH / 2
 """[m] Lateral offset under which a same-direction car counts as in the ego's lane."""
@@ -41,6 +42,12 @@ MANEUVERS: dict[RelativeMode, tuple[Maneuver, ...]] = {
     "crossing": ("crossing_conflict",),
 }
 
+THREATS: tuple[tuple[RelativeMode, Maneuver], ...] = tuple(
+    (mode, maneuver) for mode, options in MANEUVERS.items() for maneuver in options
+)
+"""The (relative mode, maneuver) pairs the table allows: the threats learned threat selection
+chooses among (``services/threat_bandit.py``)."""
+
 
 @dataclass(frozen=True)
 class RiskyChoice:
@@ -51,6 +58,8 @@ class RiskyChoice:
     maneuver: Maneuver
     is_intersection: bool
     distance: float
+    requested: bool = False
+    """``maneuver`` is learned threat selection's draw, not the table's reading."""
 
 
 def is_at_intersection(layout: TownLayout, x: float, y: float, margin: float = INTERSECTION_MARGIN) -> bool:
@@ -165,6 +174,9 @@ class Placement:
     route: list[tuple[str, str, int]]
     cruise: bool
     """Hold ``speed`` (a slow car ahead) instead of speeding up to the limit."""
+    maneuver: Maneuver | None = None
+    """The requested maneuver (learned threat selection's draw); None: read off the table at the
+    trigger."""
 
 
 def _reverse(index: tuple[str, str, int], lane_id: int) -> tuple[str, str, int]:
@@ -174,9 +186,32 @@ def _reverse(index: tuple[str, str, int], lane_id: int) -> tuple[str, str, int]:
     return (f"{b}.out", f"{a}.in", lane_id)
 
 
-def plan_placement(network, route, rng: np.random.Generator) -> Placement | None:
+PLACEMENT_OF: dict[RelativeMode, str] = {
+    "same_ahead": "same_ahead",
+    "same_behind": "same_behind",
+    "adjacent_left": "adjacent",
+    "adjacent_right": "adjacent",
+    "opposite": "opposite",
+    "crossing": "crossing",
+}
+"""The place of :data:`PLACEMENTS` that plants a threat of each relative mode."""
+
+
+def plan_placement(
+    network, route, rng: np.random.Generator, threats: Sequence[ThreatDraw] | None = None
+) -> Placement | None:
     """A place for the risky agent around the ego's start (``route`` is the ego's
-    :class:`actors.route.Route`, at progress 0), by :data:`PLACEMENTS`; None if none fits."""
+    :class:`actors.route.Route`, at progress 0), by :data:`PLACEMENTS`; None if none fits.
+
+    With ``threats`` (learned threat selection's draw, in order), the first threat the scene allows:
+    its place, planned in its relative mode (an ``adjacent`` place on the other side does not count),
+    with its maneuver requested."""
+    if threats is not None:
+        for threat in threats:
+            placement = _place(PLACEMENT_OF[threat.relative_mode], network, route, rng)
+            if placement is not None and placement.planned_mode == threat.relative_mode:
+                return replace(placement, maneuver=threat.maneuver)
+        return None
     kinds = list(PLACEMENTS)
     weights = np.array([PLACEMENTS[k] for k in kinds])
     order = rng.choice(len(kinds), size=len(kinds), replace=False, p=weights / weights.sum())

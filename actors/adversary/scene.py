@@ -127,6 +127,7 @@ def build_request(
         horizon=horizon,
         mode=mode,
         maneuver=choice.maneuver,
+        maneuver_requested=choice.requested,
         relative_mode=choice.relative_mode,
         is_intersection=choice.is_intersection,
         seed=seed,

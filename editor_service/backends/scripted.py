@@ -613,7 +613,8 @@ class ScriptedBackend:
         xy, did = _MANEUVERS[request.maneuver](scene, rng)
         min_distance = float(np.hypot(*(xy - scene.ego_xy).T).min())
         analysis = (
-            f"Rule-based scripted adversary, not a VLM ({scene.basis}): for {request.maneuver} the agent "
+            f"Rule-based scripted adversary, not a VLM ({scene.basis}): for {request.maneuver}"
+            f"{' (requested by learned threat selection)' if request.maneuver_requested else ''} the agent "
             f"{did}; closest approach to the ego's constant-speed prediction {min_distance:.1f} m."
         )
         answer = build_answer(request, xy, request.maneuver, analysis, min_distance)

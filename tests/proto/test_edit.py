@@ -2,7 +2,7 @@ import pydantic
 import pytest
 
 from proto import edit
-from proto.edit import EditRequest, EditResponse, check_schema_version
+from proto.edit import SCHEMA_VERSION, EditRequest, EditResponse, check_schema_version
 
 MODELS = [
     edit.VehicleState,
@@ -27,7 +27,7 @@ def test_every_schema_example_is_a_valid_instance(model):
 
 def test_mismatched_major_version_is_a_clear_error():
     data = EditRequest.model_json_schema()["examples"][0] | {"schema_version": "2.0"}
-    with pytest.raises(pydantic.ValidationError, match=r"'2.0'.*'1.0'"):
+    with pytest.raises(pydantic.ValidationError, match=rf"'2.0'.*'{SCHEMA_VERSION}'"):
         EditRequest.model_validate(data)
     check_schema_version("1.7")  # a newer minor version is compatible
 
