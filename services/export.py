@@ -1,5 +1,6 @@
 """``make export RUN=runs/<id> FORMAT=sd``: every edited encounter of an edit log as a ScenarioNet
-Scenario Description (SD), the format MetaDrive's ``ScenarioEnv``, CAT and ScenarioNet's tools read.
+Scenario Description (SD), the format MetaDrive's ``ScenarioEnv``, CAT and ScenarioNet's tools read
+(``FORMAT=xosc``: OpenSCENARIO 1.2 files, :func:`to_xosc`; docs/export.md).
 
     python -m services.export --run runs/<id>                  # -> runs/<id>/export/sd/
     python -m services.export --log edits.jsonl --out scenarios/ --map town-a
@@ -304,9 +305,8 @@ def to_scenario(
     }
 
 
-def export_sd(log: Path, out: Path, *, source: str, town: str | None = None) -> list[Path]:
-    """Every edited encounter of ``log`` as ``out/sd_vilta_v1_<name>.pkl``, with ScenarioNet's
-    ``dataset_summary.pkl`` and ``dataset_mapping.pkl``; the scenario files written."""
+def scenarios(log: Path, *, source: str, town: str | None = None) -> Iterator[dict[str, Any]]:
+    """Every edited encounter of ``log`` as an SD scenario (:func:`to_scenario`), in order."""
     encounters = list(edited_encounters(log))
     if not encounters:
         raise ValueError(f"{log}: no edited encounter to export (fallbacks are not exported)")
@@ -314,11 +314,28 @@ def export_sd(log: Path, out: Path, *, source: str, town: str | None = None) -> 
     if town not in MAPS:
         raise ValueError(f"unknown town {town!r}: one of {', '.join(MAPS)}")
     features = map_features(layout_of(town))
+    for request, response in encounters:
+        yield to_scenario(request, response, town=town, features=features, source=source)
+
+
+def export_xosc(log: Path, out: Path, *, source: str, town: str | None = None) -> list[Path]:
+    """Every edited encounter of ``log`` as ``out/<name>.xosc`` (OpenSCENARIO 1.2, :func:`to_xosc`)."""
     out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for scenario in scenarios(log, source=source, town=town):
+        path = out / f"{scenario['id']}.xosc"
+        to_xosc(scenario).write_xml(str(path))
+        written.append(path)
+    return written
+
+
+def export_sd(log: Path, out: Path, *, source: str, town: str | None = None) -> list[Path]:
+    """Every edited encounter of ``log`` as ``out/sd_vilta_v1_<name>.pkl``, with ScenarioNet's
+    ``dataset_summary.pkl`` and ``dataset_mapping.pkl``; the scenario files written."""
     summary: dict[str, dict[str, Any]] = {}
     written = []
-    for request, response in encounters:
-        scenario = to_scenario(request, response, town=town, features=features, source=source)
+    for scenario in scenarios(log, source=source, town=town):
+        out.mkdir(parents=True, exist_ok=True)
         file_name = f"sd_{DATASET}_{VERSION}_{scenario['id']}.pkl"
         with (out / file_name).open("wb") as file:
             pickle.dump(scenario, file, protocol=4)
@@ -331,7 +348,82 @@ def export_sd(log: Path, out: Path, *, source: str, town: str | None = None) -> 
     return written
 
 
-FORMATS = ("sd",)
+def to_xosc(scenario: dict[str, Any]) -> Any:
+    """An SD scenario (:func:`to_scenario`) as an OpenSCENARIO 1.2 ``xosc.Scenario``
+    (``scenariogeneration``, the ``xosc`` extra): every car placed at the trigger frame
+    (``TeleportAction`` to a ``WorldPosition``, its speed), and every car but the ego (the system
+    under test) following its track from there (``FollowTrajectoryAction``, a timed ``Polyline``).
+    Positions are the world frame's; no OpenDRIVE road network comes with it (``RoadNetwork`` is
+    empty): the town's lanes are in the SD export."""
+    from scenariogeneration import xosc
+
+    meta = scenario["metadata"]
+    now = meta["current_time_index"]
+    times = [float(t - meta["ts"][now]) for t in meta["ts"][now:]]
+    entities, init = xosc.Entities(), xosc.Init()
+    act = xosc.Act("encounter", _at_time(xosc, 0.0))
+    step = xosc.TransitionDynamics(xosc.DynamicsShapes.step, xosc.DynamicsDimension.time, 0)
+    for object_id, track in scenario["tracks"].items():
+        state = track["state"]
+        length, width, height = (float(state[key][now]) for key in ("length", "width", "height"))
+        box = xosc.BoundingBox(width, length, height, 0.0, 0.0, height / 2)
+        front = xosc.Axle(0.6, 0.6, width * 0.8, length * 0.3, 0.3)
+        rear = xosc.Axle(0.0, 0.6, width * 0.8, -length * 0.3, 0.3)
+        entities.add_scenario_object(
+            object_id, xosc.Vehicle(object_id, xosc.VehicleCategory.car, box, front, rear, 30.0, 6.0, 8.0)
+        )
+        init.add_init_action(object_id, xosc.TeleportAction(_world(xosc, state, now)))
+        speed = float(np.hypot(*state["velocity"][now]))
+        init.add_init_action(object_id, xosc.AbsoluteSpeedAction(speed, step))
+        if object_id == meta["sdc_id"]:
+            continue
+        trajectory = xosc.Trajectory(f"{object_id}-track", False)
+        positions = [_world(xosc, state, k) for k in range(now, scenario["length"])]
+        trajectory.add_shape(xosc.Polyline(times, positions))
+        follow = xosc.FollowTrajectoryAction(
+            trajectory, xosc.FollowingMode.position, xosc.ReferenceContext.relative, 1, 0
+        )
+        event = xosc.Event(f"{object_id}-drives", xosc.Priority.override)
+        event.add_action(f"{object_id}-follows", follow)
+        event.add_trigger(_at_time(xosc, 0.0))
+        maneuver = xosc.Maneuver(f"{object_id}-maneuver")
+        maneuver.add_event(event)
+        group = xosc.ManeuverGroup(f"{object_id}-group")
+        group.add_actor(object_id)
+        group.add_maneuver(maneuver)
+        act.add_maneuver_group(group)
+    story = xosc.Story(scenario["id"])
+    story.add_act(act)
+    board = xosc.StoryBoard(init, _at_time(xosc, times[-1], "stop"))
+    board.add_story(story)
+    header = xosc.Properties()
+    for key in ("maneuver", "relative_mode", "backend", "source", "request_id", "map", "risk_level"):
+        header.add_property(key, str(meta[key]))
+    return xosc.Scenario(
+        scenario["id"],
+        "VILTA",
+        xosc.ParameterDeclarations(),
+        entities,
+        board,
+        xosc.RoadNetwork(),
+        xosc.Catalog(),
+        osc_minor_version=2,
+        header_properties=header,
+    )
+
+
+def _world(xosc: Any, state: dict[str, np.ndarray], k: int) -> Any:
+    x, y = (float(v) for v in state["position"][k, :2])
+    return xosc.WorldPosition(x, y, 0.0, float(state["heading"][k]))
+
+
+def _at_time(xosc: Any, seconds: float, name: str = "start") -> Any:
+    """A trigger at ``seconds`` of simulation time; ``name`` ``stop`` for the storyboard's end."""
+    condition = xosc.SimulationTimeCondition(seconds, xosc.Rule.greaterOrEqual)
+    return xosc.ValueTrigger(f"{name}-at-{seconds:g}s", 0, xosc.ConditionEdge.none, condition, name)
+
+
+FORMATS = ("sd", "xosc")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -350,11 +442,20 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or (args.run or log.parent) / "export" / args.format
     name = args.run.name if args.run else str(log)
     try:
-        written = export_sd(log, out, source=name, town=args.map)
+        if args.format == "xosc":
+            written = export_xosc(log, out, source=name, town=args.map)
+        else:
+            written = export_sd(log, out, source=name, town=args.map)
+    except ImportError as err:
+        print(
+            f"export: FORMAT=xosc needs scenariogeneration (pip install -e '.[xosc]'): {err}", file=sys.stderr
+        )
+        return 2
     except (ValueError, OSError) as err:
         print(f"export: {err}", file=sys.stderr)
         return 2
-    print(f"export: {len(written)} edited encounters of {log} as ScenarioNet SD scenarios in {out}/")
+    what = "OpenSCENARIO 1.2 files" if args.format == "xosc" else "ScenarioNet SD scenarios"
+    print(f"export: {len(written)} edited encounters of {log} as {what} in {out}/")
     return 0
 
 

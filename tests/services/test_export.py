@@ -8,6 +8,7 @@ import json
 import pickle
 import subprocess
 from pathlib import Path
+from xml.etree import ElementTree
 
 import gymnasium
 import httpx
@@ -149,8 +150,8 @@ def test_the_town_is_the_one_the_cars_are_on(run: Path) -> None:
 
 
 def test_bad_input_is_refused_naming_it(run: Path, tmp_path: Path, capsys) -> None:
-    assert export.main(["--run", str(run), "--format", "xosc"]) == 2
-    assert "allowed formats are sd" in capsys.readouterr().err
+    assert export.main(["--run", str(run), "--format", "gltf"]) == 2
+    assert "allowed formats are sd, xosc" in capsys.readouterr().err
     only_fallbacks = tmp_path / "edits.jsonl"
     only_fallbacks.write_text(json.dumps(_log(run)[-1]) + "\n")
     assert export.main(["--log", str(only_fallbacks)]) == 2
@@ -159,3 +160,37 @@ def test_bad_input_is_refused_naming_it(run: Path, tmp_path: Path, capsys) -> No
     garbage.write_text("{}\n")
     assert export.main(["--log", str(garbage)]) == 2
     assert "garbage.jsonl:1: not an edit log line" in capsys.readouterr().err
+
+
+def test_xosc_export_is_valid_openscenario_and_follows_t_final(run: Path, tmp_path: Path) -> None:
+    scenariogeneration = pytest.importorskip(
+        "scenariogeneration", reason="FORMAT=xosc needs the xosc extra (make setup installs it)"
+    )
+    import xmlschema
+
+    out = tmp_path / "xosc"
+    assert export.main(["--run", str(run), "--format", "xosc", "--out", str(out)]) == 0
+    files = sorted(out.glob("*.xosc"))
+    assert len(files) == EDITED
+    # The ASAM OpenSCENARIO 1.2 schema scenariogeneration ships (its own validate_schema reads it).
+    xsd = Path(scenariogeneration.__file__).parent.parent / "schemas" / "OpenSCENARIO_1_2.xsd"
+    schema = xmlschema.XMLSchema(str(xsd))
+    for path in files:
+        assert not list(schema.iter_errors(str(path))), path
+    broken = files[0].read_bytes().replace(b' revMajor="1"', b"", 1)  # a required attribute gone
+    assert list(schema.iter_errors(ElementTree.ElementTree(ElementTree.fromstring(broken))))  # it can fail
+    record = _log(run)[0]
+    request = EditRequest.model_validate(record["request"])
+    response = EditResponse.model_validate(record["response"])
+    root = ElementTree.parse(out / f"{export.scenario_name(request)}.xosc").getroot()
+    properties = {p.get("name"): p.get("value") for p in root.iter("Property")}
+    assert properties["maneuver"] == request.maneuver and properties["source"] == run.name
+    groups = {g.get("name"): g for g in root.iter("ManeuverGroup")}
+    assert "ego-group" not in groups  # the ego is the system under test: placed, not driven
+    vertices = list(groups["risky-group"].iter("Vertex"))
+    assert len(vertices) == len(response.t_final)
+    xy = np.array([[float(v.find("Position/WorldPosition").get(k)) for k in "xy"] for v in vertices])
+    final = np.stack([response.t_final.x, response.t_final.y], axis=1).astype(np.float32)
+    np.testing.assert_array_equal(xy.astype(np.float32), final)
+    times = [float(v.get("time")) for v in vertices]
+    np.testing.assert_allclose(times, np.arange(len(vertices)) / request.fps, atol=1e-6)
