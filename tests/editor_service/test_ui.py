@@ -17,6 +17,7 @@ import pytest
 
 from editor_service.app import create_app
 from editor_service.settings import EditorSettings
+from services.vlm_check import SCENE, load_scene
 from tests.editor_service.fake_vlm import FakeVlmServer, openai_error, openai_ok
 from tests.editor_service.server import serve
 from tests.editor_service.test_app import _body
@@ -45,7 +46,9 @@ def browse(url: str, *flags: str) -> str:
 
 
 def _edit(client: httpx.Client, request_id: str, maneuver: str) -> dict:
-    response = client.post("/edit", json=_body(request_id=request_id, maneuver=maneuver))
+    """The recorded town-a scene of ``make vlm-check`` (a real BEV), as ``request_id`` asking ``maneuver``."""
+    body = load_scene(SCENE).model_dump(mode="json") | {"request_id": request_id, "maneuver": maneuver}
+    response = client.post("/edit", json=body)
     assert response.status_code == 200, response.text
     return response.json()
 
@@ -53,7 +56,7 @@ def _edit(client: httpx.Client, request_id: str, maneuver: str) -> dict:
 @pytest.fixture(scope="module")
 def editor(tmp_path_factory) -> Iterator[tuple[str, dict]]:
     """An editor on the ``openai`` backend whose VLM answers twice and then refuses (a 400)."""
-    horizon = _body()["horizon"]
+    horizon = load_scene(SCENE).horizon
     replies = [openai_ok(answer_text(horizon), usage=(1500, 300))] * 2 + [openai_error(400, "bad image")]
     with FakeVlmServer(replies) as vlm:
         settings = EditorSettings(
