@@ -32,6 +32,7 @@ import math
 import pickle
 import sys
 from collections.abc import Iterator
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -84,12 +85,14 @@ def infer_map(requests: list[EditRequest]) -> str:
     return fits[0]
 
 
-def _lanes(layout: TownLayout) -> dict[tuple[str, str, int], Any]:
-    return {(spec.start, spec.end, spec.index): spec for spec in layout.lanes}
+@lru_cache(maxsize=len(MAPS))
+def _lanes(town: str) -> dict[tuple[str, str, int], Any]:
+    """A town's lanes by their highway-env lane index."""
+    return {(spec.start, spec.end, spec.index): spec for spec in layout_of(town).lanes}
 
 
 def _on_lane(layout: TownLayout, state: VehicleState) -> bool:
-    spec = _lanes(layout).get(tuple(state.lane))  # type: ignore[arg-type]
+    spec = _lanes(layout.name).get(tuple(state.lane))  # type: ignore[arg-type]
     if spec is None:
         return False
     s, lateral = spec.lane.local_coordinates(np.array([state.x, state.y]))
@@ -108,7 +111,7 @@ def _headings(xy: np.ndarray, last: float) -> np.ndarray:
 
 
 def _past(trajectory: Trajectory, now: VehicleState) -> dict[str, np.ndarray]:
-    """A recorded past (last frame = now): positions, headings, velocities."""
+    """A recorded past (last frame = now): positions, headings, speeds."""
     xy = np.stack([trajectory.x, trajectory.y], axis=1).astype(float)
     heading = np.asarray(trajectory.heading, float) if trajectory.heading else _headings(xy, now.heading)
     if trajectory.speed:
@@ -146,11 +149,11 @@ def _lane_path(layout: TownLayout, car: VehicleState) -> np.ndarray:
     """Where a car goes if it keeps its lane (then straight on past its end), from where it is."""
     heading = np.array([math.cos(car.heading), math.sin(car.heading)])
     here = np.array([car.x, car.y])
-    spec = _lanes(layout).get(tuple(car.lane)) if car.lane is not None else None  # type: ignore[arg-type]
-    if spec is None:
+    spec = _lanes(layout.name).get(tuple(car.lane)) if car.lane is not None else None  # type: ignore[arg-type]
+    s0, lateral = spec.lane.local_coordinates(here) if spec is not None else (0.0, 0.0)
+    if spec is None or s0 >= spec.lane.length:  # no lane known, or already past its end: straight on
         return np.stack([here, here + heading * 500.0])
     lane = spec.lane
-    s0, lateral = lane.local_coordinates(here)
     s = np.arange(max(s0, 0.0), lane.length, LANE_STEP_M)
     points = [here] + [lane.position(float(v), float(lateral)) for v in s[1:]]
     end = lane.position(lane.length, float(lateral))
