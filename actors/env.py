@@ -144,7 +144,7 @@ class TownEnv(AbstractEnv):
     @property
     def vector_size(self) -> int:
         c = self.config
-        return vector_size(c["route_waypoints"], c["neighbours_count"])
+        return vector_size(c["route_waypoints"], c["neighbours_count"], c["obs"])
 
     def define_spaces(self) -> None:
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)

@@ -84,19 +84,31 @@ class Perception:
             return None
         return max(0.0, float(np.sqrt(np.min(d2))) - self.env.vehicle.LENGTH)
 
-    def vector(self) -> np.ndarray:
-        """The vector observation: applied action, speed, route waypoints and offsets, K neighbours."""
+    def _ego_frame(self) -> np.ndarray:
+        """The rotation from the world frame to the ego's (x forward, y left)."""
+        heading = self.env.vehicle.heading
+        ch, sh = math.cos(heading), math.sin(heading)
+        return np.array([[ch, sh], [-sh, ch]])
+
+    def ego_state(self, rot: np.ndarray | None = None) -> np.ndarray:
+        """The ego's own state: applied steer and throttle, speed, the route's waypoints ahead in
+        its frame (``proto.observation``: the vector beside ``bev``'s raster, and the head of
+        ``vector``)."""
         env = self.env
         c = env.config
         ego = env.vehicle
-        ch, sh = math.cos(ego.heading), math.sin(ego.heading)
-        rot = np.array([[ch, sh], [-sh, ch]])  # world -> ego frame (x forward, y left)
+        rot = self._ego_frame() if rot is None else rot
         wp = (env.route.waypoints_ahead(c["route_waypoints"], c["waypoint_spacing_m"]) - ego.position) @ rot.T
-        head = [
-            env.applied_action[0],
-            env.applied_action[1],
-            ego.speed / VECTOR_SCALE["speed"],
-        ]
+        head = [env.applied_action[0], env.applied_action[1], ego.speed / VECTOR_SCALE["speed"]]
+        state = np.concatenate([head, (wp / VECTOR_SCALE["position"]).ravel()])
+        return np.clip(state, -10.0, 10.0).astype(np.float32)
+
+    def vector(self) -> np.ndarray:
+        """The vector observation: the ego's state, its lateral and heading offsets, K neighbours."""
+        env = self.env
+        c = env.config
+        ego = env.vehicle
+        rot = self._ego_frame()
         k = c["neighbours_count"]
         neighbours = np.zeros((k, NEIGHBOUR_FEATURES))
         others, _, d2 = self.neighbourhood()
@@ -116,15 +128,9 @@ class Perception:
                     math.cos(dh),
                     math.sin(dh),
                 ]
-        vector = np.concatenate(
-            [
-                head,
-                (wp / VECTOR_SCALE["position"]).ravel(),
-                [env.lateral / 2.0, env.heading_error / math.pi],
-                neighbours.ravel(),
-            ]
-        )
-        return np.clip(vector, -10.0, 10.0).astype(np.float32)
+        offsets = [env.lateral / 2.0, env.heading_error / math.pi]
+        rest = np.clip(np.concatenate([offsets, neighbours.ravel()]), -10.0, 10.0).astype(np.float32)
+        return np.concatenate([self.ego_state(rot), rest])
 
     def boxes(self, risky_vehicle=None) -> tuple[Box, list[Box], Box | None]:
         """Footprints of the ego, the other cars and the risky car (``risky_vehicle``, by default the
@@ -155,7 +161,8 @@ class Perception:
         )
 
     def observe(self) -> Any:
-        vector = self.vector()
+        """``vector``: :meth:`vector`; ``bev``: the raster and the ego's own state beside it, no
+        neighbour state (the paper's input; ``proto.observation``)."""
         if self.env.config["obs"] == "vector":
-            return vector
-        return {"bev": self.bev(), "vector": vector}
+            return self.vector()
+        return {"bev": self.bev(), "vector": self.ego_state()}

@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 from benchmarks import PartlyMeasured, adversary, editor, evaluate, learner, scene, train, world
+from benchmarks.machine import machine_rows
 from services.analyze import meets
 
 SUITES = {
@@ -37,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine.torch_threads": torch.get_num_threads(),
         "machine.python": platform.python_version(),
         "machine.torch": torch.__version__,
+        **machine_rows(),  # the CPU model, AMX yes / no, bf16 native or emulated
     }
     targets: dict[str, tuple[str, float]] = {}
     errors: list[str] = []

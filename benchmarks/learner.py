@@ -21,6 +21,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import actors  # noqa: F401  (registers vilta/Town-v0)
+from benchmarks.machine import bf16_arithmetic
 from benchmarks.sac_reference import PlainSACStep
 from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
@@ -29,7 +30,7 @@ from learner.replay import FrameReplay
 from proto.bus import open_bus
 from proto.chunks import TransitionChunk
 from proto.keys import TRANSITIONS_ALL, transitions_key
-from proto.observation import BEV_CHANNELS
+from proto.observation import BEV_CHANNELS, observation_shapes
 from proto.zenoh_session import open_session
 
 TARGETS = {
@@ -43,9 +44,11 @@ TARGETS = {
 
 
 def synthetic_chunk(obs: str, steps: int = 64, seq: int = 0, seed: int = 0) -> TransitionChunk:
-    """A chunk shaped like the town's (77-d vector; 4x120x80 0/255 BEV, ~15% set like a real raster)."""
+    """A chunk shaped like the town's (``obs``'s vector; 4x120x80 0/255 BEV, ~15% set like a real
+    raster)."""
     rng = np.random.default_rng(seed)
-    frames = {"vector": rng.normal(size=(steps + 1, 77)).astype(np.float32)}
+    vector_dim, _ = observation_shapes(None, obs)
+    frames = {"vector": rng.normal(size=(steps + 1, vector_dim)).astype(np.float32)}
     if obs == "bev":
         frames["bev"] = (rng.random((steps + 1, len(BEV_CHANNELS), 120, 80)) > 0.85).astype(np.uint8) * 255
     return TransitionChunk(
@@ -57,14 +60,14 @@ def synthetic_chunk(obs: str, steps: int = 64, seq: int = 0, seed: int = 0) -> T
     )  # fmt: skip
 
 
-def standalone_learner(obs: str, precision: str | None = None) -> Learner:
+def standalone_learner(obs: str, precision: str | None = None, device: str = "cpu") -> Learner:
     """A learner at the paper's sizes (batch 256, MLP [500, 300], CNN for bev) over synthetic data;
     ``precision`` None = the learner's default (what a training run uses)."""
     chosen = {} if precision is None else {"precision": precision}
     settings = LearnerSettings(
-        obs=obs, device="cpu", learning_starts=0, buffer_size=20_000, progress=False, **chosen
+        obs=obs, device=device, learning_starts=0, buffer_size=20_000, progress=False, **chosen
     )
-    learner = Learner(settings, policy_spec(settings), device=torch.device("cpu"))
+    learner = Learner(settings, policy_spec(settings), device=torch.device(device))
     for i in range(8):
         learner.ingest(synthetic_chunk(obs, seq=i, seed=i))
     learner.update()  # warm-up (allocations, first-call overheads)
@@ -78,24 +81,31 @@ def _rate(step: Callable[[], object], n: int) -> float:
     return n / (time.perf_counter() - start)
 
 
+def _updates_rate(learner: Learner, n: int) -> float:
+    """``n`` updates in a row (``Learner.updates``, as a training phase runs them), per second."""
+    start = time.perf_counter()
+    learner.updates(n)
+    return n / (time.perf_counter() - start)
+
+
 def updates_per_s(obs: str, updates: int, precision: str | None = None) -> float:
     """Standalone learner updates/s."""
-    return _rate(standalone_learner(obs, precision).update, updates)
+    return _updates_rate(standalone_learner(obs, precision), updates)
 
 
-def learner_vs_plain(obs: str, updates: int, rounds: int = 3) -> dict[str, float]:
+def learner_vs_plain(obs: str, updates: int, rounds: int = 3) -> dict[str, float | str]:
     """The learner (default precision and fp32) against the plain-torch fp32 SAC step of the same
     sizes (``benchmarks.sac_reference``), interleaved in rounds; medians, so a busy moment of the
     shared machine hits all three alike."""
     learners = {p: standalone_learner(obs, p) for p in ("fp32", "bf16")}
     default_bf16 = standalone_learner(obs).dtype == torch.bfloat16  # what a run's settings choose
-    plain = PlainSACStep(obs=obs)
+    plain = PlainSACStep(obs=obs, obs_dim=observation_shapes(None, obs)[0])
     plain.step()
     rates: dict[str, list[float]] = {"plain": [], "fp32": [], "bf16": []}
     for _ in range(rounds):
         rates["plain"].append(_rate(plain.step, updates))
         for precision, learner in learners.items():
-            rates[precision].append(_rate(learner.update, updates))
+            rates[precision].append(_updates_rate(learner, updates))
     med = {k: float(np.median(v)) for k, v in rates.items()}
     best = max(med["fp32"], med["bf16"])
     suffix = "" if obs == "vector" else f".{obs}"
@@ -107,11 +117,13 @@ def learner_vs_plain(obs: str, updates: int, rounds: int = 3) -> dict[str, float
         f"plain_sac_fp32_updates_per_s.{obs}": med["plain"],
         f"learner_vs_plain_fp32{suffix}": best / med["plain"],  # the learner at its faster precision
         f"learner_bf16_vs_fp32{suffix}": med["bf16"] / med["fp32"],
+        # whether the bf16 rows above ran on native bf16 (AMX, avx512_bf16) or emulated
+        f"learner_bf16_arithmetic{suffix}": bf16_arithmetic(),
     }
 
 
 def replay_bytes(obs: str) -> float:
-    shapes: dict[str, tuple[int, ...]] = {"vector": (77,)}
+    shapes: dict[str, tuple[int, ...]] = {"vector": (observation_shapes(None, obs)[0],)}
     dtypes: dict[str, type] = {"vector": np.float32}
     if obs == "bev":
         shapes["bev"], dtypes["bev"] = (len(BEV_CHANNELS), 120, 80), np.uint8
@@ -219,10 +231,10 @@ def sac_single_process(obs: str = "vector", steps: int = 1_000, learning_starts:
     return (steps - learning_starts) / (time.perf_counter() - start)
 
 
-def run(quick: bool = False) -> dict[str, float]:
+def run(quick: bool = False) -> dict[str, float | str]:
     threads = int(os.environ.get("BENCH_TORCH_THREADS", os.cpu_count() or 1))
     torch.set_num_threads(threads)
-    figures: dict[str, float] = {"learner.torch_threads": float(torch.get_num_threads())}
+    figures: dict[str, float | str] = {"learner.torch_threads": float(torch.get_num_threads())}
     figures["replay_bytes_per_transition.bev"] = replay_bytes("bev")
     figures["replay_bytes_per_transition.vector"] = replay_bytes("vector")
     figures["learner.precision"] = str(standalone_learner("vector").dtype).removeprefix("torch.")  # default

@@ -1,15 +1,16 @@
 """The anchor of the learner's speed: one SAC gradient step in plain torch, the way CleanRL writes it.
 
 No torchrl, no tensordict, no replay: a fixed batch of random tensors at the learner's sizes (vector
-obs 77, action 2, MLP 500-300, batch 256; for ``bev`` the paper's CNN on a 4x120x80 raster, one for
-the actor and one shared by both Q heads, as the learner does), twin Q networks, a tanh-normal
+obs 77, action 2, MLP 500-300, batch 256; for ``bev`` the paper's CNN on a 4x120x80 raster and the
+33-d ego state beside it (``obs_dim=33``), one CNN for the actor and one shared by both Q heads, as
+the learner does), twin Q networks, a tanh-normal
 actor, auto entropy, one Adam per part, Polyak targets. ``learner_vs_plain_fp32`` in ``make bench``
 divides the learner's updates/s by this step's, timed in the same run, so the ratio survives a noisy
 shared machine::
 
     step = PlainSACStep(obs_dim=77)            # fp32 reference
     rate = step.updates_per_s(200)
-    PlainSACStep(obs="bev").updates_per_s(5)   # the same with the CNN
+    PlainSACStep(obs="bev", obs_dim=33).updates_per_s(5)   # the same with the CNN
 """
 
 from __future__ import annotations

@@ -89,6 +89,8 @@ from services.up.supervise import pin
 ROOT = Path(__file__).resolve().parent.parent
 
 TARGETS = {"train_vs_learner_limit": (">=", 0.85)}
+CTRL_C_EXIT = 130
+"""``make train``'s exit code after a Ctrl-C (``services.train``): every service stopped cleanly."""
 
 
 def _free_port() -> int:
@@ -139,9 +141,12 @@ def run_stack(
     obs: str = "vector",
     extra_env: dict[str, str] | None = None,
     window: Callable[[list[dict], int], tuple[dict, dict] | None] = learning_window,
+    wall_s: float | None = None,
 ) -> dict[str, float]:
     """One finite ``make train`` through the launcher; the figures over ``window`` of its metrics
-    rows (:func:`learning_window` or :func:`training_window`) from its files."""
+    rows (:func:`learning_window` or :func:`training_window`) from its files. ``wall_s``: stop it
+    as Ctrl-C does after that long (every service cleanly, the learner's summary written), for a
+    run timed by the clock rather than by ``steps``."""
     keep = os.environ.get("TRAIN_BENCH_KEEP")  # a folder to keep the run in (for a closer look)
     with tempfile.TemporaryDirectory(prefix="vilta-bench-train-") as tmp:
         if keep:
@@ -179,7 +184,7 @@ def run_stack(
             )
             watcher = StatsWatcher(f"tcp/127.0.0.1:{env['ZENOH_PORT']}")
             try:
-                code = proc.wait(timeout=900)
+                code = proc.wait(timeout=wall_s or 900)
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGINT)  # the launcher stops every service cleanly
                 code = proc.wait(timeout=120)
@@ -187,7 +192,7 @@ def run_stack(
                 watcher.close()
         wall = time.monotonic() - start
         run_dir = Path(tmp) / "bench-train"
-        if code != 0:
+        if code != 0 and not (wall_s and code == CTRL_C_EXIT):
             raise RuntimeError(f"make train failed (exit {code}):\n{log.read_text()[-3000:]}")
         rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
         summary = json.loads((run_dir / "summary.json").read_text())

@@ -7,6 +7,10 @@ environment (a variable set explicitly wins over the file), like the other rooms
 
 from __future__ import annotations
 
+import math
+import os
+import time
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -37,7 +41,10 @@ class LearnerSettings(BaseSettings):
     is the budget at which ``sac`` learned to drive town-a (RC 0.86, CR 0.15 on its 20 evaluation
     routes; ``reports/learning/exp-comparison-sac-s0``): about 50 min on 2 cores at UTD 1."""
     obs: Literal["vector", "bev"] = Field("vector", validation_alias=_alias("OBS"))
-    """Observation type; ``bev`` (the paper's CNN) wants a GPU learner."""
+    """Observation type (``proto.observation``): ``vector`` (the ego, its route and its six nearest
+    cars' exact states, one MLP) or ``bev`` (the paper's input: the raster through a CNN, and the
+    ego's steer, throttle, speed and route waypoints, no neighbour state); ``bev`` wants a GPU
+    learner."""
     device: Literal["auto", "cpu", "cuda"] = Field("auto", validation_alias=_alias("DEVICE"))
     """Where the networks train; ``auto`` = cuda when available."""
     precision: Literal["auto", "fp32", "bf16"] = Field("fp32", validation_alias=_alias("PRECISION"))
@@ -94,6 +101,13 @@ class LearnerSettings(BaseSettings):
     """Actors pause when their steps since the newest version exceed
     ``max_policy_lag * train_every / n_alive_actors``: the learner is never more than this many
     versions behind the data."""
+    parallel_update: Literal["auto", "on", "off"] = Field("auto", validation_alias=_alias("PARALLEL_UPDATE"))
+    """A second learner thread for each update's independent parts (``learner.parallel``): one Q
+    head's layers while the main thread runs the other's, the next replay batch sampled while an
+    update runs. The updates are the single-threaded ones, bit for bit. ``auto`` = on where the
+    learner's torch threads leave a CPU of the machine free (the helper may then run on the
+    learner's cores and, where ``make train`` pins the learner, on the actors', idle while they wait
+    on it); ``off`` = one thread."""
     torch_threads: int = Field(0, ge=0, validation_alias=_alias("TORCH_THREADS"))
     """Torch intra-op threads of the learner; 0 = half the cores (the actors, one thread each, use
     the rest)."""
@@ -129,6 +143,13 @@ class LearnerSettings(BaseSettings):
             return torch.bfloat16 if fast_bf16(device) else torch.float32
         return torch.bfloat16 if self.precision == "bf16" else torch.float32
 
+    def parallel(self) -> bool:
+        """Whether the update takes a second thread (:attr:`parallel_update`); ``auto`` asks
+        torch's thread count as set now (the learner process sets it before it builds the learner)."""
+        if self.parallel_update == "auto":
+            return (os.cpu_count() or 1) > torch.get_num_threads()
+        return self.parallel_update == "on"
+
     def threads(self) -> int:
         return learner_threads(self.torch_threads)
 
@@ -138,6 +159,54 @@ def fast_bf16(device: torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     return bool(torch.cpu._is_amx_tile_supported())
+
+
+BF16_CPU_FEATURES = ("amx_bf16", "avx512_bf16")
+"""The CPU flags (``/proc/cpuinfo``) under which bf16 matrix products run natively: AMX's tiles, or
+AVX-512's bf16 dot products. Without either torch converts to fp32 and back around each product."""
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags as ``/proc/cpuinfo`` names them (empty where there is no such file)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    line = next((ln for ln in text.splitlines() if ln.startswith(("flags", "Features"))), "")
+    return set(line.partition(":")[2].split())
+
+
+def native_bf16_feature() -> str | None:
+    """The first of :data:`BF16_CPU_FEATURES` this CPU has; None: bf16 is emulated here."""
+    flags = cpu_flags()
+    return next((feature for feature in BF16_CPU_FEATURES if feature in flags), None)
+
+
+def bf16_matmul_cost(repeats: int = 5) -> float:
+    """How many times an fp32 product's time a bf16 one takes on this CPU, measured now: the
+    learner's largest hidden layer (256 x 500 @ 500 x 300), best of ``repeats`` each, interleaved
+    (well under a second, emulated or not)."""
+    a, b = torch.randn(256, 500), torch.randn(500, 300)
+    pairs = {dtype: (a.to(dtype), b.to(dtype)) for dtype in (torch.float32, torch.bfloat16)}
+    best = dict.fromkeys(pairs, math.inf)
+    for _ in range(repeats + 1):  # interleaved, so a busy moment hits both; the first round warms up
+        for dtype, (x, y) in pairs.items():
+            start = time.perf_counter()
+            torch.mm(x, y)
+            best[dtype] = min(best[dtype], time.perf_counter() - start)
+    return best[torch.bfloat16] / best[torch.float32]
+
+
+def emulated_bf16_warning(device: torch.device, dtype: torch.dtype) -> str | None:
+    """What to say at start when a CPU learner trains in bf16 on a CPU without native bf16
+    (:data:`BF16_CPU_FEATURES`): the missing features and the measured cost; None otherwise."""
+    if device.type != "cpu" or dtype != torch.bfloat16 or native_bf16_feature() is not None:
+        return None
+    return (
+        f"PRECISION=bf16 on a CPU without native bf16 (no AMX: no amx_bf16 flag; no avx512_bf16): "
+        f"torch emulates it, and a bf16 matmul of the update's size takes {bf16_matmul_cost():.1f}x "
+        "the fp32 one here (measured now); PRECISION=fp32 (or auto) trains faster on this machine"
+    )
 
 
 def load_settings(**overrides: Any) -> tuple[LearnerSettings, RunConfig]:
@@ -150,7 +219,7 @@ def load_settings(**overrides: Any) -> tuple[LearnerSettings, RunConfig]:
 
 def policy_spec(settings: LearnerSettings, env_overrides: dict[str, Any] | None = None) -> PolicySpec:
     """The policy's architecture for this run's observation type and env config."""
-    vector_dim, bev_shape = observation_shapes(env_overrides)
+    vector_dim, bev_shape = observation_shapes(env_overrides, settings.obs)
     return PolicySpec(
         obs_type=settings.obs,
         vector_dim=vector_dim,

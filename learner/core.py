@@ -25,29 +25,38 @@ The counters, the chunk streams (lost chunks), the policy lag, the episodes and 
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import random
 import time
+import weakref
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
 from learner.accounting import Accounting, Counters, accounting_before_format_4
-from learner.config import LearnerSettings
+from learner.config import LearnerSettings, emulated_bf16_warning
 from learner.manual_grad import VectorSACGradients
 from learner.networks import STAT_KEYS, make_loss
+from learner.parallel import Helper, InlineHelper, UpdateHelper
 from learner.replay import FrameReplay
 from proto.chunks import TransitionChunk
 from proto.policy import PolicySpec, WeightsHeader, encode_weights
+
+log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 4
 """4: the accounting as ``Accounting.state_dict`` (its counters one ``Counters``); 3: one optimizer and
 one scheduler, a param group per loss part; 2: one Adam and one schedule per part, the loss
 learner.networks.TwinSAC (1 held torchrl's parameter stacks). 2 and 3 are still read."""
 READ_FORMATS = (2, 3, CHECKPOINT_FORMAT)
+FUSED_ADAM_DEVICES = ("cpu", "cuda")
+"""Where the optimizer is torch's fused Adam (one kernel over every parameter); elsewhere (``meta``,
+the device tests' stand-in for a GPU) the same Adam unfused."""
 PARTS = ("actor", "critic", "alpha")
 """The loss parts, each its own param group (the order of the optimizer's groups)."""
 
@@ -87,12 +96,17 @@ class Learner:
         self.dtype = settings.torch_precision(self.device)
         """``torch.bfloat16``: forward passes under autocast, the hidden layers on bf16 copies of
         their weights (``TwinSAC.low_precision``); ``torch.float32``: plain fp32."""
+        if (warning := emulated_bf16_warning(self.device, self.dtype)) is not None:
+            log.warning("learner: %s", warning)
         if self.dtype != torch.float32:
             self.loss.low_precision(self.dtype)  # bf16 copies of the hidden layers' weights
         # Hand-written gradients where they measured faster: vector updates, in both precisions
         # (bev's CNN dominates its update). docs/learning.md has the figures.
+        self.helper: Helper = UpdateHelper() if settings.parallel() else InlineHelper()
+        """The update's second thread (``learner.parallel``): one Q head's layers, the next batch."""
+        weakref.finalize(self, self.helper.close)
         by_hand = VectorSACGradients.applies(spec)
-        self.manual = VectorSACGradients(self.loss) if by_hand else None
+        self.manual = VectorSACGradients(self.loss, self.helper) if by_hand else None
         """The update's gradients by hand (``learner.manual_grad``); None: autograd."""
         # One fused Adam over every parameter, one param group per loss part (each may take its own
         # lr). Adam is elementwise per parameter, so this is the same math as torchrl's and SB3's one
@@ -100,7 +114,7 @@ class Learner:
         self.optimizer = torch.optim.Adam(
             [{"params": self.loss.parameters_of(part), "name": part} for part in PARTS],
             lr=settings.lr,
-            fused=True,
+            fused=self.device.type in FUSED_ADAM_DEVICES,
         )
         # Linear decay lr -> lr_end over the planned updates (the paper's "Hyperparameters" table).
         self.scheduler = torch.optim.lr_scheduler.LinearLR(
@@ -163,9 +177,29 @@ class Learner:
         losses, ``alpha`` and ``entropy``."""
         return dict(zip(STAT_KEYS, self._update().tolist(), strict=True))
 
-    def _update(self) -> torch.Tensor:
-        """:meth:`update`, its statistics as one tensor in ``STAT_KEYS`` order (no device sync)."""
-        batch = self.replay.sample(self.settings.batch_size, self.device)
+    def _sample(self) -> TensorDictBase:
+        # Pinned host memory on the way to a GPU: the copy runs while the current update computes.
+        return self.replay.sample(self.settings.batch_size, self.device, pin=self.device.type == "cuda")
+
+    def updates(self, n: int) -> list[torch.Tensor]:
+        """``n`` updates in a row on the replay as it is (nothing ingested between them), each one's
+        statistics as :meth:`_update` gives them. The helper samples and lays out the next batch
+        while an update runs; the replay's generator draws the same batches in the same order as
+        ``n`` calls of :meth:`update` would, so the updates are those calls' updates."""
+        stats: list[torch.Tensor] = []
+        upcoming = self.helper.submit(self._sample) if n > 0 else None
+        for i in range(n):
+            assert upcoming is not None
+            batch = upcoming.result()
+            upcoming = self.helper.submit(self._sample) if i + 1 < n else None
+            stats.append(self._update(batch))
+        return stats
+
+    def _update(self, batch: TensorDictBase | None = None) -> torch.Tensor:
+        """:meth:`update` (on ``batch``, else a new sample), its statistics as one tensor in
+        ``STAT_KEYS`` order (no device sync)."""
+        if batch is None:
+            batch = self._sample()
         if self.manual is not None:
             stats = self.manual.grads(batch)  # every parameter's .grad, no autograd graph
         else:
@@ -189,7 +223,7 @@ class Learner:
         """``gradient_steps`` updates (fewer if the budget ends), then a new policy version."""
         start = time.perf_counter()
         n = min(self.settings.gradient_steps, self.update_budget() - self.counters.updates)
-        stats = [self._update() for _ in range(n)]
+        stats = self.updates(n)
         self.counters.version += 1
         means: dict[str, float] = {}
         if stats:  # the phase's means in one conversion (one device sync on a GPU, not one per update)

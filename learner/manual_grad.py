@@ -22,17 +22,22 @@ checkpoint are the learner's as before. ``bev`` keeps autograd: its CNN dominate
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 
 from learner.networks import LOG_SQRT_2PI, OBS_VECTOR, STAT_KEYS, TwinSAC
+from learner.parallel import Helper, InlineHelper, Task
 from proto.policy import LOG_STD_MAX, LOG_STD_MIN, PolicySpec, relu_
 
 LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
 """``d log_std / d tanh(raw)`` of :class:`~proto.policy.PolicyNet`'s log-std squashing."""
+T = TypeVar("T")
 
 
 def relu_backward_(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -42,6 +47,28 @@ def relu_backward_(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     g, o = (grad.view(torch.int16), out.view(torch.int16)) if grad.dtype == torch.bfloat16 else (grad, out)
     torch.ops.aten.threshold_backward.grad_input(g, o, 0, grad_input=g)
     return grad
+
+
+ONEDNN_FP32 = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+"""Whether torch has oneDNN's linear: the hidden layers' fp32 products on a CPU go through it. Torch's
+own fp32 ``mm`` calls MKL, which on an AMD EPYC took 2.2-2.6x oneDNN's time for each of the update's
+products (docs/learning.md, "Where the cores go"); bf16 products already run on oneDNN."""
+
+
+def matmul(
+    a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, *, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``a @ b (+ bias)`` (2-D; ``bias`` broadcast over the rows), into ``out`` where given. fp32 on a
+    CPU through oneDNN (:data:`ONEDNN_FP32`), anything else through ``torch.addmm`` / ``mm``. The
+    same products to fp32 rounding either way; oneDNN's own output is copied into ``out`` (at
+    these sizes a copy costs a tenth of the product it replaces)."""
+    if ONEDNN_FP32 and a.dtype == torch.float32 and a.device.type == "cpu":
+        flat_bias = None if bias is None else bias.reshape(-1)
+        product = torch.ops.mkldnn._linear_pointwise(a, b.t(), flat_bias, "none", [], "")
+        return product if out is None else out.copy_(product)
+    if bias is None:
+        return torch.mm(a, b) if out is None else torch.mm(a, b, out=out)
+    return torch.addmm(bias, a, b) if out is None else torch.addmm(bias, a, b, out=out)
 
 
 def _pairs(tensors: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -62,10 +89,12 @@ class VectorSACGradients:
         """Vector observations through at least one hidden layer."""
         return spec.obs_type == "vector" and len(spec.hidden) > 0
 
-    def __init__(self, sac: TwinSAC) -> None:
+    def __init__(self, sac: TwinSAC, helper: Helper | None = None) -> None:
         if not self.applies(sac.spec):
             raise ValueError("hand-written gradients are for vector observations with hidden layers")
         self.sac = sac
+        self.helper: Helper = helper or InlineHelper()
+        """Where the second Q head's layers run (``learner.parallel``); inline = one thread."""
         actor_masters = [t for pair in sac.actor.hidden_params() for t in pair]
         critic_masters = [t for pair in sac.critic.hidden_params() for t in pair]
         if sac.shadows is None:  # fp32: the weights themselves, their gradients into fp32 buffers
@@ -117,9 +146,25 @@ class VectorSACGradients:
 
     def _fp32(self, name: str, t: torch.Tensor) -> torch.Tensor:
         """``t.float()``, into the workspace."""
+        out = self._fp32_buffer(name, t)
+        return out if out is t else out.copy_(t)
+
+    def _fp32_buffer(self, name: str, t: torch.Tensor) -> torch.Tensor:
+        """``t`` itself if fp32, else the workspace's fp32 tensor of its shape (not yet written)."""
         if t.dtype == torch.float32:
             return t
-        return self._buffer(name, tuple(t.shape), torch.float32, t.device).copy_(t)
+        return self._buffer(name, tuple(t.shape), torch.float32, t.device)
+
+    def _actor_weight_grad(self, i: int, grad_pre: torch.Tensor, layer_in: torch.Tensor) -> None:
+        gw, gb = self.actor_hidden_grads[i]
+        matmul(grad_pre.t(), layer_in, out=gw)
+        torch.sum(grad_pre, 0, out=gb)
+
+    def _in_parallel(self, part: Callable[[int], T]) -> tuple[T, T]:
+        """``part(0)`` here and ``part(1)`` on the helper thread, at once; both results."""
+        other = self.helper.submit(functools.partial(part, 1))
+        mine = part(0)
+        return mine, other.result()
 
     @torch.no_grad()
     def grads(self, batch: TensorDictBase) -> torch.Tensor:
@@ -139,11 +184,17 @@ class VectorSACGradients:
         eps = torch.empty(2 * n, adim, device=device).normal_()
 
         # The actor over [next_obs; obs]: rows :n give a' (no gradient), rows n: give a~.
+        # Its hidden layers by halves of the rows, one per thread (a GEMM's rows are independent).
         h = [buf("actor_in", 2 * n, dim)]
-        h[0][:n].copy_(next_obs)
-        h[0][n:].copy_(obs)
-        for i, (w, b) in enumerate(self.actor_hidden):
-            h.append(relu_(torch.addmm(b, h[-1], w.t(), out=buf(f"actor_h{i}", 2 * n, w.shape[0]))))
+        h += [buf(f"actor_h{i}", 2 * n, w.shape[0]) for i, (w, _) in enumerate(self.actor_hidden)]
+
+        def actor_rows(half: int) -> None:
+            rows = slice(half * n, (half + 1) * n)
+            h[0][rows].copy_(next_obs if half == 0 else obs)
+            for i, (w, b) in enumerate(self.actor_hidden):
+                relu_(matmul(h[i][rows], w.t(), b, out=h[i + 1][rows]))
+
+        self._in_parallel(actor_rows)
         top = self._fp32("actor_top", h[-1])  # the output layer in fp32
         out = torch.addmm(self.actor_out[1], top, self.actor_out[0].t())
         loc, raw = out[:, :adim], out[:, adim:]
@@ -160,26 +211,41 @@ class VectorSACGradients:
         log_prob = terms.sum(-1)
         next_log_prob, log_prob_pi = log_prob[:n], log_prob[n:]
 
-        # The TD(0) target on terminated (torchrl's td0_return_estimate), the target critic.
-        g = buf("target_in", 2, n, dim + adim)
-        g[:, :, :dim].copy_(next_obs.expand(2, -1, -1))
-        g[:, :, dim:].copy_(act[:n].expand(2, -1, -1))
-        for i, (w, b) in enumerate(self.target_hidden):
-            g = relu_(torch.baddbmm(b, g, w, out=buf(f"target_h{i}", 2, n, w.shape[-1])))
-        q_next = torch.baddbmm(
-            self.target_out[1], self._fp32("target_top", g), self.target_out[0]
-        )  # (2, n, 1)
+        # The twin critics, one head per thread (``self.helper``): the target critic's hidden
+        # layers over (next_obs, a') and the critic's over [(obs, action); (obs, a~)], per head.
+        # Every buffer exists before a task starts (the workspace dict is not shared across threads).
+        target_in = buf("target_in", 2, n, dim + adim)
+        target_h = [buf(f"target_h{i}", 2, n, w.shape[-1]) for i, (w, _) in enumerate(self.target_hidden)]
+        critic_in = buf("critic_in", 2, 2 * n, dim + adim)
+        c = [critic_in]
+        c += [buf(f"critic_h{i}", 2, 2 * n, w.shape[-1]) for i, (w, _) in enumerate(self.critic_hidden)]
+        target_top = self._fp32_buffer("target_top", target_h[-1])
+        top_q = self._fp32_buffer("critic_top", c[-1])
+        a_next, a_pi = act[:n], act[n:]
+
+        def forward_head(k: int) -> None:
+            g = target_in[k]
+            g[:, :dim].copy_(next_obs)
+            g[:, dim:].copy_(a_next)
+            for i, (w, b) in enumerate(self.target_hidden):
+                g = relu_(matmul(g, w[k], b[k], out=target_h[i][k]))
+            if target_top is not target_h[-1]:  # bf16: the output layer's fp32 input
+                target_top[k].copy_(g)
+            x = critic_in[k]
+            x[:, :dim].view(2, n, dim).copy_(obs.expand(2, -1, -1))
+            x[:n, dim:].copy_(action)
+            x[n:, dim:].copy_(a_pi)
+            for i, (w, b) in enumerate(self.critic_hidden):
+                x = relu_(matmul(x, w[k], b[k], out=c[i + 1][k]))
+            if top_q is not c[-1]:
+                top_q[k].copy_(x)
+
+        self._in_parallel(forward_head)
+        # The output layers in fp32, both heads in one baddbmm; the TD(0) target on terminated
+        # (torchrl's td0_return_estimate).
+        q_next = torch.baddbmm(self.target_out[1], target_top, self.target_out[0])  # (2, n, 1)
         next_value = torch.minimum(*(q_next - alpha * next_log_prob.unsqueeze(-1)).unbind(0))
         target = reward + sac.gamma * (~terminated).int() * next_value  # (n, 1)
-
-        # The critic over [(obs, action); (obs, a~)] for both heads: (2, 2n, in).
-        c = [buf("critic_in", 2, 2 * n, dim + adim)]
-        c[0][:, :, :dim].view(2, 2, n, dim).copy_(obs.expand(2, 2, -1, -1))
-        c[0][:, :n, dim:].copy_(action.expand(2, -1, -1))
-        c[0][:, n:, dim:].copy_(act[n:].expand(2, -1, -1))
-        for i, (w, b) in enumerate(self.critic_hidden):
-            c.append(relu_(torch.baddbmm(b, c[-1], w, out=buf(f"critic_h{i}", 2, 2 * n, w.shape[-1]))))
-        top_q = self._fp32("critic_top", c[-1])
         q = torch.baddbmm(self.critic_out[1], top_q, self.critic_out[0])  # (2, 2n, 1)
         td_error = q[:, :n] - target
         first = q[0, n:] <= q[1, n:]  # min over the heads of Q(s, a~); its gradient goes to the smaller
@@ -198,18 +264,26 @@ class VectorSACGradients:
         torch.sum(grad_q[:, :n], 1, keepdim=True, out=gb)
         grad_h = buf("critic_grad_top", 2, 2 * n, top_q.shape[-1])
         torch.mul(grad_q, self.critic_out[0].transpose(1, 2), out=grad_h)  # fp32 product, rounded once
-        for i in reversed(range(len(self.critic_hidden))):
-            grad_pre = relu_backward_(grad_h, c[i + 1])
-            (w, _), (gw, gb) = self.critic_hidden[i], self.critic_hidden_grads[i]
-            for k in range(2):  # per head: a row slice of (2, 2n, .) is not a plain batch for bmm
-                torch.mm(c[i][k, :n].t(), grad_pre[k, :n], out=gw[k])
-            torch.sum(grad_pre[:, :n], 1, keepdim=True, out=gb)
-            if i > 0:
-                grad_h = torch.bmm(
-                    grad_pre, w.transpose(1, 2), out=buf(f"critic_grad_h{i - 1}", 2, 2 * n, w.shape[1])
-                )
-            else:  # the input gradient of the action columns only, rows n: (a~), both heads summed
-                grad_act = torch.bmm(grad_pre[:, n:], w[:, dim:].transpose(1, 2)).float().sum(0)
+        critic_grad_hidden = {
+            i: buf(f"critic_grad_h{i - 1}", 2, 2 * n, w.shape[1])
+            for i, (w, _) in enumerate(self.critic_hidden)
+            if i
+        }
+
+        def backward_head(k: int) -> torch.Tensor:
+            """Head ``k``'s hidden layers backward; the input gradient of its action columns, rows n:."""
+            gh = grad_h[k]
+            for i in reversed(range(len(self.critic_hidden))):
+                grad_pre = relu_backward_(gh, c[i + 1][k])
+                (w, _), (gw, gb) = self.critic_hidden[i], self.critic_hidden_grads[i]
+                matmul(c[i][k, :n].t(), grad_pre[:n], out=gw[k])
+                torch.sum(grad_pre[:n], 0, keepdim=True, out=gb[k])
+                if i > 0:
+                    gh = matmul(grad_pre, w[k].t(), out=critic_grad_hidden[i][k])
+            return matmul(grad_pre[n:], w[k, dim:].t()).float()
+
+        grad_act_0, grad_act_1 = self._in_parallel(backward_head)
+        grad_act = grad_act_0 + grad_act_1  # both heads' a~ gradients, summed
 
         # The actor's backward through a~ = safe_tanh(loc + eps * scale) and log pi (rows n:).
         grad_log_prob = alpha / n  # the actor loss's alpha * mean(log pi)
@@ -226,13 +300,19 @@ class VectorSACGradients:
             grad_out, self.actor_out[0], out=buf("actor_grad_top32", n, top.shape[-1], dtype=torch.float32)
         )
         grad_h = grad_top if lp == torch.float32 else buf("actor_grad_top", n, top.shape[-1]).copy_(grad_top)
+        # Each layer's weight gradient on the helper while this thread carries the input gradient on.
+        grad_hidden = {
+            i: buf(f"actor_grad_h{i - 1}", n, w.shape[1]) for i, (w, _) in enumerate(self.actor_hidden) if i
+        }
+        weight_grads: list[Task[None]] = []
         for i in reversed(range(len(self.actor_hidden))):
             grad_pre = relu_backward_(grad_h, h[i + 1][n:])
-            (w, _), (gw, gb) = self.actor_hidden[i], self.actor_hidden_grads[i]
-            torch.mm(grad_pre.t(), h[i][n:], out=gw)
-            torch.sum(grad_pre, 0, out=gb)
+            weight_grad = functools.partial(self._actor_weight_grad, i, grad_pre, h[i][n:])
+            weight_grads.append(self.helper.submit(weight_grad))
             if i > 0:
-                grad_h = torch.mm(grad_pre, w, out=buf(f"actor_grad_h{i - 1}", n, w.shape[1]))
+                grad_h = matmul(grad_pre, self.actor_hidden[i][0], out=grad_hidden[i])
+        for task in weight_grads:
+            task.result()
 
         # The entropy coefficient's loss sees log pi detached.
         torch.neg((log_prob_pi + sac.target_entropy).mean(), out=self.log_alpha_grad)

@@ -134,12 +134,16 @@ class FrameReplay:
             need -= len(draw)
         return np.concatenate(picked)
 
-    def sample(self, batch_size: int, device: torch.device | str = "cpu") -> TensorDict:
-        """A batch in the layout torchrl's SACLoss reads (``next.reward`` etc. shaped ``(B, 1)``)."""
+    def sample(self, batch_size: int, device: torch.device | str = "cpu", pin: bool = False) -> TensorDict:
+        """A batch in the layout torchrl's SACLoss reads (``next.reward`` etc. shaped ``(B, 1)``); see
+        :meth:`gather` for ``pin``."""
         idx = self.sample_indices(batch_size)
-        return self.gather(idx, device)
+        return self.gather(idx, device, pin)
 
-    def gather(self, idx: np.ndarray, device: torch.device | str = "cpu") -> TensorDict:
+    def gather(self, idx: np.ndarray, device: torch.device | str = "cpu", pin: bool = False) -> TensorDict:
+        """The transitions starting at slots ``idx``, on ``device``. ``pin``: through page-locked
+        host memory on the way to an accelerator (an asynchronous copy), where torch can pin; a
+        plain copy elsewhere (a CPU-only build has no pinned memory)."""
         nxt = (idx + 1) % self.frames_capacity
         terminated = torch.from_numpy(self.terminated[idx]).unsqueeze(-1)
         truncated = torch.from_numpy(self.truncated[idx]).unsqueeze(-1)
@@ -157,7 +161,11 @@ class FrameReplay:
             },
             batch_size=[len(idx)],
         )
-        return batch.to(device, non_blocking=True) if torch.device(device).type != "cpu" else batch
+        if torch.device(device).type == "cpu":
+            return batch
+        if pin and torch.cuda.is_available():
+            batch = batch.pin_memory()
+        return batch.to(device, non_blocking=True)
 
     # -- checkpointing: tensors only (zero-copy views), so torch.load(weights_only=True) reads it --
     def state_dict(self) -> dict[str, object]:

@@ -206,7 +206,8 @@ def test_torchrl_still_has_the_hooks_twin_sac_loss_overrides() -> None:
 
 
 class _Matmuls(TorchDispatchMode):
-    """Records each forward matmul (``addmm``, ``baddbmm``) as (output size, operand dtypes)."""
+    """Records each forward matmul (``addmm``, ``baddbmm``, and oneDNN's linear, which the fp32 hidden
+    layers use on a CPU: ``learner.manual_grad.matmul``) as (output size, operand dtypes)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -214,7 +215,11 @@ class _Matmuls(TorchDispatchMode):
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # type: ignore[no-untyped-def]
         out = func(*args, **(kwargs or {}))
-        if func.overloadpacket in (torch.ops.aten.addmm, torch.ops.aten.baddbmm):
+        if func.overloadpacket in (
+            torch.ops.aten.addmm,
+            torch.ops.aten.baddbmm,
+            torch.ops.mkldnn._linear_pointwise,
+        ):
             self.seen.append((out.shape[-1], {a.dtype for a in args if isinstance(a, torch.Tensor)}))
         return out
 

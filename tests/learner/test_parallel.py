@@ -1,0 +1,115 @@
+"""The update on two threads (``PARALLEL_UPDATE=on``) is the single-threaded update, bit for bit;
+a CPU without native bf16 is named at start when PRECISION=bf16."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import pytest
+import torch
+
+import learner.config
+from learner.core import Learner
+from learner.parallel import InlineHelper, Task, UpdateHelper
+from proto.chunks import TransitionChunk
+from tests.learner.conftest import small_settings, spec_for
+
+
+def _trained(
+    chunks: list[TransitionChunk], updates: int, **overrides: object
+) -> tuple[Learner, torch.Tensor]:
+    settings = small_settings(**({"learning_starts": 0, "seed": 3} | overrides))
+    learner = Learner(settings, spec_for(settings), device=torch.device("cpu"))
+    for chunk in chunks:
+        learner.ingest(chunk)
+    return learner, torch.stack(learner.updates(updates))
+
+
+@pytest.mark.parametrize(
+    ("obs", "precision", "updates", "sizes"),
+    [
+        ("vector", "fp32", 50, {"hidden": (500, 300), "batch_size": 256}),  # the paper's sizes
+        ("vector", "bf16", 50, {"hidden": (500, 300), "batch_size": 256}),
+        ("bev", "fp32", 6, {}),  # autograd; only the next batch is the helper's
+    ],
+)
+def test_the_parallel_update_equals_the_single_threaded_one(
+    vector_chunks: list[TransitionChunk],
+    bev_chunks: list[TransitionChunk],
+    obs: str,
+    precision: str,
+    updates: int,
+    sizes: dict[str, object],
+) -> None:
+    chunks = vector_chunks if obs == "vector" else bev_chunks
+    common = {"obs": obs, "precision": precision, **sizes}
+    serial, serial_stats = _trained(chunks, updates, parallel_update="off", **common)
+    parallel, parallel_stats = _trained(chunks, updates, parallel_update="on", **common)
+    assert isinstance(serial.helper, InlineHelper)
+    assert isinstance(parallel.helper, UpdateHelper)
+    assert parallel.helper.ran > 0  # the second thread did take part
+    assert torch.equal(serial_stats, parallel_stats)  # every update's losses, alpha, entropy
+    serial_state, parallel_state = serial.loss.state_dict(), parallel.loss.state_dict()
+    assert serial_state.keys() == parallel_state.keys()
+    for key, value in serial_state.items():  # weights, target critic, log alpha
+        assert torch.equal(value, parallel_state[key]), key
+    for a, b in zip(serial.optimizer.param_groups, parallel.optimizer.param_groups, strict=True):
+        for p, q in zip(a["params"], b["params"], strict=True):  # Adam's second moments too
+            moments = serial.optimizer.state[p]["exp_avg_sq"], parallel.optimizer.state[q]["exp_avg_sq"]
+            assert torch.equal(*moments)
+    # and the serial code path is not trivially the parallel one: a different seed differs
+    _, other_stats = _trained(chunks, 2, parallel_update="on", **(common | {"seed": 4}))
+    assert not torch.equal(other_stats, parallel_stats[:2])
+
+
+def test_a_task_runs_once_on_whichever_thread_claims_it_and_passes_its_error_on() -> None:
+    threads: list[str] = []
+    task = Task(lambda: threads.append(threading.current_thread().name) or len(threads))
+    assert task.result() == 1 and task.result() == 1  # ran here, once
+    assert threads == [threading.current_thread().name]
+    helper = UpdateHelper(cpus=set())
+    try:
+        done = helper.submit(lambda: threading.current_thread().name)
+        assert done.result() in (threading.current_thread().name, "learner-update-helper")
+
+        def fails() -> None:
+            raise ValueError("bad batch")
+
+        with pytest.raises(ValueError, match="bad batch"):
+            helper.submit(fails).result()
+    finally:
+        helper.close()
+
+
+def test_a_helper_task_runs_in_the_submitters_grad_mode() -> None:
+    helper = UpdateHelper(cpus=set())
+    try:
+        with torch.no_grad():
+            task = helper.submit(torch.is_grad_enabled)
+        assert task.result() is False
+        assert helper.submit(torch.is_grad_enabled).result() is True
+    finally:
+        helper.close()
+
+
+@pytest.mark.parametrize(
+    ("flags", "warned"), [({"avx2", "fma"}, True), ({"avx2", "avx512_bf16"}, False), ({"amx_bf16"}, False)]
+)
+def test_bf16_on_a_cpu_without_native_bf16_warns_at_start_with_the_measured_cost(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, flags: set[str], warned: bool
+) -> None:
+    monkeypatch.setattr(learner.config, "cpu_flags", lambda: flags)  # the probe, simulated
+    with caplog.at_level(logging.WARNING, logger="learner.core"):
+        settings = small_settings(precision="bf16")
+        Learner(settings, spec_for(settings), device=torch.device("cpu"))
+        settings = small_settings(precision="fp32")
+        Learner(settings, spec_for(settings), device=torch.device("cpu"))
+    messages = [r.getMessage() for r in caplog.records if "bf16" in r.getMessage()]
+    if not warned:
+        assert messages == []
+        return
+    (message,) = messages  # the bf16 learner's only
+    assert "no AMX" in message and "avx512_bf16" in message
+    cost = float(message.split("takes ")[1].split("x the fp32")[0])
+    assert cost > 0
