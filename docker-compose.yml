@@ -159,6 +159,7 @@ services:
       RUN_ID:
       RUNS_DIR:
       TORCH_THREADS:
+      PARALLEL_UPDATE:
       ZENOH_CONNECT: tcp/router:${ZENOH_PORT:-7447}
     volumes:
       - ./runs:/app/runs
