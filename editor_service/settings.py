@@ -10,7 +10,7 @@ from typing import Annotated, Literal
 from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from editor_service.backends import BackendName
+from editor_service.backends.registry import backend_spec
 from proto.runconfig import apply_section, load_run_config
 from proto.runs import is_run_id, run_edit_log
 
@@ -20,9 +20,9 @@ class EditorSettings(BaseSettings):
 
     model_config = SettingsConfigDict(extra="ignore", populate_by_name=True, env_ignore_empty=True)
 
-    backend: BackendName = Field("scripted", validation_alias="VILTA_EDITOR_BACKEND")
+    backend: str = Field("scripted", validation_alias="VILTA_EDITOR_BACKEND")
     """Which editor answers: a registered backend (``editor_service.backends``; the README's table),
-    ``scripted`` (offline, rule-based) by default."""
+    ``scripted`` (offline, rule-based) by default; checked against the registry when validated."""
     vlm_model: str = Field("gemini-2.5-flash", validation_alias="VILTA_VLM_MODEL")
     """The model id for ``gemini`` / ``openai``; its family sets the thinking and temperature defaults."""
     vlm_temperature: Annotated[float, Field(ge=0.0, le=2.0)] | Literal["auto", "omit"] = Field(
@@ -86,6 +86,12 @@ class EditorSettings(BaseSettings):
     config: str = Field("", validation_alias="CONFIG")
     """A named run configuration (``configs/<name>.yaml``): its ``editor:`` section fills what the
     environment leaves unset (``make train CONFIG=cat`` runs the resample backend)."""
+
+    @field_validator("backend")
+    @classmethod
+    def _registered(cls, value: str) -> str:
+        backend_spec(value)  # ValueError naming the registered backends
+        return value
 
     @field_validator("run_id")
     @classmethod

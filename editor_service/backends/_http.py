@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, Literal, Self, TypedDict
 import httpx
 
 from editor_service.answer import AnswerError, VlmAnswer, validate_answer
-from editor_service.backends import BackendError
+from editor_service.backends.registry import BackendError
 from editor_service.parse import parse_answer
 from editor_service.prompt import build_prompt, repair_prompt
 from proto.edit import EditRequest, TokenUsage

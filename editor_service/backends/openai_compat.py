@@ -27,8 +27,8 @@ from typing import TYPE_CHECKING, Any, Unpack
 import httpx
 
 from editor_service.answer import answer_json_schema
-from editor_service.backends import BackendError, register_backend
 from editor_service.backends._http import HttpOptions, HttpVlmBackend, Temperature, make_usage
+from editor_service.backends.registry import BackendError, register_backend
 from proto.edit import EditRequest, TokenUsage
 
 if TYPE_CHECKING:

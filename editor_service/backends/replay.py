@@ -44,7 +44,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from editor_service.answer import VlmAnswer
-from editor_service.backends import BackendError, register_backend
+from editor_service.backends.registry import BackendError, register_backend
 from proto.edit import EditRequest
 from proto.geometry import wrap_angle
 

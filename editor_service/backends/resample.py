@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from editor_service.answer import VlmAnswer
-from editor_service.backends import BackendError, register_backend
+from editor_service.backends.registry import BackendError, register_backend
 from editor_service.geometry import (
     LANE_WIDTH,
     Polyline,

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from editor_service.answer import AnswerError, VlmAnswer, validate_answer
-from editor_service.backends import BackendError, register_backend
+from editor_service.backends.registry import BackendError, register_backend
 from editor_service.geometry import (
     EGO_BRAKE_DECEL,
     LANE_WIDTH,

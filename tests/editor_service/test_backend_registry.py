@@ -3,22 +3,22 @@
 from __future__ import annotations
 
 import asyncio
-import typing
+import subprocess
+import sys
 from pathlib import Path
 
 import httpx
 import pytest
 
 from editor_service.backends import (
-    _REGISTRY,
-    BACKEND_NAMES,
-    BackendName,
+    backend_names,
     backend_spec,
     backend_table,
     build_backend,
     make_backend,
     register_backend,
 )
+from editor_service.backends.registry import _REGISTRY
 from editor_service.settings import EditorSettings
 
 README = Path(__file__).resolve().parents[2] / "README.md"
@@ -35,16 +35,14 @@ def test_the_readme_backend_table_is_the_registry() -> None:
 
 
 def test_names_and_settings_come_from_the_registry() -> None:
-    assert set(BACKEND_NAMES) == set(_REGISTRY) >= {"gemini", "openai", "replay", "resample", "scripted"}
-    assert typing.get_args(BackendName) == BACKEND_NAMES
-    assert typing.get_args(EditorSettings.model_fields["backend"].annotation) == BACKEND_NAMES
+    assert set(backend_names()) == set(_REGISTRY) >= {"gemini", "openai", "replay", "resample", "scripted"}
     aliases = {str(field.validation_alias) for field in EditorSettings.model_fields.values()}
     aliases |= {
         choice
         for field in EditorSettings.model_fields.values()
         for choice in getattr(field.validation_alias, "choices", ())
     }
-    for name in BACKEND_NAMES:
+    for name in backend_names():
         spec = backend_spec(name)
         assert spec.cls.name == name and spec.summary and spec.can_generate == spec.cls.can_generate
         unknown = set(spec.settings) - aliases
@@ -92,3 +90,30 @@ def test_a_backend_registers_in_a_few_lines_and_only_once() -> None:
 
     with pytest.raises(TypeError, match="needs a class attribute 'name'"):
         register_backend()(Nameless)
+
+
+def test_importing_the_settings_loads_no_backend() -> None:
+    probe = (
+        "import sys, editor_service.settings; "
+        "print([m for m in ('editor_service.backends.scripted', 'editor_service.backends.gemini', "
+        "'httpx', 'scipy', 'editor_service.postprocess') if m in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_a_backend_registered_later_is_accepted_and_an_unknown_one_is_named() -> None:
+    @register_backend()
+    class LateBackend:
+        """A backend registered after the settings were imported."""
+
+        name = "late"
+        can_generate = False
+
+    try:
+        assert EditorSettings(VILTA_ZENOH=False, VILTA_EDITOR_BACKEND="late").backend == "late"
+        assert "late" in backend_names()
+    finally:
+        del _REGISTRY["late"]
+    with pytest.raises(ValueError, match="unknown editor backend 'nope'; allowed: 'gemini'"):
+        EditorSettings(VILTA_ZENOH=False, VILTA_EDITOR_BACKEND="nope")

@@ -22,7 +22,7 @@ import pytest
 from actors.adversary.risky import MANEUVERS as RISKY_MANEUVERS
 from actors.adversary.threat import Footprints, footprint_gap, threat
 from editor_service.answer import VlmAnswer, validate_answer
-from editor_service.backends import BACKEND_NAMES, BackendError, EditorBackend, make_backend
+from editor_service.backends import BackendError, EditorBackend, backend_names, make_backend
 from editor_service.backends.resample import ResampleBackend
 from editor_service.backends.scripted import ScriptedBackend
 from editor_service.pipeline import run_edit
@@ -522,7 +522,7 @@ def test_resample_offers_many_candidates() -> None:
 
 
 def test_make_backend_builds_backends_by_name() -> None:
-    assert BACKEND_NAMES == ("gemini", "openai", "replay", "resample", "scripted")
+    assert backend_names() == ("gemini", "openai", "replay", "resample", "scripted")
     built = {name: make_backend(name) for name in ("resample", "scripted")}  # the offline ones
     assert isinstance(built["scripted"], ScriptedBackend) and built["scripted"].can_generate
     assert isinstance(built["resample"], ResampleBackend) and not built["resample"].can_generate
