@@ -65,13 +65,13 @@ def _to_px(bev: BevImage, image: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def overlay_png(request: EditRequest, outcome: EditOutcome) -> bytes:
     image = decode_png(request.bev).copy()
-    paths = [("t_base", np.stack([request.t_base.x, request.t_base.y], axis=1))]
+    paths = [("t_base", request.t_base.xy())]
     if outcome.t_edit is not None:
         paths.append(("t_edit", outcome.t_edit))
     if outcome.stages is not None:
         paths += [("t_b", outcome.stages.t_b), ("t_curve", outcome.stages.t_curve)]
     final = outcome.response.t_final
-    paths.append(("t_final", np.stack([final.x, final.y], axis=1)))
+    paths.append(("t_final", final.xy()))
     for name, xy in paths:
         cv2.polylines(
             image,

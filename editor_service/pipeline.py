@@ -42,10 +42,6 @@ class EditOutcome:
     stages: PostprocessResult | None
 
 
-def _xy(trajectory: Trajectory) -> np.ndarray:
-    return np.stack([np.asarray(trajectory.x, float), np.asarray(trajectory.y, float)], axis=1)
-
-
 class UnusableRequest(ValueError):
     """A valid request whose ``T_base`` gives no finite trajectory (so not even a fallback exists)."""
 
@@ -94,7 +90,7 @@ def fallback_final(request: EditRequest) -> Trajectory:
     too, and a ``T_final`` must be a car's motion whatever happened); should that fail, and with the
     stage off (w/o PP), ``T_base`` is replayed with kinematics read off its positions.
     """
-    base = _xy(request.t_base)
+    base = request.t_base.xy()
     if request.postprocess.lqr:
         try:
             return to_trajectory(_post(request, base, None, _DRIVE).t_final, request.fps)
@@ -152,7 +148,7 @@ async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
     post_start = time.perf_counter()
     try:
         # generate: never fused with T_base
-        base = _xy(request.t_base) if request.mode == "edit" else None
+        base = request.t_base.xy() if request.mode == "edit" else None
         stages = _post(request, t_edit, base, request.postprocess)
         t_final = to_trajectory(stages.t_final, request.fps)
         t_edit_out = Trajectory(fps=request.fps, x=t_edit[:, 0].tolist(), y=t_edit[:, 1].tolist())

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from editor_service.postprocess import MOTION_LIMITS
-from proto.edit import EditRequest, Trajectory, VehicleState
+from proto.edit import EditRequest, VehicleState
 
 MAX_ROUTE_POINTS = 20
 """The ego's future route and the pasts are subsampled to at most this many points."""
@@ -64,10 +64,6 @@ def _pairs(points: np.ndarray | Sequence[Sequence[float]], origin: tuple[float, 
     rel = np.asarray(points, dtype=float).reshape(-1, 2) - np.asarray(origin)
     rel = _subsample(rel, limit)
     return json.dumps([[round(float(x), 3) + 0.0, round(float(y), 3) + 0.0] for x, y in rel])
-
-
-def _trajectory_xy(trajectory: Trajectory) -> np.ndarray:
-    return np.stack([np.asarray(trajectory.x, float), np.asarray(trajectory.y, float)], axis=1)
 
 
 def _state(vehicle: VehicleState, origin: tuple[float, float]) -> str:
@@ -143,13 +139,13 @@ def build_prompt(request: EditRequest) -> str:
         "## Ego vehicle",
         f"Now: {_state(request.ego, origin)}.",
         f"Past positions (oldest first, last = now): "
-        f"{_pairs(_trajectory_xy(request.ego_past), origin, MAX_ROUTE_POINTS)}",
+        f"{_pairs(request.ego_past.xy(), origin, MAX_ROUTE_POINTS)}",
         f"Future route centre line: {_pairs(request.ego_route, origin, MAX_ROUTE_POINTS)}",
         "",
         "## Risky agent",
         f"Now: {_state(request.risky, origin)}.",
         f"Past positions (oldest first, last = now): "
-        f"{_pairs(_trajectory_xy(request.risky_past), origin, MAX_ROUTE_POINTS)}",
+        f"{_pairs(request.risky_past.xy(), origin, MAX_ROUTE_POINTS)}",
         f"Kinematic limits: max steering {MOTION_LIMITS.steering_limit(spec):.3f} rad, max steering rate "
         f"{MOTION_LIMITS.max_steering_rate:g} rad/s, max lateral acceleration "
         f"{MOTION_LIMITS.max_lateral_acceleration:g} m/s^2 (speed^2 x curvature), max acceleration "
@@ -186,7 +182,7 @@ def build_prompt(request: EditRequest) -> str:
     if request.maneuver_requested:
         lines += _requested_maneuver(request)
     if editing:
-        t_base = _pairs(_trajectory_xy(request.t_base), origin, n)
+        t_base = _pairs(request.t_base.xy(), origin, n)
         lines += [
             "",
             "## Base trajectory T_base (to edit)",

@@ -17,6 +17,7 @@ import math
 from concurrent.futures import Future
 from typing import Annotated, Literal, Protocol, runtime_checkable
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from proto.episode import LaneId
@@ -191,6 +192,10 @@ class Trajectory(_Model):
 
     def __len__(self) -> int:
         return len(self.x)
+
+    def xy(self) -> np.ndarray:
+        """The positions as an (N, 2) float array [m], world frame."""
+        return np.stack([np.asarray(self.x, float), np.asarray(self.y, float)], axis=1)
 
 
 class PostprocessStages(_Model):

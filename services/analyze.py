@@ -98,14 +98,10 @@ class _BothModes(LocalEditSource):
         return edited.response
 
 
-def _xy(t: Trajectory) -> np.ndarray:
-    return np.stack([np.asarray(t.x, float), np.asarray(t.y, float)], axis=1)
-
-
 def _headings(t: Trajectory, initial: float) -> np.ndarray:
     if t.heading is not None:
         return np.asarray(t.heading, float)
-    return headings_along(_xy(t), initial, t.fps)
+    return headings_along(t.xy(), initial, t.fps)
 
 
 def features(xy: np.ndarray, fps: float, heading: float) -> dict[str, float]:
@@ -199,7 +195,7 @@ def collect(n: int, scenes: Scenes, fusion: bool = True, progress: bool = True) 
         }
         for kind in KINDS:
             trajectory: Trajectory = scene[kind]
-            xy = _xy(trajectory)
+            xy = trajectory.xy()
             heading = _headings(trajectory, request.risky.heading)
             f = features(xy, fps, request.risky.heading)
             f["min_distance_m"] = float(np.min(np.linalg.norm(xy - ego[:, :2], axis=1)))

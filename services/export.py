@@ -112,7 +112,7 @@ def _headings(xy: np.ndarray, last: float) -> np.ndarray:
 
 def _past(trajectory: Trajectory, now: VehicleState) -> dict[str, np.ndarray]:
     """A recorded past (last frame = now): positions, headings, speeds."""
-    xy = np.stack([trajectory.x, trajectory.y], axis=1).astype(float)
+    xy = trajectory.xy()
     heading = np.asarray(trajectory.heading, float) if trajectory.heading else _headings(xy, now.heading)
     if trajectory.speed:
         speed = np.asarray(trajectory.speed, float)
@@ -295,7 +295,7 @@ def to_scenario(
         "risk_level": response.risk_level,
         "risk_category": response.risk_category,
         "analysis": response.analysis,
-        "t_base": np.stack([request.t_base.x, request.t_base.y], axis=1).astype(np.float32),
+        "t_base": request.t_base.xy().astype(np.float32),
     }
     return {
         "id": name,

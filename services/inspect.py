@@ -37,7 +37,7 @@ from services.serial import LocalEditSource
 def _xy(trajectory: Trajectory | None) -> np.ndarray | None:
     if trajectory is None:
         return None
-    return np.stack([trajectory.x, trajectory.y], axis=1)
+    return trajectory.xy()
 
 
 def overlay(raster: TownRaster, request: EditRequest, outcome: EditOutcome) -> np.ndarray:

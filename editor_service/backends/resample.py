@@ -142,7 +142,7 @@ class ResampleBackend:
         """All candidate futures in plausibility order (see the module docstring)."""
         agent = request.risky
         start = np.array([agent.x, agent.y])
-        t_base = np.stack([np.asarray(request.t_base.x, float), np.asarray(request.t_base.y, float)], axis=1)
+        t_base = request.t_base.xy()
         t_base[0] = start
         blocks, labels = [t_base[None]], ["T_base"]
         sigma, profile_labels = self._profiles(agent.speed, request)

@@ -163,7 +163,7 @@ def _overlap_window(position: np.ndarray, velocity: np.ndarray, half: float) -> 
 
 def _scene_from_t_base(request: EditRequest) -> tuple[Polyline, np.ndarray]:
     """Edit mode: ``T_base``'s path (from the agent's current position) and its own timing."""
-    xy = np.stack([np.asarray(request.t_base.x, float), np.asarray(request.t_base.y, float)], axis=1)
+    xy = request.t_base.xy()
     xy[0] = [request.risky.x, request.risky.y]
     sigma = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
     return Polyline(xy, request.risky.heading), sigma
@@ -199,7 +199,7 @@ def _make_scene(request: EditRequest) -> _Scene:
         basis=basis,
         stages=request.postprocess,
         t_base=(
-            np.stack([np.asarray(request.t_base.x, float), np.asarray(request.t_base.y, float)], axis=1)
+            request.t_base.xy()
             if request.mode == "edit"
             else None  # generate mode never reads T_base (and the pipeline fuses nothing there)
         ),

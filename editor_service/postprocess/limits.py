@@ -282,7 +282,7 @@ def motion_limit_report(
     """
     spec = spec or VehicleSpec()
     fps = float(trajectory.fps)
-    xy = np.stack([np.asarray(trajectory.x, float), np.asarray(trajectory.y, float)], axis=1)
+    xy = trajectory.xy()
     path = as_path(xy, "trajectory")
     if trajectory.heading is not None and trajectory.speed is not None:
         heading = np.asarray(trajectory.heading, float)
