@@ -8,7 +8,6 @@ environment (a variable set explicitly wins over the file), like the other rooms
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 from typing import Any, Literal
@@ -103,11 +102,12 @@ class LearnerSettings(BaseSettings):
     versions behind the data."""
     parallel_update: Literal["auto", "on", "off"] = Field("auto", validation_alias=_alias("PARALLEL_UPDATE"))
     """A second learner thread for each update's independent parts (``learner.parallel``): one Q
-    head's layers while the main thread runs the other's, the next replay batch sampled while an
-    update runs. The updates are the single-threaded ones, bit for bit. ``auto`` = on where the
-    learner's torch threads leave a CPU of the machine free (the helper may then run on the
-    learner's cores and, where ``make train`` pins the learner, on the actors', idle while they wait
-    on it); ``off`` = one thread."""
+    head's layers while the main thread runs the other's, the next replay batch sampled (and, on a
+    GPU, copied through pinned memory) while an update runs. The updates are the single-threaded
+    ones, bit for bit. ``auto`` = on for a CUDA learner (the CPU prepares the next batch while the
+    GPU computes), off for a CPU learner: on 2 cores the helper took the actors' core and the stack
+    trained slower with it than without (docs/learning.md, "Where the cores go"); ``on`` / ``off``
+    force it."""
     torch_threads: int = Field(0, ge=0, validation_alias=_alias("TORCH_THREADS"))
     """Torch intra-op threads of the learner; 0 = half the cores (the actors, one thread each, use
     the rest)."""
@@ -143,11 +143,10 @@ class LearnerSettings(BaseSettings):
             return torch.bfloat16 if fast_bf16(device) else torch.float32
         return torch.bfloat16 if self.precision == "bf16" else torch.float32
 
-    def parallel(self) -> bool:
-        """Whether the update takes a second thread (:attr:`parallel_update`); ``auto`` asks
-        torch's thread count as set now (the learner process sets it before it builds the learner)."""
+    def parallel(self, device: torch.device) -> bool:
+        """Whether the update on ``device`` takes a second thread (:attr:`parallel_update`)."""
         if self.parallel_update == "auto":
-            return (os.cpu_count() or 1) > torch.get_num_threads()
+            return device.type == "cuda"
         return self.parallel_update == "on"
 
     def threads(self) -> int:

@@ -102,7 +102,7 @@ class Learner:
             self.loss.low_precision(self.dtype)  # bf16 copies of the hidden layers' weights
         # Hand-written gradients where they measured faster: vector updates, in both precisions
         # (bev's CNN dominates its update). docs/learning.md has the figures.
-        self.helper: Helper = UpdateHelper() if settings.parallel() else InlineHelper()
+        self.helper: Helper = UpdateHelper() if settings.parallel(self.device) else InlineHelper()
         """The update's second thread (``learner.parallel``): one Q head's layers, the next batch."""
         weakref.finalize(self, self.helper.close)
         by_hand = VectorSACGradients.applies(spec)

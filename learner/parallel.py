@@ -1,11 +1,13 @@
 """A second thread for the parts of an update that do not depend on each other.
 
-At UTD 1 a CPU run trains at its learner's pace, and on a small machine the learner has one core of
-its own (``proto/cpus.py``) while the other cores carry the actors, who wait on the learner much of
-the time. The helper is one more thread of the learner process, free to run on those cores too, that
-takes one task at a time: one Q head's layers while the main thread does the other's
+The helper is one more thread of the learner process, free to run on the learner's cores and, where
+``make train`` pinned the learner (``proto/cpus.py``), on the other services' cores too. It takes
+one task at a time: one Q head's layers while the main thread does the other's
 (``learner.manual_grad``), or the next replay batch while the current update runs
-(``Learner.train_phase``). The loop reads::
+(``Learner.updates``). It pays where a core would otherwise idle: beside a CUDA learner, whose CPU
+prepares the next batch while the GPU computes (``PARALLEL_UPDATE=auto``). On a 2-core CPU stack
+the actors need that core, and the stack trained slower with the helper than without
+(docs/learning.md, "Where the cores go"). The loop reads::
 
     helper = UpdateHelper()
     task = helper.submit(lambda: head(1))   # the helper starts it when it wakes
@@ -16,9 +18,9 @@ Help first: a task the helper has not started when its result is wanted runs on 
 thread, so a helper whose core is busy (the actors', the editor's) never stalls an update: the
 update is then the single-threaded one, at its speed. Either thread runs the same torch ops on the
 same tensors in the same order within a task (under the submitter's grad mode, which torch keeps
-per thread), and the tasks write disjoint tensors, so the result
-is the single-threaded update's, bit for bit (``tests/learner/test_parallel.py``). Torch releases
-the GIL inside every op, so the two threads' kernels overlap.
+per thread), and the tasks write disjoint tensors, so the result is the single-threaded update's,
+bit for bit (``tests/learner/test_parallel.py``). Torch releases the GIL inside every op, so the
+two threads' kernels overlap.
 """
 
 from __future__ import annotations
