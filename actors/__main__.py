@@ -8,6 +8,7 @@ import logging
 import os
 import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -18,6 +19,19 @@ from proto.logs import setup_logging
 
 log = logging.getLogger("actors")
 AUTOGROUP = Path("/proc/self/autogroup")
+
+
+def drain_then_stop(draining: threading.Event, stop: threading.Event) -> Callable[..., None]:
+    """The signal handler: the first signal drains (the steps in flight finish, the chunks go out and
+    are announced, so a replica that ``docker service scale`` removes loses nothing); a second one
+    stops at once."""
+
+    def on_signal(*_: object) -> None:
+        if draining.is_set():
+            stop.set()
+        draining.set()
+
+    return on_signal
 
 
 def yield_cpu(nice: int) -> None:
@@ -45,9 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     if settings.nice:
         yield_cpu(settings.nice)
     bus = open_bus()  # waits for the router; a signal meanwhile ends the process at once
-    stop = threading.Event()
+    stop, draining = threading.Event(), threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, drain_then_stop(draining, stop))
     log.info(
         "actor %s: %s envs, obs %s, %s torch thread(s)",
         settings.actor_id,
@@ -56,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         settings.torch_threads,
     )
     try:
-        counters = run_actor(settings, bus, stop=stop)
+        counters = run_actor(settings, bus, stop=stop, draining=draining)
     finally:
         bus.close()
     log.info(

@@ -206,13 +206,16 @@ class Actor:
         *,
         edit_source: Any | None = None,
         stop: threading.Event | None = None,
+        draining: threading.Event | None = None,
     ) -> None:
         self.settings, self.bus = settings, bus
         self.incarnation = uuid.uuid4().hex[:12]
         self.seq = 0
         self.counters = ActorCounters()
         self.stop = stop or threading.Event()
-        self.draining = threading.Event()
+        # Set by the learner's `drain` or by the process's first SIGTERM (`docker service scale`
+        # down, `docker compose stop`): finish, flush, announce what was sent, exit.
+        self.draining = draining or threading.Event()
         self.outbox: deque[tuple[int, bytes]] = deque()
         self.rng = np.random.default_rng([settings.seed, zlib.crc32(settings.actor_id.encode())])
         run_config = load_run_config(settings.config)
@@ -524,7 +527,7 @@ class Actor:
             return
         self._flush_partial()
         deadline = time.monotonic() + 30.0
-        while self.outbox and time.monotonic() < deadline:
+        while self.outbox and time.monotonic() < deadline and self.bus.alive("learner"):
             self._send()
             time.sleep(0.05)
         report = (
@@ -566,6 +569,11 @@ class Actor:
         self.bus.put(stats_key("actor", self.settings.actor_id), json.dumps(stats).encode(), best_effort=True)
 
 
-def run_actor(settings: ActorSettings, bus: Bus, stop: threading.Event | None = None) -> ActorCounters:
+def run_actor(
+    settings: ActorSettings,
+    bus: Bus,
+    stop: threading.Event | None = None,
+    draining: threading.Event | None = None,
+) -> ActorCounters:
     """Build the actor on ``bus`` and run it to the end (drain or stop)."""
-    return Actor(settings, bus, stop=stop).run()
+    return Actor(settings, bus, stop=stop, draining=draining).run()

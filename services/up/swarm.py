@@ -15,9 +15,9 @@ lists replaced, as compose merges overlays), interpolates ``${VAR:-default}`` fr
 refuses (:data:`DROPPED`), turns ``restart`` into ``deploy.restart_policy``, resolves environment keys
 given without a value from this environment (a key that is unset there is left out, as compose
 does), makes relative bind mounts absolute (Swarm runs them on whichever node a task lands on) and
-types ``deploy.replicas`` as a number. Dependencies are not Swarm's: every service waits for the
-router by itself (Zenoh clients retry, actors hold their chunks until a learner lives) and
-``restart_policy`` restarts one that gave up.
+types ``deploy.replicas`` and long-syntax ports as numbers. Dependencies are not Swarm's: every
+service waits for the router by itself (Zenoh clients retry, actors hold their chunks until a
+learner lives) and ``restart_policy`` restarts one that gave up.
 """
 
 from __future__ import annotations
@@ -103,6 +103,20 @@ def _volumes(raw: Any, base_dir: Path) -> list[Any]:
     return out
 
 
+def _port(port: Any, where: str) -> Any:
+    """A long-syntax port with its numbers typed (interpolation leaves them strings)."""
+    if not isinstance(port, dict):
+        return port
+    typed = dict(port)
+    for key in ("target", "published"):
+        if key in typed:
+            try:
+                typed[key] = int(typed[key])
+            except (TypeError, ValueError):
+                raise ComposeError(f"{where}: ports {key} {typed[key]!r} is not a port number") from None
+    return typed
+
+
 def stack_service(name: str, raw: dict[str, Any], env: Mapping[str, str], base_dir: Path) -> dict[str, Any]:
     """One service as Swarm takes it."""
     where = f"service {name!r}"
@@ -111,6 +125,8 @@ def stack_service(name: str, raw: dict[str, Any], env: Mapping[str, str], base_d
         service["environment"] = _environment(raw["environment"], env, where)
     if "volumes" in raw:
         service["volumes"] = _volumes(raw["volumes"], base_dir)
+    if "ports" in raw:
+        service["ports"] = [_port(port, where) for port in raw["ports"] or []]
     deploy = dict(raw.get("deploy") or {})
     if "replicas" in deploy:
         try:

@@ -208,3 +208,30 @@ def test_an_env_that_raises_costs_its_episode_not_the_actor(short_config: str) -
     assert actor.counters.env_errors == 1
     cut = next(c for c in learner.chunks if c.truncated[-1] and not c.episodes)
     assert cut.steps == 4  # the four steps before the failure, cut as truncated
+
+
+def test_a_signalled_actor_drains_first_and_stops_on_a_second_signal(short_config: str) -> None:
+    """``docker service scale`` down sends SIGTERM: the actor announces every chunk it sent."""
+    from actors.__main__ import drain_then_stop
+
+    draining, stop = threading.Event(), threading.Event()
+    on_signal = drain_then_stop(draining, stop)
+    on_signal()
+    assert draining.is_set() and not stop.is_set()
+    on_signal()
+    assert stop.is_set()
+
+    bus = MemoryBus()
+    scheduler = SchedulerService(bus, Schedule(SchedulerSettings(RATIO=0, SEED=4))).start()
+    learner = FakeLearner(bus)
+    draining = threading.Event()
+    actor = Actor(ActorSettings(actor_id="a0", config=short_config, chunk_steps=16), bus, draining=draining)
+    thread = threading.Thread(target=actor.run, daemon=True)
+    thread.start()
+    assert wait_for(lambda: len(learner.chunks) >= 3)
+    drain_then_stop(draining, threading.Event())()  # the first SIGTERM
+    thread.join(120)
+    assert not thread.is_alive()
+    scheduler.close()
+    assert learner.drained and learner.drained[0].sent == {actor.incarnation: len(learner.chunks)}
+    assert sum(c.steps for c in learner.chunks) == actor.counters.steps  # the partial chunk went out

@@ -52,6 +52,8 @@ def test_overlays_merge_mappings_and_replace_the_rest() -> None:
 def test_the_command_line_writes_yaml_and_refuses_a_missing_file(tmp_path: Path, capsys) -> None:
     out = tmp_path / "stack.yml"
     assert main(["-f", str(FILES[0]), "-f", str(FILES[1]), "-o", str(out)]) == 0
-    assert yaml.safe_load(out.read_text())["services"]["router"]["ports"] == ["7447:7447"]
+    router = yaml.safe_load(out.read_text())["services"]["router"]
+    assert router["ports"] == [{"target": 7447, "published": 7447, "mode": "host"}]
+    assert router["deploy"]["endpoint_mode"] == "dnsrr"
     assert main(["-f", str(tmp_path / "nope.yml")]) == 2
     assert "compose file not found" in capsys.readouterr().err
