@@ -1,5 +1,6 @@
-"""Every make target a user can run is findable from the README: its table "Every make target"
-names each ``.PHONY`` target of the Makefile as ``make <target>``."""
+"""Every make target and every variable ``make train`` passes on is findable from the README: its
+table "Every make target" names each ``.PHONY`` target as ``make <target>``, and its settings table
+each ``TRAIN_VARS`` variable."""
 
 from __future__ import annotations
 
@@ -28,3 +29,23 @@ def test_the_readme_names_every_make_target() -> None:
 def test_a_target_the_readme_does_not_name_is_found() -> None:
     makefile = ".PHONY: setup test\n.PHONY: new-one\nsetup:\n\ttrue\n"
     assert unnamed_targets(makefile, "`make setup` / `make test`, and `make test-all`") == ["new-one"]
+
+
+def unlisted_train_vars(makefile: str, readme: str) -> list[str]:
+    """``TRAIN_VARS`` (what ``make train`` passes on) that no row of the README's tables names."""
+    line = re.search(r"^TRAIN_VARS :=(.*)$", makefile, re.MULTILINE)
+    assert line, "the Makefile lost its TRAIN_VARS line"
+    cells = re.findall(r"^\|([^|]*)\|", readme, re.MULTILINE)
+    named = {name for cell in cells for name in re.findall(r"`([A-Z][A-Z0-9_]*)`", cell)}
+    return [v for v in line.group(1).split() if v not in named]
+
+
+def test_the_readme_table_names_every_variable_make_train_passes() -> None:
+    makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert unlisted_train_vars(makefile, readme) == []
+
+
+def test_a_variable_without_a_row_is_found() -> None:
+    readme = "| variable | meaning |\n|---|---|\n| `RATIO` / `STEPS` | two |\n\n`SEED` in prose only\n"
+    assert unlisted_train_vars("TRAIN_VARS := RATIO STEPS SEED\n", readme) == ["SEED"]
