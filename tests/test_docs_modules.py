@@ -1,5 +1,5 @@
-"""Every module of the rooms has its line in docs/architecture.md's room tables ("Every module,
-room by room"): a row whose first cell is the module's path (a package's ``__init__.py`` is its
+"""Every module of the rooms has one line in docs/architecture.md's room tables ("Every module,
+room by room"): one row whose first cell is the module's path (a package's ``__init__.py`` is its
 folder, ``actors/town/``)."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 ARCHITECTURE = ROOT / "docs" / "architecture.md"
 ROOMS = ("proto", "actors", "editor_service", "learner", "services", "benchmarks")
+SECTION = "\n### Every module, room by room\n"
 ROW = re.compile(r"^\|\s*`([^`]+)`\s*\|", re.MULTILINE)
 
 
@@ -28,11 +29,21 @@ def module_names(root: Path) -> list[str]:
     return names
 
 
-def rows_of(page: str) -> set[str]:
-    """The first cells of the table rows of the section "The rooms" (up to the next ``## ``)."""
-    start = page.index("\n## The rooms\n")
+def first_cells(page: str) -> list[str]:
+    """The first cells of the table rows under "Every module, room by room" (to the next ``## ``)."""
+    start = page.index(SECTION)
     end = page.find("\n## ", start + 1)
-    return set(ROW.findall(page[start : end if end != -1 else None]))
+    return ROW.findall(page[start : end if end != -1 else None])
+
+
+def rows_of(page: str) -> set[str]:
+    return set(first_cells(page))
+
+
+def repeated_rows(page: str) -> list[str]:
+    """Modules with more than one row (each has one line)."""
+    cells = first_cells(page)
+    return sorted({cell for cell in cells if cells.count(cell) > 1})
 
 
 def unnamed_modules(root: Path, page: str) -> list[str]:
@@ -44,12 +55,21 @@ def test_every_module_of_the_rooms_has_its_line() -> None:
     assert missing == [], f"docs/architecture.md, 'Every module, room by room', lacks a row for: {missing}"
 
 
+def test_every_module_has_one_line_only() -> None:
+    assert repeated_rows(ARCHITECTURE.read_text(encoding="utf-8")) == []
+
+
+def test_a_module_with_two_rows_is_found() -> None:
+    page = f"## The rooms\n{SECTION}\n| `proto/a.py` | one |\n| `proto/b.py` | b |\n| `proto/a.py` | two |\n"
+    assert repeated_rows(page) == ["proto/a.py"]
+
+
 def test_a_new_module_without_a_line_is_found(tmp_path: Path) -> None:
     (tmp_path / "proto" / "sub").mkdir(parents=True)
     for name in ("__init__.py", "named.py", "sub/__init__.py", "sub/new.py"):
         (tmp_path / "proto" / name).write_text("")
     page = (
-        "# Architecture\n\n## The rooms\n\n| module | what |\n|---|---|\n"
+        f"# Architecture\n\n## The rooms\n{SECTION}\n| module | what |\n|---|---|\n"
         "| `proto/` | contracts |\n| `proto/named.py` | named |\n| `proto/sub/` | a package |\n\n"
         "## Next\n\n| `proto/sub/new.py` | named outside the rooms' section: does not count |\n"
     )
