@@ -213,14 +213,7 @@ class Schedule:
         """The bandit's draw for challenging episode k (None: no bandit, or a normal episode)."""
         if self.bandit is None or spec.kind != "challenging":
             return None
-        order = self.bandit.draw(np.random.default_rng([self.settings.seed, k, self.THREAT_STREAM]))
-        draws = []
-        for key, p in order:
-            mode, maneuver = key.split(".")
-            draws.append(
-                ThreatDraw.model_validate({"relative_mode": mode, "maneuver": maneuver, "probability": p})
-            )
-        return tuple(draws)
+        return self.bandit.draw_threats(np.random.default_rng([self.settings.seed, k, self.THREAT_STREAM]))
 
     def record(self, outcome: EpisodeOutcome) -> int | None:
         """An actor's report of an ended episode: its encounters to the bandit, the episode to the

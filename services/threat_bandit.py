@@ -7,6 +7,7 @@ encounters update it) and draws each challenging episode's threat from it::
 
     bandit = ThreatBandit()                        # uniform over the seven threats
     order = bandit.draw(rng)                       # [(key, p), ...]: the draw first, then the rest
+    spec_threats = bandit.draw_threats(rng)        # the same as EpisodeSpec.threats carries it
     bandit.update("same_ahead.sudden_brake", failure=True)
     bandit.probabilities()                         # {key: p}, each p >= floor
 
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from actors.adversary.risky import THREATS
-from proto.threats import threat_key
+from proto.threats import ThreatDraw, threat_key
 
 THREAT_KEYS: tuple[str, ...] = tuple(threat_key(mode, maneuver) for mode, maneuver in THREATS)
 """The seven threats of the maneuver table, ``<relative mode>.<maneuver>``."""
@@ -88,6 +89,16 @@ class ThreatBandit:
         p = self._p()
         order = rng.choice(len(p), size=len(p), replace=False, p=p / p.sum())
         return [(self.threats[int(i)], float(p[int(i)])) for i in order]
+
+    def draw_threats(self, rng: np.random.Generator) -> tuple[ThreatDraw, ...]:
+        """:meth:`draw` as an episode spec carries it (``EpisodeSpec.threats``)."""
+        draws = []
+        for key, p in self.draw(rng):
+            mode, maneuver = key.split(".")
+            draws.append(
+                ThreatDraw.model_validate({"relative_mode": mode, "maneuver": maneuver, "probability": p})
+            )
+        return tuple(draws)
 
     def update(self, threat: str, failure: bool) -> None:
         """One encounter of ``threat``; ``failure``: the ego failed it and could have avoided it."""

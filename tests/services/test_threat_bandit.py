@@ -51,6 +51,12 @@ def test_a_draw_orders_every_threat_once_by_the_probabilities() -> None:
     assert dict(order) == pytest.approx(bandit.probabilities())
 
 
+def test_a_draw_as_the_episode_spec_carries_it() -> None:
+    bandit = ThreatBandit()
+    pairs, threats = bandit.draw(np.random.default_rng(3)), bandit.draw_threats(np.random.default_rng(3))
+    assert [(t.key, t.probability) for t in threats] == pairs
+
+
 def test_old_encounters_count_less_so_a_threat_the_ego_has_learnt_loses_its_weight() -> None:
     bandit = ThreatBandit()
     target = THREAT_KEYS[2]
