@@ -175,6 +175,8 @@ class Accounting:
             "sps": (c.env_steps - steps0) / dt,
             "updates_per_s": (c.updates - updates0) / dt,
             "lost_chunks": self.lost_chunks,
+            # actor streams that delivered a chunk: how many replicas feed the run (scaling shows here)
+            "streams": sum(1 for s in self.streams.values() if s.seqs),
             "policy_lag.mean_total": c.lag_mean,
             "policy_lag.max": c.lag_max,
         }

@@ -5,7 +5,7 @@ The check, on a real engine (a single-node swarm; the image built first by ``tes
     docker swarm init (unless this engine is in a swarm already; left again at the end)
     python -m services.up.swarm -f docker-compose.yml -f docker-compose.swarm.yml > stack.yml
     docker stack deploy -c stack.yml       (1 actor, a small STEPS, free ports)
-    env steps moving -> docker service scale actor=3 -> 3 actor tasks running, steps moving
+    env steps moving -> docker service scale actor=3 -> the learner sees 3 actors' streams
     docker service scale actor=1 -> the two removed actors flush and announce their chunks
     the learner's task completes -> runs/<id>/summary.json: every replica's stream, 0 lost
     docker stack rm -> no task of the stack left
@@ -17,6 +17,7 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from tests.compose.harness import COMPOSE, REPO, STEPS, CheckFailed, free_port, say, wait_for
 from tests.compose.stack import env_steps
@@ -51,6 +52,17 @@ def tasks(stack: str, service: str) -> list[str]:
         "{{.CurrentState}}",
     ).stdout
     return [line for line in out.splitlines() if line.strip()]
+
+
+def streams(run_dir: Path) -> int:
+    """The actor streams that had delivered chunks at the learner's last ``metrics.jsonl`` row."""
+    metrics = run_dir / "metrics.jsonl"
+    for line in reversed(metrics.read_text().splitlines() if metrics.is_file() else []):
+        try:
+            return int(json.loads(line).get("streams", 0))
+        except ValueError:  # a row being written
+            continue
+    return 0
 
 
 def learner_done(stack: str) -> bool:
@@ -118,7 +130,7 @@ def run(env: dict[str, str]) -> dict:
             600,
         )
         say(f"scaled to 3 actors at {at_up} env steps")
-        wait_for("env steps moving with 3 actors", lambda: env_steps(run_dir) >= at_up + 256 or None, 600)
+        wait_for("chunks from 3 actor streams", lambda: streams(run_dir) >= 3 or None, 600)
         at_down = env_steps(run_dir)
         docker("service", "scale", "--detach", f"{stack}_actor=1")
         wait_for("1 actor task left", lambda: len(tasks(stack, "actor")) == 1 or None, 300)

@@ -70,3 +70,13 @@ def test_the_state_round_trips_with_the_counters_whole() -> None:
     assert restored.missing() == acc.missing() == 2
     rates = {"sps": 0.0, "updates_per_s": 0.0}  # per second since the last row: not state either
     assert restored.metrics({}) | rates == acc.metrics({}) | rates
+
+
+def test_the_metrics_row_counts_the_streams_that_delivered() -> None:
+    acc = Accounting()
+    assert acc.metrics({})["streams"] == 0
+    for incarnation, seq in (("a", 0), ("b", 0), ("a", 1)):
+        chunk = dataclasses.replace(_chunk(seq, 5), incarnation=incarnation)
+        assert acc.admit(chunk)
+        acc.ingested(chunk)
+    assert acc.metrics({})["streams"] == 2  # a replica scaled in adds its own stream
