@@ -54,7 +54,7 @@ def tasks(stack: str, service: str) -> list[str]:
     return [line for line in out.splitlines() if line.strip()]
 
 
-def streams(run_dir: Path) -> int:
+def streams_seen(run_dir: Path) -> int:
     """The actor streams that had delivered chunks at the learner's last ``metrics.jsonl`` row."""
     metrics = run_dir / "metrics.jsonl"
     for line in reversed(metrics.read_text().splitlines() if metrics.is_file() else []):
@@ -130,7 +130,7 @@ def run(env: dict[str, str]) -> dict:
             600,
         )
         say(f"scaled to 3 actors at {at_up} env steps")
-        wait_for("chunks from 3 actor streams", lambda: streams(run_dir) >= 3 or None, 600)
+        wait_for("chunks from 3 actor streams", lambda: streams_seen(run_dir) >= 3 or None, 600)
         at_down = env_steps(run_dir)
         docker("service", "scale", "--detach", f"{stack}_actor=1")
         wait_for("1 actor task left", lambda: len(tasks(stack, "actor")) == 1 or None, 300)
