@@ -87,6 +87,8 @@ class EditStore:
         self.log_path = log_path
         self._edits: OrderedDict[str, tuple[EditSummary, bytes]] = OrderedDict()
         self._counts: Counter[str] = Counter()
+        # Held (no log yet): the ids of the kept edits the log will get, serialised only then (an
+        # edit's JSON line, its BEV image inlined, costs more than its pickle: the hot path makes none).
         self._held: deque[str] | None = deque(maxlen=keep) if hold else None
         self._lock = threading.Lock()
         if log_path is not None:
@@ -98,8 +100,12 @@ class EditStore:
         with self._lock:
             self.log_path = log_path
             if self._held:
+                lines = [
+                    self._line(summary, pickle.loads(stored))
+                    for summary, stored in (self._edits[i] for i in self._held if i in self._edits)
+                ]
                 with log_path.open("a", encoding="utf-8") as log:
-                    log.writelines(self._held)
+                    log.writelines(lines)
                 self._held.clear()
 
     def add(self, request: EditRequest, outcome: EditOutcome, *, transport: str = "rest") -> None:
@@ -113,21 +119,24 @@ class EditStore:
             self._edits.move_to_end(request.request_id)
             while len(self._edits) > self.keep:
                 self._edits.popitem(last=False)
-            if self.log_path is None and self._held is None:
-                return
-            record = {
-                "time": summary.time,
-                "transport": transport,
-                "request": request.model_dump(mode="json"),
-                "answer": outcome.answer.model_dump(mode="json") if outcome.answer else None,
-                "response": outcome.response.model_dump(mode="json"),
-            }
-            line = json.dumps(record) + "\n"
             if self.log_path is None:
-                self._held.append(line)  # type: ignore[union-attr]
+                if self._held is not None:
+                    self._held.append(request.request_id)
                 return
             with self.log_path.open("a", encoding="utf-8") as log:
-                log.write(line)
+                log.write(self._line(summary, StoredEdit(request, outcome)))
+
+    @staticmethod
+    def _line(summary: EditSummary, edit: StoredEdit) -> str:
+        """The edit's line of the log."""
+        record = {
+            "time": summary.time,
+            "transport": summary.transport,
+            "request": edit.request.model_dump(mode="json"),
+            "answer": edit.outcome.answer.model_dump(mode="json") if edit.outcome.answer else None,
+            "response": edit.outcome.response.model_dump(mode="json"),
+        }
+        return json.dumps(record) + "\n"
 
     def get(self, request_id: str) -> StoredEdit | None:
         with self._lock:
