@@ -27,8 +27,9 @@ REPO = Path(__file__).resolve().parents[2]
 COMPOSE = REPO / "docker-compose.yml"
 PROD = REPO / "docker-compose.prod.yml"
 ACTORS = REPO / "docker-compose.actors.yml"
-STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "800"))
-"""Env steps of each check's run: small (the machine is shared), enough to kill the editor mid-run."""
+STEPS = int(os.environ.get("COMPOSE_TEST_STEPS", "2000"))
+"""Env steps of each check's run: small (the machine is shared), and enough that the run still trains
+when the killed editor is started again and while the swarm check scales the actors."""
 T = TypeVar("T")
 
 

@@ -82,7 +82,7 @@ def run(env: dict[str, str]) -> dict:
         say("single-node swarm initialised")
     stack = f"vilta-st-{int(time.time()) % 100000}"
     run_id = f"swarm-test-{time.strftime('%Y%m%d-%H%M%S')}"
-    steps = max(STEPS, 2000)  # long enough to scale up and down while it trains
+    steps = STEPS
     env = env | {
         "STEPS": str(steps),
         "LEARNING_STARTS": str(steps // 5),
