@@ -10,7 +10,7 @@ import pytest
 
 from editor_service.app import create_app
 from editor_service.settings import EditorSettings
-from proto.edit import EditRequest
+from proto.edit import SCHEMA_VERSION, EditRequest
 from tests.editor_service.server import serve
 from tests.editor_service.test_backends import make_request
 
@@ -88,7 +88,7 @@ def test_bad_images_and_versions_are_422(service):
     response = client.post("/edit", json=not_png)
     assert response.status_code == 422 and "PNG" in response.text
     response = client.post("/edit", json=_body(schema_version="2.0"))
-    assert response.status_code == 422 and "'1.0'" in response.text
+    assert response.status_code == 422 and f"'{SCHEMA_VERSION}'" in response.text  # names its own
 
 
 def test_oversized_and_garbage_bodies(service):
