@@ -22,12 +22,14 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from proto.cpus import cpu_split, learner_threads, usable_cpus
+from services.up.compose import parse_env_file
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -83,6 +85,34 @@ def cuda_learner(environ: dict[str, str]) -> bool:
     return device.startswith("cuda")
 
 
+PORTS = {"ZENOH_PORT": 7447, "EDITOR_PORT": 8080}
+"""The ports the run's router and editor listen on (the compose file's defaults)."""
+
+
+def busy_ports(environ: dict[str, str], compose: Path) -> list[str]:
+    """``VAR=port`` for each of :data:`PORTS` that something on this machine already listens on.
+
+    A second run on the same ports does not fail: its router and editor cannot bind, and its
+    learner, scheduler and actors join the *first* run's router and train into it. So a busy port
+    stops the launch instead."""
+    dotenv = compose.parent / ".env"
+    file_env = parse_env_file(dotenv, environ) if dotenv.is_file() else {}
+    busy = []
+    for var, default in PORTS.items():
+        raw = environ.get(var) or file_env.get(var) or str(default)
+        try:
+            port = int(raw)
+        except ValueError:
+            raise ValueError(f"{var}={raw!r}: a port number") from None
+        with socket.socket() as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is not busy
+            try:
+                probe.bind(("0.0.0.0", port))
+            except OSError:
+                busy.append(f"{var}={port}")
+    return busy
+
+
 def summary_lines(summary: dict) -> list[str]:
     """The few numbers a person wants at the end of a run (from the learner's summary.json)."""
     lines = [
@@ -122,11 +152,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {err}", file=sys.stderr)
         return 2
     environ.update(pinning)
+    compose = environ.get("COMPOSE_FILE", str(ROOT / "docker-compose.yml"))
+    try:
+        busy = busy_ports(environ, Path(compose))
+    except ValueError as err:
+        print(f"{name}: {err}", file=sys.stderr)
+        return 2
+    if busy:
+        print(
+            f"{name}: {', '.join(busy)} already in use on this machine (another run's router or editor?): "
+            "its services would join that run. Stop it, or give this run free ports, e.g. "
+            "ZENOH_PORT=27447 EDITOR_PORT=28080",
+            file=sys.stderr,
+        )
+        return 2
     runs_dir = Path(environ.get("RUNS_DIR", "runs"))
     run_dir = runs_dir / run_id
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     environ.update({"RUN_ID": run_id, "RUNS_DIR": str(runs_dir)})
-    compose = environ.get("COMPOSE_FILE", str(ROOT / "docker-compose.yml"))
     command = [
         sys.executable,
         "-m",

@@ -1,0 +1,52 @@
+"""``make train`` refuses to start on ports another run listens on: its services would join that run."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+from services import train
+from services.train import busy_ports
+
+COMPOSE = Path(__file__).resolve().parents[2] / "docker-compose.yml"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_port_someone_listens_on_is_named() -> None:
+    free = _free_port()
+    with socket.socket() as listener:
+        listener.bind(("0.0.0.0", 0))
+        listener.listen()
+        taken = listener.getsockname()[1]
+        environ = {"ZENOH_PORT": str(taken), "EDITOR_PORT": str(free)}
+        assert busy_ports(environ, COMPOSE) == [f"ZENOH_PORT={taken}"]
+    assert busy_ports({"ZENOH_PORT": str(free), "EDITOR_PORT": str(_free_port())}, COMPOSE) == []
+
+
+def test_make_train_stops_before_launching_anything(tmp_path: Path, monkeypatch, capsys) -> None:
+    with socket.socket() as listener:
+        listener.bind(("0.0.0.0", 0))
+        listener.listen()
+        taken = listener.getsockname()[1]
+        monkeypatch.setenv("ZENOH_PORT", str(_free_port()))
+        monkeypatch.setenv("EDITOR_PORT", str(taken))
+        monkeypatch.setenv("RUNS_DIR", str(tmp_path / "runs"))
+        monkeypatch.setenv("RUN_ID", "refused")
+        launched = []
+        monkeypatch.setattr(train.subprocess, "call", lambda *a, **k: launched.append(a) or 0)
+        assert train.main() == 2
+    err = capsys.readouterr().err
+    assert f"EDITOR_PORT={taken} already in use" in err and "ZENOH_PORT=27447 EDITOR_PORT=28080" in err
+    assert launched == [] and not (tmp_path / "runs" / "refused").exists()
+
+
+def test_a_port_that_is_not_a_number_is_named() -> None:
+    with pytest.raises(ValueError, match="ZENOH_PORT='seven': a port number"):
+        busy_ports({"ZENOH_PORT": "seven"}, COMPOSE)
