@@ -7,7 +7,7 @@ For N encounters of challenging episodes (scripted backend by default) it compar
 same scenes, against the ego's *realised* trajectory (the ego driven by the route follower without
 braking for others, so that all three meet the same ego path):
 
-- the threat (:mod:`actors.adversary.threat`): closest approach between footprints, minimum
+- the threat (:mod:`proto.threat_measure`): closest approach between footprints, minimum
   time-to-collision, conflict rate (gap < 1 m or TTC < 1.5 s), overall and per maneuver;
 - avoidability: the share of Edited encounters the same ego, braking as hard as it can
   (``max_deceleration``) from the trigger frame along its path, would have come through untouched;
@@ -39,7 +39,6 @@ import numpy as np
 from tqdm import tqdm
 
 import actors  # noqa: F401
-from actors.adversary.threat import avoidable_by_braking, headings_along, threat
 from actors.driver import RouteFollower
 from actors.town.layout import MAPS
 from editor_service.backends import make_backend
@@ -47,6 +46,7 @@ from editor_service.pipeline import run_edit
 from editor_service.postprocess import derive_kinematics, motion_limit_report
 from proto.edit import EditRequest, EditResponse, Trajectory
 from proto.logs import setup_logging
+from proto.threat_measure import avoidable_by_braking, headings_along, threat
 from services.serial import LocalEditSource
 
 KINDS = ("original", "edited", "generated")

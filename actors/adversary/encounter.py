@@ -45,7 +45,6 @@ from actors.adversary.risky import (
 )
 from actors.adversary.scene import build_request
 from actors.adversary.tbase import lane_path, route_lanes
-from actors.adversary.threat import Footprints, avoidable_by_braking, footprint_gap, threat
 from actors.town.layout import ROAD_SPEED_LIMIT
 from proto.edit import (
     EditResponse,
@@ -56,6 +55,7 @@ from proto.edit import (
     RelativeMode,
     Trajectory,
 )
+from proto.threat_measure import Footprints, avoidable_by_braking, footprint_gap, threat
 
 ADVERSARY_DEFAULTS = {
     "hazard_radius_m": 25.0,  # a car inside this circle around the ego can become the risky agent
@@ -425,7 +425,7 @@ class Adversary:
     def _measure(self) -> None:
         """The active encounter's near miss and avoidability, where the episode reports outcomes:
         over ``edit_horizon`` frames from the trigger, both cars standing where they stopped once the
-        track ends (as ``make analyze`` pads an ego that crashed), by ``actors.adversary.threat``."""
+        track ends (as ``make analyze`` pads an ego that crashed), by ``proto.threat_measure``."""
         if not self.env.episode.report_outcome or self.active is None:
             return
         horizon = int(self.config["edit_horizon"])

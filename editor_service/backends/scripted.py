@@ -49,6 +49,7 @@ from editor_service.geometry import (
 from editor_service.postprocess import MOTION_LIMITS, postprocess, steering_now
 from proto.edit import EditRequest, PostprocessStages, VehicleSpec, VehicleState
 from proto.geometry import wrap_angle
+from proto.threat_measure import CONFLICT_GAP_M, CONFLICT_TTC_S, Threat, route_aligned_threat
 
 MAX_ROUTE_OFFSET = 2.5 * LANE_WIDTH
 """[m] lateral edits toward the ego's lane need an agent within this of the ego's route."""
@@ -56,13 +57,6 @@ MAX_ROUTE_OFFSET = 2.5 * LANE_WIDTH
 
 # --------------------------------------------------------------------------------------------
 # The scripted adversary
-
-THREAT_GAP_M = 1.0
-"""[m] A gap under this is a close call (the analysis's conflict, ``actors.adversary.threat``)."""
-THREAT_TTC_S = 1.5
-"""[s] A time-to-collision under this is a close call (the same)."""
-THREAT_TTC_HORIZON_S = 5.0
-"""[s] How far ahead :meth:`_Scene.threat` extrapolates."""
 
 
 @dataclass(frozen=True)
@@ -129,36 +123,12 @@ class _Scene:
         half_width = 0.5 * (self.agent.width + self.ego_size[1])
         return s, d, half_length, half_width
 
-    def threat(self, final: dict[str, np.ndarray]) -> tuple[float, float]:
-        """The closest gap [m] and the smallest time-to-collision [s] between the executed ``final``
-        and the ego's prediction, both as boxes aligned with the ego's route.
-
-        The time-to-collision at a frame extrapolates both at their velocities then (the analysis's
-        definition, ``actors.adversary.threat``, with route-aligned boxes): inf when they would not
-        touch within ``THREAT_TTC_HORIZON_S``.
-        """
-        s, d, half_length, half_width = self.route_boxes(final)
-        along, across = s - self.ego_s, d  # the predicted ego drives on its route's centre line
-        gap = np.hypot(
-            np.maximum(np.abs(along) - half_length, 0.0), np.maximum(np.abs(across) - half_width, 0.0)
-        )
-        start, end = _overlap_window(along, np.gradient(along) * self.fps, half_length)
-        start_d, end_d = _overlap_window(across, np.gradient(across) * self.fps, half_width)
-        first, last = np.maximum(start, start_d), np.minimum(end, end_d)
-        ttc = np.where((first <= last) & (first <= THREAT_TTC_HORIZON_S), first, np.inf)
-        return float(gap.min()), float(ttc.min())
-
-
-def _overlap_window(position: np.ndarray, velocity: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame, the times ``tau >= 0`` (first, last) at which ``|position + velocity tau| < half``;
-    first > last where there are none."""
-    inside = np.abs(position) < half
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a, b = (-half - position) / velocity, (half - position) / velocity
-    still = velocity == 0.0
-    first = np.where(still, np.where(inside, 0.0, np.inf), np.maximum(np.minimum(a, b), 0.0))
-    last = np.where(still, np.where(inside, np.inf, -np.inf), np.maximum(a, b))
-    return first, last
+    def threat(self, final: dict[str, np.ndarray]) -> Threat:
+        """The closest gap and the smallest time-to-collision between the executed ``final`` and the
+        ego's prediction (:func:`proto.threat_measure.route_aligned_threat`, the analysis's
+        definition with boxes aligned with the ego's route)."""
+        s, d, half_length, half_width = self.route_boxes(final)  # the predicted ego is on d = 0
+        return route_aligned_threat(s - self.ego_s, d, half_length, half_width, self.fps)
 
 
 def _scene_from_t_base(request: EditRequest) -> tuple[Polyline, np.ndarray]:
@@ -271,7 +241,7 @@ def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarr
       keeps clear of the ego's prediction.
     - **When to cut back.** Of the times from the end of the pull-out on, every half second, or not
       within the horizon, the one whose executed path comes nearest a close call with the ego's
-      prediction (a gap under ``THREAT_GAP_M`` or a time-to-collision under ``THREAT_TTC_S``,
+      prediction (a gap under ``CONFLICT_GAP_M`` or a time-to-collision under ``CONFLICT_TTC_S``,
       :meth:`_Scene.threat`) without touching it; ties go to the later one. After a pass that is
       tight in front of the ego. Where the horizon is too short to pass (a slow agent 10 m behind an
       ego that speeds up from rest is not alongside within 4 s), it is an early cut-back into the
@@ -297,7 +267,7 @@ def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarr
         final = sc.executed(plan(t_go, math.inf))
         s, d, half_length, half_width = sc.route_boxes(final)
         braked = (np.abs(s - sc.braked_stop_s) < half_length) & (np.abs(d) < half_width)
-        return sc.threat(final)[0] <= 0.0, bool(braked.any())
+        return sc.threat(final).min_gap_m <= 0.0, bool(braked.any())
 
     # The earliest start that keeps clear of both (a later start closes in later: a scan, then two
     # halvings), else the earliest that keeps clear of the ego's prediction, else the latest.
@@ -319,8 +289,9 @@ def _aggressive_overtake(sc: _Scene, rng: np.random.Generator) -> tuple[np.ndarr
     best: tuple[tuple[bool, float, float], np.ndarray, float] | None = None
     for t_back in [*np.arange(t_out + out_s, sc.horizon_s - 0.5, 0.5), math.inf]:
         xy = plan(t_go, float(t_back))
-        gap, ttc = sc.threat(sc.executed(xy))
-        key = (gap <= 0.0, round(min(gap / THREAT_GAP_M, ttc / THREAT_TTC_S), 2), -float(t_back))
+        measure = sc.threat(sc.executed(xy))
+        gap, ttc = measure.min_gap_m, measure.min_ttc_s
+        key = (gap <= 0.0, round(min(gap / CONFLICT_GAP_M, ttc / CONFLICT_TTC_S), 2), -float(t_back))
         if best is None or key < best[0]:
             best = (key, xy, float(t_back))
     assert best is not None

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from actors.adversary.threat import (
+from proto.threat_measure import (
     Footprints,
     avoidable_by_braking,
     braking_path,

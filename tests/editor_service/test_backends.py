@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 
 from actors.adversary.risky import MANEUVERS as RISKY_MANEUVERS
-from actors.adversary.threat import Footprints, footprint_gap, threat
 from editor_service.answer import VlmAnswer, validate_answer
 from editor_service.backends import BackendError, EditorBackend, backend_names, make_backend
 from editor_service.backends.resample import ResampleBackend
@@ -28,6 +27,7 @@ from editor_service.backends.scripted import ScriptedBackend
 from editor_service.pipeline import run_edit
 from editor_service.postprocess import MOTION_LIMITS
 from proto.edit import _EXAMPLE_BEV, EditRequest, Maneuver, RelativeMode, Trajectory
+from proto.threat_measure import Footprints, footprint_gap, threat
 
 FPS = 15.0
 EGO_SPEED = 6.0

@@ -9,10 +9,14 @@ but 2 m apart body to body, and a car 3 m ahead is touching.
 >>> gap = footprint_gap(a, b)                            # (N,) metres, 0 where they overlap
 >>> ttc = time_to_collision(a, b, fps)                   # (N,) seconds, inf if never within TTC_HORIZON_S
 >>> measure = threat(ego_xy, ego_heading, agent_xy, agent_heading, fps)  # min gap, min TTC, conflict?
+>>> planned = route_aligned_threat(along, across, half_length, half_width, fps)  # the same, quicker
 
 Time-to-collision at frame k extrapolates both cars from frame k at their frame-k velocities (the
-usual constant-velocity TTC) and is the first time their footprints overlap. Used by the trajectory
-analysis (``services.analyze``), the adversary benchmark and the encounter log.
+usual constant-velocity TTC) and is the first time their footprints overlap. :func:`threat` is what
+the trajectory analysis (``services.analyze``), the adversary benchmark and the encounter log
+report. :func:`route_aligned_threat` is what the scripted adversary's planners score their
+candidates with, many per answer: the same definition and the same conflict thresholds, with the
+boxes aligned with the ego's route and the TTC solved in closed form rather than searched.
 """
 
 from __future__ import annotations
@@ -215,3 +219,39 @@ def avoidable_by_braking(
     headings = headings_along(braking, ego_heading, fps)
     gap = footprint_gap(Footprints.of(braking, headings), Footprints.of(agent_xy, agent_heading))
     return bool(gap.min() > 0.0)
+
+
+def _overlap_window(position: np.ndarray, velocity: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, the times ``tau >= 0`` (first, last) at which ``|position + velocity tau| < half``;
+    first > last where there are none."""
+    inside = np.abs(position) < half
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = (-half - position) / velocity, (half - position) / velocity
+    still = velocity == 0.0
+    first = np.where(still, np.where(inside, 0.0, np.inf), np.maximum(np.minimum(a, b), 0.0))
+    last = np.where(still, np.where(inside, np.inf, -np.inf), np.maximum(a, b))
+    return first, last
+
+
+def route_aligned_threat(
+    along: ArrayLike,
+    across: ArrayLike,
+    half_length: float,
+    half_width: float,
+    fps: float,
+    horizon_s: float = TTC_HORIZON_S,
+) -> Threat:
+    """The closest gap and the smallest time-to-collision of a car whose offsets from the ego, per
+    frame, are ``along`` and ``across`` its route, both cars as boxes aligned with the route.
+
+    ``half_length`` and ``half_width`` are the half-sums of the two cars' lengths and widths (boxes
+    closer than both along and across touch). The time-to-collision at a frame extrapolates the
+    offsets at their velocities then: inf when they would not touch within ``horizon_s``.
+    """
+    along, across = np.asarray(along, dtype=float), np.asarray(across, dtype=float)
+    gap = np.hypot(np.maximum(np.abs(along) - half_length, 0.0), np.maximum(np.abs(across) - half_width, 0.0))
+    start, end = _overlap_window(along, np.gradient(along) * fps, half_length)
+    start_d, end_d = _overlap_window(across, np.gradient(across) * fps, half_width)
+    first, last = np.maximum(start, start_d), np.minimum(end, end_d)
+    ttc = np.where((first <= last) & (first <= horizon_s), first, np.inf)
+    return Threat(float(gap.min()), float(ttc.min()))
