@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from actors.worldview import WorldView
 from proto.geometry import wrap_angle
 
 
@@ -22,7 +23,7 @@ class RouteFollower:
     With ``keep_distance`` it also brakes for the leader on the route (a crude car-follower).
     """
 
-    def __init__(self, env, speed_kmh: float = 22.0, keep_distance: bool = True) -> None:
+    def __init__(self, env: WorldView, speed_kmh: float = 22.0, keep_distance: bool = True) -> None:
         self.env = env
         self.speed = speed_kmh / 3.6
         self.keep_distance = keep_distance

@@ -271,7 +271,7 @@ class TownEnv(AbstractEnv):
             heading_error_rad=self.heading_error,
             recent_lateral_m=list(self.recent_lateral),
             leader_gap_m=self.leader_gap(),
-            nearest_gap_m=self.nearest_gap(),
+            nearest_gap_m=self.perception.nearest_gap(),
             collided=collided,
             offroad=(offroad or offroute) and not collided,
             c=c,
@@ -347,9 +347,6 @@ class TownEnv(AbstractEnv):
 
     def leader_gap(self) -> float | None:
         return self.perception.leader_gap()
-
-    def nearest_gap(self) -> float | None:
-        return self.perception.nearest_gap()
 
     def boxes(self, risky_vehicle=None) -> tuple[Box, list[Box], Box | None]:
         return self.perception.boxes(risky_vehicle)

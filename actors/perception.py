@@ -2,8 +2,8 @@
 
 It plays the part of highway-env's ``envs/common/observation.py``: the env owns the world and its
 stepping, this module owns how the world is seen. One :class:`Perception` is made per scene
-(``TownEnv._build_scene``); the env's ``observe``/``leader_gap``/``nearest_gap``/``boxes``/``bev``
-hand over to it::
+(``TownEnv._build_scene``) over the env's :class:`~actors.worldview.WorldView`; the env's
+``observe``/``leader_gap``/``boxes``/``bev`` hand over to it::
 
     perception = Perception(env)
     obs = perception.observe()                 # what the policy sees (vector, or dict with bev)
@@ -16,15 +16,13 @@ simulation frame and shared by the reward, the observation and the route followe
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from actors.bev import Box
+from actors.worldview import WorldView
 from proto.observation import NEIGHBOUR_FEATURES
-
-if TYPE_CHECKING:
-    from actors.env import TownEnv
 
 VECTOR_SCALE = {"speed": 10.0, "position": 50.0, "velocity": 10.0}
 """Normalisers of the vector observation (m/s, m, m/s)."""
@@ -33,7 +31,7 @@ VECTOR_SCALE = {"speed": 10.0, "position": 50.0, "velocity": 10.0}
 class Perception:
     """The ego's view of one scene of a :class:`~actors.env.TownEnv`."""
 
-    def __init__(self, env: TownEnv) -> None:
+    def __init__(self, env: WorldView) -> None:
         self.env = env
         self._key: tuple[int, int] | None = None
         self._cache: tuple[list, np.ndarray, np.ndarray] = ([], np.zeros((0, 2)), np.zeros(0))

@@ -46,6 +46,7 @@ from actors.adversary.risky import (
 from actors.adversary.scene import build_request
 from actors.adversary.tbase import lane_path, route_lanes
 from actors.town.layout import ROAD_SPEED_LIMIT
+from actors.worldview import WorldView
 from proto.edit import (
     EditResponse,
     EditSource,
@@ -142,7 +143,7 @@ PLACEMENT_CLEARANCE = 8.0
 class Adversary:
     """The encounter state machine of one env (see the module docstring)."""
 
-    def __init__(self, env, source: EditSource | None, actor_id: str = "local") -> None:
+    def __init__(self, env: WorldView, source: EditSource | None, actor_id: str = "local") -> None:
         self.env = env
         self.source = source
         self.actor_id = actor_id

@@ -16,6 +16,7 @@ import numpy as np
 from actors.adversary.risky import RiskyChoice
 from actors.adversary.tbase import candidate_paths, lane_path, route_lanes, t_base
 from actors.bev import vlm_view_png
+from actors.worldview import WorldView
 from proto.edit import (
     BevImage,
     EditMode,
@@ -71,7 +72,7 @@ def agent_spec(vehicle) -> VehicleSpec:
 
 
 def build_request(
-    env,
+    env: WorldView,
     choice: RiskyChoice,
     *,
     request_id: str,
