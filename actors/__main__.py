@@ -13,7 +13,8 @@ from pathlib import Path
 
 import torch
 
-from actors.runner import ActorSettings, run_actor
+from actors.config import ActorSettings
+from actors.runner import run_actor
 from proto.bus import open_bus
 from proto.logs import setup_logging
 

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import socket
 import threading
 import time
 import uuid
@@ -33,26 +31,24 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
 
 import actors  # noqa: F401 - registers vilta/Town-v0
+from actors.config import ActorSettings
+from actors.edit_source import BusEditSource
 from actors.env import episode_metrics
 from proto.bus import Bus
 from proto.chunks import ControlMessage, EpisodeSummary, TransitionChunk
-from proto.edit import EditRequest, EditResponse
 from proto.episode import EpisodeSpec
 from proto.keys import (
     CONTROL,
     POLICY,
     SCHEDULE,
     drained_key,
-    edit_key,
     outcomes_key,
     stats_key,
     transitions_key,
 )
-from proto.policy import PolicyRunner, PolicySpec
+from proto.policy import PolicyRunner, PolicySpec, policy_spec_for
 from proto.runconfig import load_run_config
 from proto.threats import EncounterOutcome, EpisodeOutcome
 
@@ -62,69 +58,6 @@ BINARY_OBS = ("bev",)
 """Observation keys that hold only 0/255 (bit-packed on the wire)."""
 
 
-def default_actor_id() -> str:
-    replica = os.environ.get("VILTA_REPLICA")
-    return f"{socket.gethostname()}-{replica if replica is not None else os.getpid()}"
-
-
-class ActorSettings(BaseSettings):
-    """From the environment (compose and ``make train`` set them)."""
-
-    model_config = SettingsConfigDict(extra="ignore", populate_by_name=True, env_ignore_empty=True)
-
-    actor_id: str = Field(default_factory=default_actor_id, validation_alias="VILTA_ACTOR_ID")
-    """Names this actor in keys and edit ids; default ``<host>-<replica>``."""
-    envs_per_actor: int = Field(2, ge=1, le=64, validation_alias="ENVS_PER_ACTOR")
-    """M envs stepped side by side; one waiting for an edit does not stop the others."""
-    obs: str = Field("vector", pattern="^(vector|bev)$", validation_alias="OBS")
-    """Observation type; must match the learner's."""
-    config: str = Field("", validation_alias="CONFIG")
-    """A named run configuration: its ``env`` section overrides the env's defaults."""
-    seed: int = Field(0, validation_alias="SEED")
-    """Seeds the exploration noise (with the actor id)."""
-    nice: int = Field(10, ge=0, le=19, validation_alias="ACTOR_NICE")
-    """Scheduling niceness of the actor process: at UTD 1 the learner is the run's bottleneck and the
-    actors wait for it anyway, so on a shared host they yield the CPU to it (0 = no change)."""
-    torch_threads: int = Field(1, ge=1, validation_alias="TORCH_THREADS")
-    """Torch threads for the policy forward; one per actor leaves the cores to the simulation."""
-    chunk_steps: int = Field(64, ge=1, validation_alias="CHUNK_STEPS")
-    """T: steps per transition chunk (a chunk also ends with its episode)."""
-    max_buffered_chunks: int = Field(2000, ge=1, validation_alias="MAX_BUFFERED_CHUNKS")
-    """Chunks held while no learner is alive; beyond that the oldest are dropped and counted."""
-    edit_deadline_s: float = Field(30.0, gt=0, validation_alias="EDIT_DEADLINE_S")
-    """Wall-clock wait for an edit before the encounter falls back to T_base (reason ``late``)."""
-    schedule_timeout_s: float = Field(10.0, gt=0, validation_alias="SCHEDULE_TIMEOUT_S")
-    stats_every_s: float = Field(2.0, gt=0, validation_alias="STATS_EVERY_S")
-
-
-class BusEditSource:
-    """An ``EditSource`` over the bus: each edit is a query on ``vilta/edit/{actor_id}``.
-
-    Zero replies (no editor alive) and error replies raise, which the encounter turns into a
-    fallback with the reason; the next encounter asks again, so edits resume by themselves when
-    an editor comes back.
-    """
-
-    def __init__(self, bus: Bus, actor_id: str, timeout_s: float, workers: int = 8) -> None:
-        self.bus, self.key, self.timeout_s = bus, edit_key(actor_id), timeout_s
-        self._pool = ThreadPoolExecutor(workers, thread_name_prefix="edit")
-
-    def _ask(self, request: EditRequest) -> EditResponse:
-        replies = self.bus.query(self.key, request.model_dump_json().encode(), self.timeout_s)
-        if not replies:
-            raise LookupError("no editor is serving vilta/edit/** (zero replies)")
-        reply = replies[0]
-        if not reply.ok:
-            raise RuntimeError(f"editor refused the request: {reply.payload.decode(errors='replace')}")
-        return EditResponse.model_validate_json(reply.payload)
-
-    def submit(self, request: EditRequest) -> Future[EditResponse]:
-        return self._pool.submit(self._ask, request)
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
-
-
 def make_env(obs: str, overrides: dict[str, Any], edit_source, actor_id: str) -> gymnasium.Env:
     env = gymnasium.make("vilta/Town-v0", config={**overrides, "obs": obs}, disable_env_checker=True)
     env.unwrapped.edit_source = edit_source
@@ -132,14 +65,17 @@ def make_env(obs: str, overrides: dict[str, Any], edit_source, actor_id: str) ->
     return env
 
 
-def policy_spec_of(env: gymnasium.Env) -> PolicySpec:
-    """The policy architecture for this env's observation space (the learner builds the same)."""
-    space = env.observation_space
-    if isinstance(space, gymnasium.spaces.Dict):
-        return PolicySpec(
-            obs_type="bev", vector_dim=space["vector"].shape[0], bev_shape=tuple(space["bev"].shape)
-        )
-    return PolicySpec(obs_type="vector", vector_dim=space.shape[0])
+def env_overrides(settings: ActorSettings) -> dict[str, Any]:
+    """The env config of this actor's envs, over the env's defaults: its run configuration's ``env``
+    section and the edit deadline."""
+    run_config = load_run_config(settings.config)
+    return dict(run_config.env) | {"edit_deadline_s": settings.edit_deadline_s}
+
+
+def policy_spec_of(settings: ActorSettings) -> PolicySpec:
+    """The policy architecture for this actor's envs, from its settings alone (no env is made);
+    ``learner.config.policy_spec`` builds the same for the learner's."""
+    return policy_spec_for(settings.obs, env_overrides(settings))
 
 
 def as_obs_dict(obs: Any) -> dict[str, np.ndarray]:
@@ -163,6 +99,54 @@ class EnvSlot:
 
     def start_segment(self, first_obs: dict[str, np.ndarray]) -> None:
         self.obs, self.actions, self.rewards, self.versions = [first_obs], [], [], []
+
+
+class ChunkOutbox:
+    """Encoded transition chunks on their way to ``vilta/transitions/{actor_id}``: sent while a
+    learner is alive, held while none is, the oldest dropped beyond ``capacity``::
+
+        outbox = ChunkOutbox(bus, transitions_key(actor_id), capacity=2000)
+        dropped = outbox.add(chunk.encode())  # each chunk made; how many old ones made room for it
+        sent = outbox.send()                  # each pass of the loop: all it holds, if a learner lives
+        sent = outbox.flush(timeout_s=30.0)   # at the drain: until empty, the learner gone, or timeout
+        len(outbox)                           # chunks held
+    """
+
+    def __init__(self, bus: Bus, key: str, capacity: int) -> None:
+        self.bus, self.key, self.capacity = bus, key, capacity
+        self._chunks: deque[bytes] = deque()
+
+    def __len__(self) -> int:
+        return len(self._chunks)
+
+    def add(self, payload: bytes) -> int:
+        """Hold ``payload``; returns the number of the oldest chunks dropped to stay in capacity."""
+        self._chunks.append(payload)
+        dropped = 0
+        while len(self._chunks) > self.capacity:
+            self._chunks.popleft()
+            dropped += 1
+        return dropped
+
+    def send(self) -> int:
+        """Put every held chunk on the bus, in order, if a learner is alive; returns how many."""
+        if not self._chunks or not self.bus.alive("learner"):
+            return 0
+        sent = 0
+        while self._chunks:
+            self.bus.put(self.key, self._chunks.popleft())
+            sent += 1
+        return sent
+
+    def flush(self, timeout_s: float) -> int:
+        """Send until nothing is held, no learner is alive, or ``timeout_s`` has passed; returns how
+        many went out."""
+        deadline = time.monotonic() + timeout_s
+        sent = 0
+        while self._chunks and time.monotonic() < deadline and self.bus.alive("learner"):
+            sent += self.send()
+            time.sleep(0.05)
+        return sent
 
 
 @dataclass
@@ -216,16 +200,15 @@ class Actor:
         # Set by the learner's `drain` or by the process's first SIGTERM (`docker service scale`
         # down, `docker compose stop`): finish, flush, announce what was sent, exit.
         self.draining = draining or threading.Event()
-        self.outbox: deque[tuple[int, bytes]] = deque()
+        self.outbox = ChunkOutbox(bus, transitions_key(settings.actor_id), settings.max_buffered_chunks)
         self.rng = np.random.default_rng([settings.seed, zlib.crc32(settings.actor_id.encode())])
-        run_config = load_run_config(settings.config)
-        self.env_overrides = dict(run_config.env) | {"edit_deadline_s": settings.edit_deadline_s}
+        self.env_overrides = env_overrides(settings)
         self.edit_source = edit_source or BusEditSource(bus, settings.actor_id, settings.edit_deadline_s)
         self.slots = [
             EnvSlot(i, make_env(settings.obs, self.env_overrides, self.edit_source, settings.actor_id))
             for i in range(settings.envs_per_actor)
         ]
-        self.policy = PolicyRunner(policy_spec_of(self.slots[0].env), seed=int(self.rng.integers(1 << 31)))
+        self.policy = PolicyRunner(policy_spec_of(settings), seed=int(self.rng.integers(1 << 31)))
         self.header = None  # the newest WeightsHeader, None until the first broadcast
         self._latest_weights: bytes | None = None
         self._weights_lock = threading.Lock()
@@ -482,12 +465,9 @@ class Actor:
             episodes=[summary] if summary is not None else [],
             binary=tuple(k for k in BINARY_OBS if k in slot.obs[0]),
         )
-        self.outbox.append((self.seq, chunk.encode()))
+        self.counters.chunks_dropped += self.outbox.add(chunk.encode())
         self.seq += 1
         self.counters.chunks_made += 1
-        while len(self.outbox) > self.settings.max_buffered_chunks:
-            self.outbox.popleft()
-            self.counters.chunks_dropped += 1
 
     def _finish_completed(self) -> None:
         """Collect the env steps that have completed, without launching new ones."""
@@ -503,13 +483,7 @@ class Actor:
                 slot.start_segment(slot.obs[-1])
 
     def _send(self) -> None:
-        if not self.outbox or not self.bus.alive("learner"):
-            return
-        key = transitions_key(self.settings.actor_id)
-        while self.outbox:
-            _, payload = self.outbox.popleft()
-            self.bus.put(key, payload)
-            self.counters.chunks_sent += 1
+        self.counters.chunks_sent += self.outbox.send()
 
     DRAINED_REPEAT_S = 10.0
     """How long a drained actor keeps repeating its report while the learner is still alive."""
@@ -526,10 +500,7 @@ class Actor:
         if self.stop.is_set():
             return
         self._flush_partial()
-        deadline = time.monotonic() + 30.0
-        while self.outbox and time.monotonic() < deadline and self.bus.alive("learner"):
-            self._send()
-            time.sleep(0.05)
+        self.counters.chunks_sent += self.outbox.flush(timeout_s=30.0)
         report = (
             ControlMessage(
                 command="drained",

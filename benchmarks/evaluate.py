@@ -21,8 +21,7 @@ from pathlib import Path
 
 import torch
 
-from proto.observation import observation_shapes
-from proto.policy import PolicyNet, PolicySpec, WeightsHeader, encode_weights
+from proto.policy import PolicyNet, WeightsHeader, encode_weights, policy_spec_for
 from services.evaluate import evaluate
 
 TARGETS: dict[str, tuple[str, float]] = {}
@@ -31,8 +30,7 @@ TARGETS: dict[str, tuple[str, float]] = {}
 def make_run(path: Path) -> Path:
     """A run folder with an untrained vector policy (like tests/services/test_evaluate.make_run)."""
     path.mkdir(parents=True, exist_ok=True)
-    vector_dim, _ = observation_shapes(None)
-    spec = PolicySpec(obs_type="vector", vector_dim=vector_dim)
+    spec = policy_spec_for("vector")
     torch.manual_seed(0)
     header = WeightsHeader(version=1, learning=True, layout_hash=spec.layout_hash, spec=spec)
     (path / "policy.bin").write_bytes(encode_weights(PolicyNet(spec), header))

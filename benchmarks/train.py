@@ -74,14 +74,13 @@ import gymnasium
 import numpy as np
 import torch
 
-from actors.runner import policy_spec_of
 from benchmarks import PartlyMeasured
 from benchmarks.learner import sac_single_process, updates_per_s
 from learner.config import LearnerSettings
 from proto.bus import ZenohBus
 from proto.cpus import parse_cpu_list
 from proto.keys import STATS
-from proto.policy import PolicyRunner
+from proto.policy import PolicyRunner, policy_spec_for
 from proto.zenoh_session import open_session
 from services.train import pinning_env
 from services.up.supervise import pin
@@ -295,8 +294,11 @@ def env_load(cpus: str, ready: Barrier, envs: int = 2) -> None:
     1 torch thread), as ``actors.runner`` acts. Passes ``ready`` once the envs step."""
     pin(os.getpid(), parse_cpu_list(cpus))
     torch.set_num_threads(1)
-    town = [gymnasium.make("vilta/Town-v0", config={"map": "town-a", "obs": "vector"}) for _ in range(envs)]
-    policy = PolicyRunner(policy_spec_of(town[0]), seed=os.getpid())
+    import actors  # noqa: F401 - registers vilta/Town-v0 (in this spawned process)
+
+    config = {"map": "town-a", "obs": "vector"}
+    town = [gymnasium.make("vilta/Town-v0", config=config) for _ in range(envs)]
+    policy = PolicyRunner(policy_spec_for(config["obs"], config), seed=os.getpid())
     rng = np.random.default_rng(os.getpid())
     obs = [env.reset(seed=int(rng.integers(1 << 16)))[0] for env in town]
 

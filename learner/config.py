@@ -17,8 +17,7 @@ from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from proto.cpus import learner_threads
-from proto.observation import observation_shapes
-from proto.policy import PolicySpec
+from proto.policy import PolicySpec, policy_spec_for
 from proto.runconfig import RunConfig, apply_section, load_run_config
 
 
@@ -218,11 +217,4 @@ def load_settings(**overrides: Any) -> tuple[LearnerSettings, RunConfig]:
 
 def policy_spec(settings: LearnerSettings, env_overrides: dict[str, Any] | None = None) -> PolicySpec:
     """The policy's architecture for this run's observation type and env config."""
-    vector_dim, bev_shape = observation_shapes(env_overrides, settings.obs)
-    return PolicySpec(
-        obs_type=settings.obs,
-        vector_dim=vector_dim,
-        bev_shape=bev_shape if settings.obs == "bev" else None,
-        features=settings.features,
-        hidden=settings.hidden,
-    )
+    return policy_spec_for(settings.obs, env_overrides, features=settings.features, hidden=settings.hidden)

@@ -34,7 +34,7 @@ import itertools
 import json
 import struct
 from collections.abc import Mapping
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -42,8 +42,16 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
+from proto.observation import observation_shapes
+
 WEIGHTS_FORMAT = 1
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+FEATURES = 256
+"""The CNN's feature dimension by default (the paper's)."""
+HIDDEN = (500, 300)
+"""The MLP's hidden sizes by default (the paper's)."""
 
 
 class PolicySpec(BaseModel):
@@ -56,9 +64,9 @@ class PolicySpec(BaseModel):
     bev_shape: tuple[int, int, int] | None = None
     """``(C, H, W)`` of the raster, for ``bev`` only."""
     action_dim: int = Field(2, gt=0)
-    features: int = Field(256, gt=0)
+    features: int = Field(FEATURES, gt=0)
     """Output of the CNN's linear layer (``bev`` only)."""
-    hidden: tuple[int, ...] = (500, 300)
+    hidden: tuple[int, ...] = HIDDEN
 
     @model_validator(mode="after")
     def _bev_shape(self) -> PolicySpec:
@@ -87,6 +95,26 @@ class PolicySpec(BaseModel):
         layout = [[name, list(t.shape)] for name, t in net.state_dict().items()]
         text = json.dumps({"spec": self.model_dump(mode="json"), "layout": layout}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def policy_spec_for(
+    obs: str,
+    env_config: Mapping[str, Any] | None = None,
+    *,
+    features: int = FEATURES,
+    hidden: tuple[int, ...] = HIDDEN,
+) -> PolicySpec:
+    """The one builder of a :class:`PolicySpec`: observation type ``obs`` of ``vilta/Town-v0`` with
+    the env config ``env_config`` (overrides of its defaults; ``proto.observation`` gives the shapes),
+    and the learner's ``features`` and ``hidden``. Actors, learner and benchmarks all build it here."""
+    vector_dim, bev_shape = observation_shapes(dict(env_config or {}), obs)
+    return PolicySpec(
+        obs_type=obs,
+        vector_dim=vector_dim,
+        bev_shape=bev_shape if obs == "bev" else None,
+        features=features,
+        hidden=hidden,
+    )
 
 
 def bev_to_float(bev: torch.Tensor) -> torch.Tensor:

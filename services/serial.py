@@ -97,7 +97,8 @@ def train_serial(
     import json
     from pathlib import Path
 
-    from actors.runner import Actor, ActorSettings
+    from actors.config import ActorSettings
+    from actors.runner import Actor
     from editor_service.backends import make_backend
     from learner.config import load_settings
     from learner.process import LearnerProcess

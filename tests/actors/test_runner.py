@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.runner import Actor, ActorSettings
+from actors.config import ActorSettings
+from actors.runner import Actor
 from editor_service.backends import make_backend
 from proto.bus import MemoryBus
 from proto.chunks import ControlMessage, TransitionChunk

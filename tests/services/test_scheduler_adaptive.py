@@ -8,7 +8,8 @@ import threading
 import time
 from pathlib import Path
 
-from actors.runner import Actor, ActorSettings
+from actors.config import ActorSettings
+from actors.runner import Actor
 from editor_service.backends import make_backend
 from proto.bus import Bus, open_bus
 from proto.chunks import ControlMessage
