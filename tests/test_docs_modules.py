@@ -1,6 +1,6 @@
 """Every module of the rooms has one line in docs/architecture.md's room tables ("Every module,
 room by room"): one row whose first cell is the module's path (a package's ``__init__.py`` is its
-folder, ``actors/town/``)."""
+folder, ``actors/town/``), and every row names a module there is."""
 
 from __future__ import annotations
 
@@ -57,6 +57,23 @@ def test_every_module_of_the_rooms_has_its_line() -> None:
 
 def test_every_module_has_one_line_only() -> None:
     assert repeated_rows(ARCHITECTURE.read_text(encoding="utf-8")) == []
+
+
+def stale_rows(root: Path, page: str) -> list[str]:
+    """Rows that name no module there is (moved or removed: the line goes with it)."""
+    names = set(module_names(root))
+    return [cell for cell in first_cells(page) if cell not in names]
+
+
+def test_every_line_names_a_module_there_is() -> None:
+    assert stale_rows(ROOT, ARCHITECTURE.read_text(encoding="utf-8")) == []
+
+
+def test_a_line_for_a_removed_module_is_found(tmp_path: Path) -> None:
+    (tmp_path / "proto").mkdir()
+    (tmp_path / "proto" / "kept.py").write_text("")
+    page = f"## The rooms\n{SECTION}\n| `proto/kept.py` | kept |\n| `proto/gone.py` | removed |\n"
+    assert stale_rows(tmp_path, page) == ["proto/gone.py"]
 
 
 def test_a_module_with_two_rows_is_found() -> None:
