@@ -34,8 +34,9 @@ class MotionLimits:
     max_steering_rate: float = 1.0
     """[rad/s] |d steering / dt|: a brisk hand at the wheel (lock to lock in ~1.2 s)."""
     max_lateral_acceleration: float = 6.0
-    """[m/s^2] ``v^2 kappa`` with the bicycle's curvature ``kappa = 2 sin(beta) / wheelbase``: about
-    what a road car's tyres give before they slide."""
+    """[m/s^2] ``v^2 kappa`` with ``kappa`` the curvature of the path the car moves along (its course
+    ``heading + beta``: the bicycle's ``2 sin(beta) / wheelbase`` plus the slip angle's own turn):
+    about what a road car's tyres give before they slide."""
     standstill_speed: float = 0.5
     """[m/s] At or below this speed the wheels are held: no steering rate at all."""
     full_steering_speed: float = 2.0
@@ -232,7 +233,10 @@ class LimitReport:
     steering_rate: np.ndarray
     """(N-1,) [rad/s], or (N,) with ``initial_steering`` given (its first entry: the step into frame 0)."""
     lateral_acceleration: np.ndarray
-    """(N-1,) [m/s^2] ``v_k^2 * 2 sin(beta_k) / wheelbase``, signed (left positive)."""
+    """(N-1,) [m/s^2] ``v_k (chi_{k+1} - chi_k) fps`` with the course ``chi = heading + beta`` (the
+    direction the car moves in), signed (left positive): the bicycle's ``v_k^2 * 2 sin(beta_k) /
+    wheelbase`` plus ``v_k`` times the slip angle's rate, which is what a finite-difference reading
+    of the positions finds (``v^2 kappa``)."""
     longitudinal_acceleration: np.ndarray
     """(N-1,) [m/s^2] ``(v_{k+1} - v_k) fps``."""
     peaks: dict[str, float]
@@ -274,7 +278,8 @@ def motion_limit_report(
     goes beyond by more than 1e-6 (relative). ``steer`` compares ``|steering|`` with
     ``limits.steering_limit(spec)``; ``steer_rate`` ``|d steering / dt|`` (including the step from
     ``initial_steering`` into frame 0, when given) with ``max_steering_rate``; ``lat_acc``
-    ``|v^2 kappa|`` with ``max_lateral_acceleration``; ``long_acc`` the speed change per second with
+    ``|v^2 kappa|`` of the course (:attr:`LimitReport.lateral_acceleration`) with
+    ``max_lateral_acceleration``; ``long_acc`` the speed change per second with
     ``spec.max_acceleration`` and ``-spec.max_deceleration``. ``spec`` defaults to ``VehicleSpec()``.
 
     >>> report = motion_limit_report(response.t_final, initial_steering=0.0, spec=request.risky_spec)
@@ -301,11 +306,13 @@ def motion_limit_report(
                 "from which they are derived"
             )
         derived = derive_kinematics(path, fps, wheelbase=spec.wheelbase, initial_heading=initial_heading)
-        speed, steering = derived["speed"], derived["steering"]
+        heading, speed, steering = derived["heading"], derived["speed"], derived["steering"]
     chain = steering if initial_steering is None else np.concatenate(([float(initial_steering)], steering))
     rate = np.diff(chain) * fps
     v = speed[:-1]
-    lateral = v * v * 2.0 * np.sin(np.arctan(0.5 * np.tan(steering[:-1]))) / spec.wheelbase
+    # The car moves along its course, heading + beta: the slip angle's rate turns it too.
+    course = np.unwrap(heading) + np.arctan(0.5 * np.tan(steering))
+    lateral = v * np.diff(course) * fps
     longitudinal = np.diff(speed) * fps
 
     def peak(values: np.ndarray) -> float:

@@ -80,6 +80,8 @@ class _SteeringEnvelope:
     """[rad] the |steering| limit"""
     lateral: float
     """``max_lateral_acceleration * wheelbase / 2``: the bound on ``v^2 sin(beta)``."""
+    half_wheelbase: float
+    """[m] ``wheelbase / 2``, the bicycle's distance from the centre of mass to either axle."""
 
     def steering_at(self, speed: float) -> float:
         """[rad] |steering| allowed at ``speed``: ``v^2 * 2 sin(beta) / wheelbase <= a_lat``."""
@@ -87,6 +89,27 @@ class _SteeringEnvelope:
         if v2 <= self.lateral:  # even beta = pi/2 keeps within the lateral limit
             return self.steer_max
         return min(self.steer_max, math.atan(2.0 * math.tan(math.asin(self.lateral / v2))))
+
+    def course_window(self, speed: float, steering: float, dt: float) -> tuple[float, float]:
+        """[rad] The next step's steering that keeps the *course* within the lateral limit.
+
+        The bicycle moves along ``heading + beta``, so its path turns by the heading's change plus the
+        slip angle's: ``v_k (psi_{k+1} - psi_k + beta_{k+1} - beta_k) / dt`` is the lateral
+        acceleration a finite-difference reading of the positions finds. With ``psi_{k+1} - psi_k =
+        v_k sin(beta_k) / (L/2) dt`` fixed by this step's steering, that bounds ``beta_{k+1}`` (and so
+        the next steering) to a window around ``beta_k``, which holds ``steering`` itself whenever
+        ``steering`` keeps within :meth:`steering_at` ``speed``. ``(-steer_max, steer_max)`` at
+        standstill.
+        """
+        if speed <= 0.0:
+            return -self.steer_max, self.steer_max
+        beta_max = math.atan(0.5 * math.tan(self.steer_max))
+        beta = math.atan(0.5 * math.tan(steering))
+        turn = speed * math.sin(beta) / self.half_wheelbase  # [rad/s] the heading's rate this step
+        slack = self.lateral / self.half_wheelbase / speed  # [rad/s] the course rate allowed, a_lat / v
+        lo = min(max(beta + (-slack - turn) * dt, -beta_max), beta_max)
+        hi = min(max(beta + (slack - turn) * dt, -beta_max), beta_max)
+        return math.atan(2.0 * math.tan(lo)), math.atan(2.0 * math.tan(hi))
 
     def speed_at(self, steering: float) -> float:
         """[m/s] The highest speed at which ``steering`` keeps within the lateral limit."""
@@ -135,7 +158,7 @@ def _reference_profile(
     if not (math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be positive and finite, got {fps}")
     dt, half = 1.0 / fps, spec.wheelbase / 2.0
-    envelope = _SteeringEnvelope(limits.steering_limit(spec), limits.max_lateral_acceleration * half)
+    envelope = _SteeringEnvelope(limits.steering_limit(spec), limits.max_lateral_acceleration * half, half)
     max_beta = math.atan(0.5 * math.tan(envelope.steer_max))
     g = path_geometry(xy, fps, spec.wheelbase, start.heading, max_beta)
     speed = np.clip(g.speed, 0.0, spec.max_speed)
@@ -183,6 +206,10 @@ def lqr_track(
 
     - ``|delta| <= limits.steering_limit(spec)`` and ``v^2 * 2 sin(beta) / wheelbase <=
       max_lateral_acceleration``, i.e. a steering bound that shrinks with speed;
+    - the course (``heading + beta``, along which the car moves) keeps the lateral limit too,
+      ``|v_k (psi_{k+1} - psi_k + beta_{k+1} - beta_k)| / dt <= max_lateral_acceleration``
+      (:meth:`_SteeringEnvelope.course_window`): the slip angle's own rate adds to the heading's
+      (where the two disagree, the bound above wins);
     - ``|delta_rate| <= max_steering_rate``, scaled by :meth:`MotionLimits.steering_authority` of
       the current speed (0 at standstill: the wheels are held);
     - ``-max_dec <= a <= max_acc``, the next speed in ``[0, max_speed]``, and ``a`` further limited so
@@ -219,8 +246,10 @@ def lqr_track(
     dr, wr, ar = ref.steering.tolist(), ref.steering_rate.tolist(), ref.acceleration.tolist()
     cr, sr = np.cos(ref.heading).tolist(), np.sin(ref.heading).tolist()
     # The rollout below is the hot loop: bicycle_step, the envelope's steering_at and speed_at and
-    # limits.steering_authority are written out in it (same expressions, so the same numbers).
+    # course_window and limits.steering_authority are written out in it (same expressions, so the
+    # same numbers).
     steer_max, lateral = envelope.steer_max, envelope.lateral
+    beta_max, slack_per_speed = math.atan(0.5 * math.tan(steer_max)), lateral / half
     standstill = limits.standstill_speed
     span = limits.full_steering_speed - standstill
     rows: list[tuple[float, ...]] = []
@@ -258,10 +287,16 @@ def lqr_track(
             next_speed = min(max(next_speed, 0.0), v_max)
         step = rate * dt * min(max((speed - standstill) / span, 0.0), 1.0)  # limits.steering_authority
         step = min(max(step, -rate_step), rate_step)
+        target = delta + step
+        if speed > 0.0:  # envelope.course_window(speed, delta, dt), with this step's beta and turn
+            turn, slack = speed * sin(beta) / half, slack_per_speed / speed
+            lo_beta = min(max(beta + (-slack - turn) * dt, -beta_max), beta_max)
+            hi_beta = min(max(beta + (slack - turn) * dt, -beta_max), beta_max)
+            target = min(max(target, atan(2.0 * tan(lo_beta))), atan(2.0 * tan(hi_beta)))
         speed = max(next_speed, 0.0)
         v2 = speed * speed  # envelope.steering_at(speed)
         bound = steer_max if v2 <= lateral else min(steer_max, atan(2.0 * tan(math.asin(lateral / v2))))
-        delta = min(max(delta + step, -bound), bound)
+        delta = min(max(target, -bound), bound)
     rows.append((x, y, heading, speed, delta, rows[-1][5]))
     out = np.array(rows).T
     return dict(zip(("x", "y", "heading", "speed", "steering", "acceleration"), out, strict=True))

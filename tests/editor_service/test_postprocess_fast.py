@@ -108,9 +108,10 @@ def reference_lqr_track(
             next_speed = min(max(next_speed, 0.0), v_max)
         step = rate * dt * limits.steering_authority(speed)
         step = min(max(step, -rate_step), rate_step)
+        lo, hi = envelope.course_window(speed, delta, dt)
         speed = max(next_speed, 0.0)
         bound = envelope.steering_at(speed)
-        delta = min(max(delta + step, -bound), bound)
+        delta = min(max(min(max(delta + step, lo), hi), -bound), bound)
     out[:, n - 1] = (x, y, heading, speed, delta, out[5, n - 2])
     return dict(zip(("x", "y", "heading", "speed", "steering", "acceleration"), out, strict=True))
 
