@@ -60,7 +60,7 @@ inspect: setup
 	$(PY) -m services.inspect --map $(or $(MAP),town-a) --seed $(or $(SEED),3) --out $(or $(OUT),edits)
 
 analyze: setup
-	$(PY) -m services.analyze --n $(or $(N),100) --backend $(or $(BACKEND),scripted)
+	$(PY) -m services.analyze --n $(or $(N),100) --backend $(or $(BACKEND),scripted) --threats $(or $(THREATS),table)
 
 # One recorded scene through the configured VLM backend, before a long training (docs/vlm.md): exits
 # non-zero, with the reason, when the VLM is unreachable or answers badly.

@@ -21,6 +21,11 @@ braking for others, so that all three meet the same ego path):
   heading and speed), the share of ``T_final``s touching a motion limit, endpoint dispersion and a
   2-D PCA embedding.
 
+Each challenging episode's threat comes from the maneuver table's fixed weights (``--threats
+table``), or from learned threat selection's draw at uniform weights (``--threats uniform``: a
+:class:`services.threat_bandit.ThreatBandit` that has seen no outcome), so that the goals can be
+checked under the bandit's draw too.
+
 Writes ``summary.json`` and ``figure.png`` (with the goals of :data:`GOALS` beside the figures).
 """
 
@@ -45,9 +50,15 @@ from editor_service.backends import make_backend
 from editor_service.pipeline import run_edit
 from editor_service.postprocess import derive_kinematics, motion_limit_report
 from proto.edit import EditRequest, EditResponse, Trajectory
+from proto.episode import EpisodeSpec
 from proto.logs import setup_logging
 from proto.threat_measure import avoidable_by_braking, headings_along, threat
 from services.serial import LocalEditSource
+from services.threat_bandit import ThreatBandit
+
+THREAT_SOURCES = ("table", "uniform")
+"""Where a challenging episode's threat comes from: the maneuver table's fixed weights, or a
+:class:`ThreatBandit` at uniform weights (learned threat selection before any outcome)."""
 
 KINDS = ("original", "edited", "generated")
 
@@ -132,6 +143,21 @@ class Scenes:
     backend: str = "scripted"
     horizon: int = 60
     radius: float = 25.0
+    threats: str = "table"
+    """One of :data:`THREAT_SOURCES`: how each challenging episode's threat is drawn."""
+
+    def __post_init__(self) -> None:
+        if self.threats not in THREAT_SOURCES:
+            raise ValueError(f"threats {self.threats!r} is not known; allowed: {', '.join(THREAT_SOURCES)}")
+
+    def challenging(self, world, rng: np.random.Generator, draw_rng: np.random.Generator) -> EpisodeSpec:
+        """A challenging episode of ``world`` from ``rng``; with ``threats`` uniform its threats are
+        a :class:`ThreatBandit`'s draw from ``draw_rng`` (a stream of its own, so that the episodes
+        are the table's otherwise)."""
+        spec = world.random_episode(rng, "challenging")
+        if self.threats == "table":
+            return spec
+        return spec.model_copy(update={"threats": ThreatBandit().draw_threats(draw_rng)})
 
     def env(self, duration: float, fusion: bool = True):
         """The town with these settings, episodes of ``duration`` s (``fusion``: the sigmoid stage)."""
@@ -155,7 +181,7 @@ def collect(n: int, scenes: Scenes, fusion: bool = True, progress: bool = True) 
     fps = world.config["simulation_frequency"]
     horizon = world.config["edit_horizon"]
     frames = fps // world.config["policy_frequency"]
-    rng = np.random.default_rng(seed)
+    rng, draw_rng = np.random.default_rng(seed), np.random.default_rng([seed, 5])
     rows: list[dict] = []
     source = _BothModes(make_backend(scenes.backend))
     world.edit_source = source
@@ -163,7 +189,7 @@ def collect(n: int, scenes: Scenes, fusion: bool = True, progress: bool = True) 
     episode = 0
     while len(rows) < n and episode < 20 * n:
         episode += 1
-        env.reset(seed=seed + episode, options={"episode": world.random_episode(rng, "challenging")})
+        env.reset(seed=seed + episode, options={"episode": scenes.challenging(world, rng, draw_rng)})
         # A driver that does not brake for others: the three kinds meet the same ego path.
         driver = RouteFollower(world, keep_distance=False)
         ego_rows: list[tuple] | None = None
@@ -256,10 +282,10 @@ def reference_runs(n: int, scenes: Scenes, progress: bool = True) -> list[dict]:
     seed = scenes.seed
     source = LocalEditSource(make_backend(scenes.backend))
     rng = np.random.default_rng([seed, 1])
-    policy_rng = np.random.default_rng([seed, 2])
+    policy_rng, draw_rng = np.random.default_rng([seed, 2]), np.random.default_rng([seed, 6])
     out = []
     for k in tqdm(range(n), desc="reference episodes", unit="route", disable=not progress):
-        spec = world.random_episode(rng, "challenging")
+        spec = scenes.challenging(world, rng, draw_rng)
         row: dict = {}
         for name, kind, edit_source, policy in (
             ("challenging", "challenging", source, "reference"),
@@ -278,17 +304,25 @@ def reference_runs(n: int, scenes: Scenes, progress: bool = True) -> list[dict]:
 
 
 def engagement_runs(
-    n: int, map_name: str, seed: int, backend_name: str, policy: str = "random", progress: bool = True
+    n: int,
+    map_name: str,
+    seed: int,
+    backend_name: str,
+    policy: str = "random",
+    progress: bool = True,
+    threats: str = "table",
 ) -> list[bool]:
     """Engagement alone: per challenging episode (``n`` routes), did ``policy`` meet an edit
     within ``RANDOM_DURATION_S``? Each episode stops at its first edit (cheap enough for large n)."""
-    env = Scenes(map_name, seed, backend_name).env(RANDOM_DURATION_S)
+    scenes = Scenes(map_name, seed, backend_name, threats=threats)
+    env = scenes.env(RANDOM_DURATION_S)
     world = env.unwrapped
     world.edit_source = source = LocalEditSource(make_backend(backend_name))
     rng, policy_rng = np.random.default_rng([seed, 3]), np.random.default_rng([seed, 4])
+    draw_rng = np.random.default_rng([seed, 7])
     out = []
     for k in tqdm(range(n), desc=f"engagement ({policy})", unit="episode", disable=not progress):
-        env.reset(seed=seed + k, options={"episode": world.random_episode(rng, "challenging")})
+        env.reset(seed=seed + k, options={"episode": scenes.challenging(world, rng, draw_rng)})
         out.append(_drive(env, world, policy, RANDOM_DURATION_S, policy_rng, until_edit=True)["edited"])
     source.close()
     env.close()
@@ -477,11 +511,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=60, help="edit horizon N [frames] (the env's default)")
     parser.add_argument("--radius", type=float, default=25.0, help="hazard circle radius [m]")
     parser.add_argument("--no-fusion", action="store_true", help="switch the sigmoid fusion stage off")
+    parser.add_argument(
+        "--threats",
+        default="table",
+        choices=THREAT_SOURCES,
+        help="each challenging episode's threat: the maneuver table's weights, or a threat bandit's "
+        "draw at uniform weights",
+    )
     parser.add_argument("--out", default="reports/trajectory_analysis")
     args = parser.parse_args(argv)
     if args.n < 2:
         parser.error("--n must be at least 2")
-    scenes = Scenes(args.map, args.seed, args.backend, args.horizon, args.radius)
+    scenes = Scenes(args.map, args.seed, args.backend, args.horizon, args.radius, args.threats)
     rows = collect(args.n, scenes, fusion=not args.no_fusion)
     if len(rows) < 2:
         print("too few encounters happened; try another --seed", file=sys.stderr)
