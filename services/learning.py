@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from proto.logs import setup_logging
+from services.adaptive_plots import adaptive_curves
 from services.checkpoints import evaluate_checkpoints, point_figures, read_metrics
 from services.evaluate import eval_settings
 from services.experiment import (
@@ -105,8 +106,15 @@ def learning_curve(
 
 
 def report(
-    art: Path, points: list[dict[str, Any]], final: dict[str, Any], episodes: int, wall: tuple[float, int]
+    art: Path,
+    points: list[dict[str, Any]],
+    final: dict[str, Any],
+    episodes: int,
+    wall: tuple[float, int],
+    adaptive: bool = False,
 ) -> str:
+    """The run's ``README.md``: its checkpoints' table, the goal, and the adaptive adversary's plot
+    (``adaptive.png``: the ratio and the threat weights over training) where the run had one."""
     config = json.loads((art / "config.json").read_text())
     settings = config.get("settings") or {}
     first = next((p for p in points if drives(p)), None)
@@ -170,6 +178,17 @@ def report(
         "The final policy in both traffic kinds: [eval/results.md](eval/results.md).",
         "",
     ]
+    if adaptive:
+        schedule = (json.loads((art / "summary.json").read_text()).get("schedule") or {}).get("adaptive")
+        lines += [
+            "The adaptive adversary over training: the ratio R (normal episodes per challenging one) and "
+            "the bandit's probability of each threat:",
+            "",
+            "![adaptive adversary](adaptive.png)",
+            "",
+            f"At the end: `{json.dumps(schedule)}`." if schedule else "",
+            "",
+        ]
     text = "\n".join(lines)
     (art / "README.md").write_text(text)
     return text
@@ -237,8 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     learning_curve(
         metrics, [*points, final], art / "learning_curve.png", f"{run.name}: learning to drive (town-a)"
     )
-    print(report(art, points, final, args.episodes, training_wall(summary, metrics)))
-    print(f"written: {art}/README.md, learning_curve.png, checkpoints.json, eval/")
+    adaptive = adaptive_curves(metrics, art / "adaptive.png")
+    print(report(art, points, final, args.episodes, training_wall(summary, metrics), adaptive))
+    print(
+        f"written: {art}/README.md, learning_curve.png, checkpoints.json, eval/"
+        + (", adaptive.png" if adaptive else "")
+    )
     return 0
 
 

@@ -116,3 +116,26 @@ def test_checkpoint_traffic_must_include_normal(tmp_path: Path, capsys) -> None:
     argv = ["--run", str(run), "--episodes", "1", "--out", str(tmp_path / "r"), "--traffic", "challenging"]
     assert learning.main(argv) == 2
     assert "'normal', optionally with 'challenging'" in capsys.readouterr().err
+
+
+def test_a_run_with_the_adaptive_adversary_gets_its_plot(tmp_path: Path) -> None:
+    run, out = tmp_path / "runs" / "auto-s0", tmp_path / "reports"
+    _fake_run(run)
+    rows = [
+        {
+            "env_steps": 150 * k,
+            "updates": 100 * k,
+            "schedule.ratio": 2 if k < 2 else 1,
+            "schedule.threat_p.same_ahead.sudden_brake": 0.2 + 0.1 * k,
+        }
+        for k in range(1, 4)
+    ]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    summary = json.loads((run / "summary.json").read_text())
+    summary["schedule"] = {"adaptive": {"ratio": 1}}
+    (run / "summary.json").write_text(json.dumps(summary))
+    argv = ["--run", str(run), "--every", "200", "--episodes", "1", "--workers", "1", "--out", str(out)]
+    assert learning.main(argv) == 0
+    readme = (out / "auto-s0" / "README.md").read_text()
+    assert "![adaptive adversary](adaptive.png)" in readme and '`{"ratio": 1}`' in readme
+    assert (out / "auto-s0" / "adaptive.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
