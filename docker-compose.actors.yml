@@ -1,6 +1,6 @@
 # Actors on another machine: they join the router of the main host (docker-compose.yml with the
 # production overlay docker-compose.prod.yml) as the Zenoh user vilta-actor, whose ACL
-# (deploy/zenoh/router.json5) lets them do exactly the actor loop. README "Containers" shows the topology.
+# (deploy/zenoh/router.json5) lets them do exactly the actor loop. docs/deploy.md, "Beyond one machine", shows the topology.
 #
 #   # on each actor machine, with the image (docker load / a registry: VILTA_IMAGE) and in .env or exported:
 #   ZENOH_CONNECT=tcp/<main-host>:7447 ZENOH_ACTOR_PASSWORD=<actor password> \

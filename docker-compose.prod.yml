@@ -10,7 +10,7 @@
 #                            control and their liveliness token, nothing more)
 # The credentials file must be readable by the user the services run as (UID, see .env.example).
 # Actors on other machines: docker-compose.actors.yml (ZENOH_CONNECT=tcp/<this host>:7447 and the
-# actor password; README "Containers"). Local runs (services.up, plain docker compose up) go without.
+# actor password; docs/deploy.md, "Production profile"). Local runs (services.up, plain docker compose up) go without.
 
 services:
   router:

@@ -8,7 +8,7 @@
 # Settings reach the services through ${VAR:-default} interpolation from the shell or from `.env`
 # (copy .env.example; never write a secret into this file). Ports are variables too, so tests and
 # parallel runs on one host can pick free ones. Production (Zenoh auth + access control):
-# docker-compose.prod.yml; actors on other machines: docker-compose.actors.yml; see README "Containers".
+# docker-compose.prod.yml; actors on other machines: docker-compose.actors.yml; see docs/deploy.md.
 #
 # Runs on Docker Engine 20.10 (Debian stable) and current engines with Compose v2: no keys that need
 # a newer engine (healthcheck start_interval needs Engine 25, so the intervals are short instead).
@@ -45,7 +45,7 @@ services:
     build:
       context: .
       args:
-        # Today's defaults; override for mirrors and offline machines (README "Containers").
+        # Today's defaults; override for mirrors and offline machines (docs/deploy.md, "The image").
         BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
         # Empty = pip's default index.
         TORCH_INDEX_URL: ${TORCH_INDEX_URL-https://download.pytorch.org/whl/cpu}

@@ -1,4 +1,4 @@
-"""Settings of the editor service, all from the environment (names fixed; see README)."""
+"""Settings of the editor service, all from the environment (names fixed; docs/editor.md lists them)."""
 
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ class EditorSettings(BaseSettings):
     """The recorded edit log the ``replay`` backend answers from; ``VILTA_EDIT_LOG`` when unset."""
     price_input_per_mtok: float = Field(0.0, ge=0.0, validation_alias="VILTA_PRICE_INPUT_PER_MTOK")
     """[USD per million prompt tokens] for the cost estimate of a VLM edit; 0 = not estimated. Prices
-    change and differ per model and tier, so there is no built-in table (see README for an example)."""
+    change and differ per model and tier, so there is no built-in table (docs/editor.md has an example)."""
     price_output_per_mtok: float = Field(0.0, ge=0.0, validation_alias="VILTA_PRICE_OUTPUT_PER_MTOK")
     """[USD per million completion tokens] (thinking tokens included, as the providers bill them)."""
     zenoh: bool = Field(True, validation_alias="VILTA_ZENOH")

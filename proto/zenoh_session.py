@@ -46,7 +46,7 @@ class ZenohSettings(BaseSettings):
     """First reconnect delay; the default Zenoh backoff takes ~4 s to come back after a router restart."""
     retry_max_ms: int = Field(500, ge=10, validation_alias="ZENOH_RETRY_MAX_MS")
     user: str | None = Field(None, validation_alias="ZENOH_USER")
-    """Production profile: user/password authentication against the router (see README)."""
+    """Production profile: user/password authentication against the router (docs/deploy.md)."""
     password: SecretStr | None = Field(None, validation_alias="ZENOH_PASSWORD")
 
     @field_validator("connect", "listen", mode="before")

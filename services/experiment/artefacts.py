@@ -32,7 +32,7 @@ GEMINI_IMAGE_TOKENS = 258
 
 EXAMPLE_PRICES = {"input_per_mtok": 0.30, "output_per_mtok": 2.50}
 """[USD per million tokens] used when no ``VILTA_PRICE_*`` is set: gemini-2.5-flash's published
-standard paid tier, as the README quotes it (the editor has no built-in price table)."""
+standard paid tier, as docs/editor.md quotes it (the editor has no built-in price table)."""
 
 
 NO_VLM_BACKENDS = frozenset({"resample"})
@@ -112,7 +112,7 @@ def prices() -> tuple[dict[str, float], str]:
     configured = EditorSettings().prices
     if configured:
         return configured, "VILTA_PRICE_INPUT_PER_MTOK / VILTA_PRICE_OUTPUT_PER_MTOK"
-    return dict(EXAMPLE_PRICES), "gemini-2.5-flash standard paid tier (README), no VILTA_PRICE_* set"
+    return dict(EXAMPLE_PRICES), "gemini-2.5-flash standard paid tier (docs/editor.md), no VILTA_PRICE_* set"
 
 
 def estimated_cost_usd(digest: dict[str, Any], price: dict[str, float]) -> float:
