@@ -10,7 +10,7 @@ over the threats and one ratio controller (``services/threat_bandit.py``,
     scheduler --put-->    vilta/stats/scheduler/0    {"ratio": R, "adaptive": {...}}  -> adaptive_metrics()
 
 An encounter's *failure* is the ego's: it crashed into the risky car, or came within a near miss
-(footprint gap under 1 m or time-to-collision under 1.5 s, ``actors.adversary.threat``). The bandit
+(footprint gap under 1 m or time-to-collision under 1.5 s, ``proto.threat_measure``). The bandit
 counts it only where the encounter was *avoidable*: the ego, braking as hard as it can from the
 trigger along the path it drove, would have kept clear (the measure ``make analyze`` reports).
 """
