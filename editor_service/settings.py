@@ -11,7 +11,7 @@ from pydantic import AliasChoices, Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from editor_service.backends.registry import backend_spec
-from proto.runconfig import apply_section, load_run_config
+from proto.runconfig import load_with_config
 from proto.runs import is_run_id, run_edit_log
 
 
@@ -103,9 +103,7 @@ class EditorSettings(BaseSettings):
     @classmethod
     def load(cls) -> EditorSettings:
         """The environment over the named configuration's ``editor:`` section over the defaults."""
-        base = cls()
-        section = load_run_config(base.config).editor
-        return apply_section(base, section, f"config {base.config!r} editor")  # type: ignore[return-value]
+        return load_with_config(cls, "editor")
 
     @property
     def fixed_edit_log(self) -> Path | None:

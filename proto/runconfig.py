@@ -14,7 +14,7 @@ Environment variables set explicitly (``make train RATIO=4``) win over the file.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
@@ -74,3 +74,15 @@ def apply_section(settings: BaseSettings, section: dict[str, Any], where: str) -
         return settings
     explicit = {k: getattr(settings, k) for k in settings.model_fields_set}
     return cls(**(from_file | explicit))
+
+
+S = TypeVar("S", bound=BaseSettings)
+
+
+def load_with_config(cls: type[S], section: str) -> S:
+    """``cls()`` from the environment, over its named configuration's (``CONFIG``) ``section``
+    (``editor``, ``scheduler``, ...), over the defaults: a service's settings as it starts."""
+    base = cls()
+    config = getattr(base, "config", "")
+    run = load_run_config(config)
+    return apply_section(base, getattr(run, section), f"config {config!r} {section}")  # type: ignore[return-value]

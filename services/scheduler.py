@@ -45,7 +45,7 @@ from proto.chunks import ControlMessage
 from proto.episode import EpisodeSpec
 from proto.keys import CONTROL, OUTCOMES_ALL, SCHEDULE, stats_key
 from proto.logs import setup_logging
-from proto.runconfig import apply_section, load_run_config
+from proto.runconfig import load_run_config, load_with_config
 from proto.threats import EpisodeOutcome, ThreatDraw
 from services.adaptive_ratio import RatioController
 from services.threat_bandit import MIN_FLOOR, ThreatBandit
@@ -121,9 +121,7 @@ class SchedulerSettings(BaseSettings):
     @classmethod
     def load(cls) -> SchedulerSettings:
         """Environment first, then the named config's ``scheduler`` section, then the defaults."""
-        base = cls()
-        section = load_run_config(base.config).scheduler
-        return apply_section(base, section, f"config {base.config!r} scheduler")  # type: ignore[return-value]
+        return load_with_config(cls, "scheduler")
 
 
 class Schedule:
