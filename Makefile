@@ -45,9 +45,10 @@ $(MD_VENV)/.installed: pyproject.toml | setup
 		print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['optional-dependencies']['sd-check'])"); \
 		then touch $@; else echo "make: MetaDrive did not install: the SD sanity_check test will skip"; fi
 
-# Every edited encounter of a run's edit log as ScenarioNet SD scenarios (<run>/export/sd/).
+# Every edited encounter of a run's edit log (LOG=: any edit log, e.g. make analyze's) as ScenarioNet SD
+# scenarios (<run>/export/sd/) or OpenSCENARIO (FORMAT=xosc).
 export: setup
-	$(PY) -m services.export --run $(RUN) --format $(or $(FORMAT),sd) $(if $(OUT),--out $(OUT)) \
+	$(PY) -m services.export $(if $(LOG),--log $(LOG),--run $(RUN)) --format $(or $(FORMAT),sd) $(if $(OUT),--out $(OUT)) \
 		$(if $(MAP),--map $(MAP))
 
 bench: setup

@@ -26,7 +26,9 @@ table``), or from learned threat selection's draw at uniform weights (``--threat
 :class:`services.threat_bandit.ThreatBandit` that has seen no outcome), so that the goals can be
 checked under the bandit's draw too.
 
-Writes ``summary.json`` and ``figure.png`` (with the goals of :data:`GOALS` beside the figures).
+Writes ``summary.json``, ``figure.png`` (with the goals of :data:`GOALS` beside the figures) and
+``edits.jsonl``, the edit-mode edits as the editor logs them (``make export LOG=<out>/edits.jsonl``
+writes them as scenarios for other simulators).
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from actors.town.layout import MAPS
 from editor_service.backends import make_backend
 from editor_service.pipeline import run_edit
 from editor_service.postprocess import derive_kinematics, motion_limit_report
+from editor_service.store import EditStore
 from proto.edit import EditRequest, EditResponse, Trajectory
 from proto.episode import EpisodeSpec
 from proto.logs import setup_logging
@@ -92,12 +95,16 @@ def meets(value: float, goal: tuple[str, float]) -> bool:
 class _BothModes(LocalEditSource):
     """Answers in edit mode and also records the generate-mode answer for the same scene."""
 
-    def __init__(self, backend) -> None:
+    def __init__(self, backend, store: EditStore | None = None) -> None:
         super().__init__(backend)
         self.scenes: dict[str, dict] = {}
+        self.store = store
+        """Where the edit-mode edits are logged (``edits.jsonl``, what ``make export --log`` reads)."""
 
     async def _run(self, request: EditRequest) -> EditResponse:
         edited = await run_edit(request, self.backend)
+        if self.store is not None:
+            self.store.add(request, edited, transport="analyze")
         generated = await run_edit(request.model_copy(update={"mode": "generate"}), self.backend)
         self.scenes[request.request_id] = {
             "request": request,
@@ -173,8 +180,11 @@ class Scenes:
         )
 
 
-def collect(n: int, scenes: Scenes, fusion: bool = True, progress: bool = True) -> list[dict]:
-    """N encounters (the first of N challenging episodes that have one), each measured three ways."""
+def collect(
+    n: int, scenes: Scenes, fusion: bool = True, progress: bool = True, edit_log: Path | None = None
+) -> list[dict]:
+    """N encounters (the first of N challenging episodes that have one), each measured three ways;
+    with ``edit_log``, every edit-mode edit is logged there as the editor logs it."""
     env = scenes.env(EPISODE_DURATION_S, fusion)
     world = env.unwrapped
     seed = scenes.seed
@@ -183,7 +193,7 @@ def collect(n: int, scenes: Scenes, fusion: bool = True, progress: bool = True) 
     frames = fps // world.config["policy_frequency"]
     rng, draw_rng = np.random.default_rng(seed), np.random.default_rng([seed, 5])
     rows: list[dict] = []
-    source = _BothModes(make_backend(scenes.backend))
+    source = _BothModes(make_backend(scenes.backend), EditStore(log_path=edit_log) if edit_log else None)
     world.edit_source = source
     bar = tqdm(total=n, desc="encounters", unit="enc", disable=not progress)
     episode = 0
@@ -523,15 +533,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.n < 2:
         parser.error("--n must be at least 2")
     scenes = Scenes(args.map, args.seed, args.backend, args.horizon, args.radius, args.threats)
-    rows = collect(args.n, scenes, fusion=not args.no_fusion)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "edits.jsonl").unlink(missing_ok=True)  # this run's edits only
+    rows = collect(args.n, scenes, fusion=not args.no_fusion, edit_log=out / "edits.jsonl")
     if len(rows) < 2:
         print("too few encounters happened; try another --seed", file=sys.stderr)
         return 1
     n_ref = args.n if args.reference is None else args.reference
     reference = reference_runs(n_ref, scenes) if n_ref else None
     summary = summarise(rows, reference)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(
         json.dumps(summary | {"rows": rows, "reference_rows": reference}, indent=1)
     )
@@ -542,7 +553,10 @@ def main(argv: list[str] | None = None) -> int:
     for m, p in summary["per_maneuver"].items():
         print(f"  {m:<20} " + ", ".join(f"{k}={v:.2f}" for k, v in p.items() if k != "count"))
     print("\n".join(goal_lines(summary)))
-    print(f"wrote {out}/summary.json and figure.png", file=sys.stderr)
+    print(
+        f"wrote {out}/summary.json, figure.png and edits.jsonl (make export LOG={out}/edits.jsonl)",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 
 from services.analyze import main as analyze_main
+from services.export import main as export_main
 from services.inspect import main as inspect_main
 
 
@@ -47,6 +48,12 @@ def test_analyze_compares_the_three_kinds_on_the_same_scenes(tmp_path):
     )
     assert len(summary["reference_rows"]) == 2
     assert cv2.imread(str(tmp_path / "figure.png")) is not None
+    # its encounters as the editor logs them, which `make export LOG=` turns into scenarios
+    logged = [json.loads(line) for line in (tmp_path / "edits.jsonl").read_text().splitlines()]
+    assert len(logged) >= 8 and {e["transport"] for e in logged} == {"analyze"}
+    assert export_main(["--log", str(tmp_path / "edits.jsonl"), "--out", str(tmp_path / "sd")]) == 0
+    edited = sum(e["response"]["status"] == "edited" for e in logged)
+    assert edited > 0 and len(list((tmp_path / "sd").glob("sd_*.pkl"))) == edited
 
 
 def test_engagement_runs_count_each_challenging_episode_once():
