@@ -7,6 +7,10 @@ frame k is k / fps seconds later. Past trajectories end at the current state (la
 VLM waypoints are N (x, y) pairs relative to the risky agent's current position, so the first one
 is (0, 0).
 
+Joint encounters (``co_agents``, schema 1.2): the request's own ``risky`` car is agent ``R1``; each
+co-agent (``R2``, ``R3``, ...) carries the same per-agent fields (state, past, spec, lanes, ``T_base``,
+maneuver). With no co-agents a request is exactly a 1.1 single-agent request.
+
 Versioning: every message carries ``schema_version``; a peer receiving another major version
 rejects it with an error that names both versions (:func:`check_schema_version`).
 """
@@ -23,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from proto.episode import LaneId
 from proto.maneuvers import Maneuver, RelativeMode
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 """Major.minor: a different major version is incompatible."""
 
 EditMode = Literal["edit", "generate"]
@@ -226,6 +230,26 @@ class BevImage(_Model):
     )
 
 
+PRIMARY_AGENT_ID = "R1"
+"""The id of a request's own risky car (``EditRequest.risky``) in a joint encounter."""
+
+MAX_CO_AGENTS = 3
+"""A joint encounter has at most 1 + this many risky agents."""
+
+
+class CoAgent(_Model):
+    """A further risky agent of a joint encounter: the per-agent fields of :class:`EditRequest`."""
+
+    agent_id: str = Field(pattern=r"^R[2-9]$", description="'R2', 'R3', ... (the request's own car is R1)")
+    maneuver: Maneuver
+    relative_mode: RelativeMode
+    state: VehicleState
+    past: Trajectory
+    spec: VehicleSpec = Field(default_factory=VehicleSpec)
+    candidate_lanes: list[list[Point]] = Field(description="Centre lines it could follow [m]")
+    t_base: Trajectory = Field(description="Its rule-based future (always sent)")
+
+
 class EditRequest(_Model):
     """A scene for the editor: edit (or generate) the risky agent's next ``horizon`` frames."""
 
@@ -261,6 +285,11 @@ class EditRequest(_Model):
     nearby: list[VehicleState] = Field(default_factory=list, description="Other cars near the ego")
     t_base: Trajectory = Field(description="The rule-based future (always sent)")
     postprocess: PostprocessStages = Field(default_factory=PostprocessStages)
+    co_agents: list[CoAgent] = Field(
+        default_factory=list,
+        max_length=MAX_CO_AGENTS,
+        description="The other risky agents of a joint encounter (R2, R3, ...); empty: one risky agent",
+    )
 
     @field_validator("schema_version")
     @classmethod
@@ -272,7 +301,57 @@ class EditRequest(_Model):
     def _horizon_matches(self) -> EditRequest:
         if len(self.t_base) != self.horizon:
             raise ValueError(f"t_base has {len(self.t_base)} frames but horizon is {self.horizon}")
+        ids = [PRIMARY_AGENT_ID]
+        for co in self.co_agents:
+            if len(co.t_base) != self.horizon:
+                raise ValueError(
+                    f"co-agent {co.agent_id}: t_base has {len(co.t_base)} frames, horizon is {self.horizon}"
+                )
+            if co.agent_id in ids:
+                raise ValueError(
+                    f"agent id {co.agent_id!r} appears twice; ids must be distinct (R2, R3, ...)"
+                )
+            ids.append(co.agent_id)
         return self
+
+    @property
+    def agent_ids(self) -> list[str]:
+        """``['R1']`` for one risky agent; ``['R1', 'R2', ...]`` for a joint encounter."""
+        return [PRIMARY_AGENT_ID] + [co.agent_id for co in self.co_agents]
+
+    @property
+    def joint_maneuver(self) -> str:
+        """The maneuvers of all risky agents joined by ``+``, e.g. ``sudden_brake+cut_in_left``."""
+        return "+".join([self.maneuver] + [co.maneuver for co in self.co_agents])
+
+    def agent_view(self, agent_id: str) -> EditRequest:
+        """The single-agent request for one risky agent of this one: that agent as ``risky`` (its
+        state, past, spec, lanes, ``T_base``, maneuver), the other risky agents listed in ``nearby``,
+        no co-agents. ``agent_view('R1')`` of a single-agent request equals the request."""
+        if agent_id == PRIMARY_AGENT_ID:
+            if not self.co_agents:
+                return self
+            others = [co.state for co in self.co_agents]
+            return self.model_copy(update={"co_agents": [], "nearby": [*self.nearby, *others]})
+        for co in self.co_agents:
+            if co.agent_id == agent_id:
+                break
+        else:
+            raise ValueError(f"no agent {agent_id!r} in this request; it has {self.agent_ids}")
+        others = [self.risky] + [c.state for c in self.co_agents if c.agent_id != agent_id]
+        return self.model_copy(
+            update={
+                "co_agents": [],
+                "nearby": [*self.nearby, *others],
+                "risky": co.state,
+                "risky_past": co.past,
+                "risky_spec": co.spec,
+                "candidate_lanes": co.candidate_lanes,
+                "t_base": co.t_base,
+                "maneuver": co.maneuver,
+                "relative_mode": co.relative_mode,
+            }
+        )
 
 
 class TokenUsage(_Model):
@@ -284,6 +363,17 @@ class TokenUsage(_Model):
     completion_tokens: int = Field(0, ge=0)
     total_tokens: int = Field(0, ge=0)
     cost_usd: float = Field(0.0, ge=0.0, description="Estimated, from the configured prices")
+
+
+class CoAgentEdit(_Model):
+    """The editor's answer for one co-agent of a joint encounter (``T_final`` always there)."""
+
+    agent_id: str = Field(pattern=r"^R[2-9]$")
+    status: EditStatus
+    reason: str | None = Field(None, description="Why this agent fell back (None when edited)")
+    maneuver: str | None = Field(None, description="The maneuver it was asked for")
+    t_edit: Trajectory | None = None
+    t_final: Trajectory
 
 
 class EditResponse(_Model):
@@ -304,6 +394,13 @@ class EditResponse(_Model):
     backend: str
     timings_ms: dict[str, float] = Field(default_factory=dict)
     usage: TokenUsage | None = None
+    co_agents: list[CoAgentEdit] = Field(
+        default_factory=list,
+        description="One entry per co-agent of the request, in its order; the top-level fields are R1's",
+    )
+    joint_reason: str | None = Field(
+        None, description="What the joint check changed and why (e.g. two adversaries in contact)"
+    )
 
     @field_validator("schema_version")
     @classmethod
