@@ -126,6 +126,24 @@ services:
       SEED: ${SEED:-0}
       MAPS: ${MAPS:-}
       CONFIG: ${CONFIG:-}
+      # Learned threat selection and the adaptive ratio (true/false; empty = the CONFIG's, else off:
+      # CONFIG=vilta-auto turns both on).
+      LEARNED_THREATS: ${LEARNED_THREATS:-}
+      ADAPTIVE_RATIO: ${ADAPTIVE_RATIO:-}
+      # Their tuning and the training starts' speed, unset unless given (services/scheduler.py
+      # SchedulerSettings has every setting the scheduler reads; tests/services/test_compose.py holds
+      # this list to it).
+      THREAT_FLOOR:
+      THREAT_TEMPERATURE:
+      THREAT_DISCOUNT:
+      RATIO_MIN:
+      RATIO_MAX:
+      RATIO_RC_MARGIN:
+      RATIO_CRASH_TARGET:
+      RATIO_WINDOW:
+      RATIO_MIN_CHALLENGING:
+      RATIO_DECIDE_EVERY:
+      START_SPEED_MAX_KMH:
       # Learned threat selection's and the adaptive ratio's state, read back on RESUME.
       SCHEDULER_STATE: ${SCHEDULER_STATE:-${RUNS_DIR:-runs}/${RUN_ID:-local}/scheduler.json}
       RESUME:

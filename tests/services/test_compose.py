@@ -26,6 +26,7 @@ from pydantic import SecretStr
 from deploy.entrypoint import PROJECT_OWNER
 from proto.zenoh_session import open_session
 from services.router import config_from_file
+from services.scheduler import SchedulerSettings
 from services.up import ComposeError, load_project
 
 REPO = Path(__file__).resolve().parents[2]
@@ -119,6 +120,36 @@ def test_launcher_reads_the_compose_file(tmp_path: Path) -> None:
         "learner": "service_started",
         "editor": "service_healthy",
     }
+
+
+def scheduler_variables() -> set[str]:
+    """The environment variables the scheduler reads: its settings' aliases."""
+    aliases = {field.validation_alias for field in SchedulerSettings.model_fields.values()}
+    assert all(isinstance(alias, str) for alias in aliases), aliases
+    return aliases  # type: ignore[return-value]
+
+
+def test_the_scheduler_is_passed_every_setting_it_reads(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`docker compose up` can set whatever the scheduler reads (RATIO=2 LEARNED_THREATS=true
+    ADAPTIVE_RATIO=true runs vilta-auto's scheduler), and a value given reaches it unchanged."""
+    missing = scheduler_variables() - set(raw_services(COMPOSE)["scheduler"]["environment"])
+    assert not missing, f"docker-compose.yml's scheduler is not passed {sorted(missing)}"
+    empty = tmp_path / "empty.env"
+    empty.write_text("")
+    given = {name: f"given-{name}" for name in scheduler_variables()}
+    passed = load_project(COMPOSE, env_file=empty, environ=given).services["scheduler"].environment
+    assert {name: passed.get(name) for name in given} == given
+    switches = {"LEARNED_THREATS": "true", "ADAPTIVE_RATIO": "true"}
+    environment = load_project(COMPOSE, env_file=empty, environ=switches).services["scheduler"].environment
+    for name in scheduler_variables():
+        monkeypatch.delenv(name, raising=False)
+    for name, value in environment.items():
+        monkeypatch.setenv(name, value)
+    settings = SchedulerSettings.load()
+    assert settings.learned_threats and settings.adaptive_ratio
+    assert settings.ratio == SchedulerSettings.model_fields["ratio"].default  # the empty ones stay unset
 
 
 # Keys Docker Engine 20.10 (Debian stable) refuses: healthcheck start_interval needs Engine >= 25.
