@@ -18,7 +18,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from editor_service.answer import AnswerError, VlmAnswer
+from editor_service.answer import ANSWER_FIELDS, AnswerError, VlmAnswer
 
 _FENCE = re.compile(r"```(?:json|JSON)?\s*\n?(.*?)```", re.DOTALL)
 _BARE_NUMBER_WORDS = {
@@ -113,7 +113,7 @@ def parse_answer(text: str) -> VlmAnswer:
     if not text or not text.strip():
         raise AnswerError("the answer is empty")
     obj = _unwrap(_first_object(text))
-    missing = [name for name in VlmAnswer.model_fields if name not in obj]
+    missing = [name for name in ANSWER_FIELDS if name not in obj]
     if missing:
         raise AnswerError(f"the answer's JSON object lacks the fields {missing} (has {sorted(obj)[:10]})")
     try:
