@@ -13,6 +13,15 @@ car's present state with rate limits, keeps the continuity the fusion is for). A
 is ``T_base`` driven by the LQR (:func:`fallback_final`): the car keeps its rule-based future, in
 both modes.
 
+Joint encounters (a request with ``co_agents``): R1, the request's own car, is edited exactly as a
+single-agent request is (the answer's ``waypoints``); each co-agent is validated on its own
+(:func:`~editor_service.answer.validate_co_agents`) and post-processed on its
+:meth:`~proto.edit.EditRequest.agent_view` with the same stages, or falls back alone with its reason,
+so one agent's bad trajectory costs only its own edit. When the backend gives no answer at all, every
+agent falls back with that reason. Then the joint check (:mod:`editor_service.joint`) falls back
+the agents whose ``T_final`` would touch another adversary or other traffic, and says so in
+``joint_reason``. A request without co-agents never reaches either: its response is today's.
+
 >>> response = await run_edit(request, backend)
 >>> response.status, response.reason
 ('edited', None)
@@ -21,15 +30,24 @@ both modes.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import ValidationError
 
-from editor_service.answer import AnswerError, VlmAnswer, validate_answer
+from editor_service.answer import AnswerError, VlmAnswer, validate_answer, validate_co_agents
 from editor_service.backends import BackendError, EditorBackend
+from editor_service.joint import resolve
 from editor_service.postprocess import PostprocessResult, postprocess, steering_now, to_trajectory
-from proto.edit import EditRequest, EditResponse, PostprocessStages, TokenUsage, Trajectory
+from proto.edit import (
+    PRIMARY_AGENT_ID,
+    CoAgentEdit,
+    EditRequest,
+    EditResponse,
+    PostprocessStages,
+    TokenUsage,
+    Trajectory,
+)
 
 
 @dataclass
@@ -40,6 +58,9 @@ class EditOutcome:
     answer: VlmAnswer | None
     t_edit: np.ndarray | None
     stages: PostprocessResult | None
+    co_agent_stages: dict[str, PostprocessResult] = field(default_factory=dict)
+    """A joint encounter's co-agents whose edit was post-processed (kept when the joint check then
+    made one fall back): agent id -> its stages, T_edit (``raw``) to T_final."""
 
 
 class UnusableRequest(ValueError):
@@ -105,6 +126,15 @@ def fallback_final(request: EditRequest) -> Trajectory:
 
 
 async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
+    """The edit of ``request`` by ``backend`` (every agent's, for a joint encounter)."""
+    outcome = await _edit_primary(request, backend)
+    if not request.co_agents:
+        return outcome
+    return _edit_co_agents(request, outcome)
+
+
+async def _edit_primary(request: EditRequest, backend: EditorBackend) -> EditOutcome:
+    """R1's edit: the whole edit of a single-agent request."""
     timings: dict[str, float] = {}
     start = time.perf_counter()
     usage_for = getattr(backend, "usage_for", None)  # VLM backends count tokens per request
@@ -170,3 +200,85 @@ async def run_edit(request: EditRequest, backend: EditorBackend) -> EditOutcome:
         usage=usage(),
     )
     return EditOutcome(response, answer, t_edit, stages)
+
+
+def _edit_co_agents(request: EditRequest, primary: EditOutcome) -> EditOutcome:
+    """``primary`` (R1's outcome) with every co-agent's edit or fallback and the joint check."""
+    start = time.perf_counter()
+    answer = primary.answer
+    views = {co.agent_id: request.agent_view(co.agent_id) for co in request.co_agents}
+    if answer is None:  # no answer at all (the backend failed): nobody has an edit
+        results: dict[str, np.ndarray | AnswerError] = {
+            agent_id: AnswerError(primary.response.reason or "no answer") for agent_id in views
+        }
+        prefix = ""
+    else:
+        results = validate_co_agents(answer, request)
+        prefix = "invalid answer: "
+    edits: dict[str, CoAgentEdit] = {}
+    co_stages: dict[str, PostprocessResult] = {}
+    for co in request.co_agents:
+        view = views[co.agent_id]
+        result = results[co.agent_id]
+        reason: str | None = None
+        if isinstance(result, AnswerError):
+            reason = f"{prefix}{result}"
+        else:
+            try:
+                base = view.t_base.xy() if request.mode == "edit" else None
+                stages = _post(view, result, base, request.postprocess)
+                t_final = to_trajectory(stages.t_final, request.fps)
+            except _NUMERIC_ERRORS as err:
+                reason = f"{co.agent_id}: post-processing failed: {_why(err)}"
+            else:
+                co_stages[co.agent_id] = stages
+                edits[co.agent_id] = CoAgentEdit(
+                    agent_id=co.agent_id,
+                    status="edited",
+                    maneuver=co.maneuver,
+                    t_edit=Trajectory(fps=request.fps, x=result[:, 0].tolist(), y=result[:, 1].tolist()),
+                    t_final=t_final,
+                )
+        if reason is not None:
+            edits[co.agent_id] = _co_fallback(co.agent_id, co.maneuver, reason, fallback_final(view))
+
+    finals = {PRIMARY_AGENT_ID: primary.response.t_final} | {a: e.t_final for a, e in edits.items()}
+    edited = {a for a, e in edits.items() if e.status == "edited"}
+    if primary.response.status == "edited":
+        edited.add(PRIMARY_AGENT_ID)
+    joint = resolve(
+        request,
+        finals,
+        edited,
+        lambda agent_id: fallback_final(request if agent_id == PRIMARY_AGENT_ID else views[agent_id]),
+    )
+    for agent_id, reason in joint.fallen_back.items():
+        if agent_id in edits:
+            co = edits[agent_id]
+            edits[agent_id] = _co_fallback(agent_id, co.maneuver, reason, joint.finals[agent_id])
+
+    response = primary.response
+    timings = dict(response.timings_ms)
+    timings["co_agents"] = (time.perf_counter() - start) * 1e3
+    timings["total"] = timings.get("total", 0.0) + timings["co_agents"]
+    update: dict = {
+        "co_agents": list(edits.values()),
+        "joint_reason": joint.joint_reason,
+        "timings_ms": timings,
+    }
+    t_edit, stages = primary.t_edit, primary.stages
+    if PRIMARY_AGENT_ID in joint.fallen_back:
+        update |= {
+            "status": "fallback",
+            "reason": joint.fallen_back[PRIMARY_AGENT_ID],
+            "t_edit": None,
+            "t_final": joint.finals[PRIMARY_AGENT_ID],
+        }
+        t_edit, stages = None, None
+    return EditOutcome(response.model_copy(update=update), answer, t_edit, stages, co_stages)
+
+
+def _co_fallback(agent_id: str, maneuver: str | None, reason: str, t_final: Trajectory) -> CoAgentEdit:
+    return CoAgentEdit(
+        agent_id=agent_id, status="fallback", reason=reason, maneuver=maneuver, t_final=t_final
+    )

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
+import logging
 import math
 import re
 
@@ -16,8 +18,12 @@ from editor_service.answer import (
     answer_json_schema,
     validate_co_agents,
 )
+from editor_service.backends import BackendError
+from editor_service.joint import CONTACT_MARGIN_M, traffic_footprints
 from editor_service.parse import parse_answer
-from proto.edit import CoAgent, EditRequest, VehicleSpec
+from editor_service.pipeline import EditOutcome, fallback_final, run_edit
+from proto.edit import CoAgent, EditRequest, Trajectory, VehicleSpec, VehicleState
+from proto.threat_measure import Footprints, footprint_gap
 from tests.editor_service.test_backends import FPS, _constant_velocity, _line, make_request
 
 N = 40
@@ -233,3 +239,242 @@ def test_a_co_agent_is_judged_by_its_own_spec() -> None:
 
 def test_no_co_agents_no_results() -> None:
     assert validate_co_agents(answer(straight(N)), make_request("same_ahead")) == {}
+
+
+# --- the pipeline ----------------------------------------------------------------------------------
+
+
+class Canned:
+    """A backend that answers what it is told to (or raises it)."""
+
+    name = "canned"
+    can_generate = True
+
+    def __init__(self, reply: VlmAnswer | BaseException) -> None:
+        self.reply = reply
+
+    async def edit(self, request: EditRequest) -> VlmAnswer:
+        if isinstance(self.reply, BaseException):
+            raise self.reply
+        return self.reply
+
+
+def edit(request: EditRequest, reply: VlmAnswer | BaseException) -> EditOutcome:
+    return asyncio.run(run_edit(request, Canned(reply)))
+
+
+BRAKE = [[0.4 * k - 0.005 * k * k, 0.0] for k in range(N)]  # R1 slows from 6 m/s
+KEEP_LANE = straight(N)  # R2 keeps the kerb lane at 6 m/s
+
+
+def cut_in(n: int = N, step: float = 0.6, lateral: float = 4.0) -> list[list[float]]:
+    """R2 speeds up and moves one lane left (+y) over the first half of the horizon."""
+    return [[step * k, lateral * min(1.0, k / (n / 2))] for k in range(n)]
+
+
+def min_gap(a: Trajectory, state_a, b: Trajectory, state_b) -> float:
+    """The smallest body-to-body gap of two T_finals, recomputed here from their positions."""
+    fa = Footprints.of(a.xy(), a.heading, state_a.length, state_a.width)
+    fb = Footprints.of(b.xy(), b.heading, state_b.length, state_b.width)
+    return float(footprint_gap(fa, fb).min())
+
+
+def without_joint_fields(response) -> dict:
+    return response.model_dump(exclude={"timings_ms", "co_agents", "joint_reason"})
+
+
+def test_both_agents_edited() -> None:
+    request = joint_request()
+    outcome = edit(request, answer(BRAKE, [{"agent_id": "R2", "waypoints": KEEP_LANE}]))
+    response = outcome.response
+    assert (response.status, response.reason, response.joint_reason) == ("edited", None, None)
+    [r2] = response.co_agents
+    assert (r2.agent_id, r2.status, r2.reason, r2.maneuver) == ("R2", "edited", None, "cut_in_left")
+    np.testing.assert_allclose(r2.t_edit.xy(), np.array(KEEP_LANE) + np.array([8.0, -6.0]))
+    assert len(r2.t_final) == N and r2.t_final.speed is not None and r2.t_final.x[0] == pytest.approx(8.0)
+    assert set(outcome.co_agent_stages) == {"R2"}
+    # R1 is edited exactly as the single-agent request is
+    single = edit(make_request("same_ahead", "sudden_brake"), answer(BRAKE)).response
+    assert without_joint_fields(response) == without_joint_fields(single)
+    assert single.co_agents == [] and single.joint_reason is None
+    assert {"backend", "postprocess", "co_agents", "total"} <= set(response.timings_ms)
+
+
+def test_a_co_agent_is_post_processed_like_a_single_agent_edit() -> None:
+    request = joint_request()
+    swerve = cut_in(step=0.3, lateral=-1.0)  # slower, towards the kerb: clear of R1
+    joint = edit(request, answer(BRAKE, [{"agent_id": "R2", "waypoints": swerve}])).response
+    alone = edit(request.agent_view("R2"), answer(swerve)).response
+    [r2] = joint.co_agents
+    assert r2.status == "edited" and alone.status == "edited"
+    assert r2.t_final == alone.t_final and r2.t_edit == alone.t_edit
+
+
+def test_garbage_for_r2_falls_back_r2_alone() -> None:
+    request = joint_request()
+    garbage = [[1e4 * (-1) ** k, 0.0] for k in range(N)]
+    response = edit(request, answer(BRAKE, [{"agent_id": "R2", "waypoints": garbage}])).response
+    assert response.status == "edited"
+    [r2] = response.co_agents
+    assert r2.status == "fallback" and r2.t_edit is None
+    assert r2.reason.startswith("invalid answer: R2: waypoint") and "too far" in r2.reason
+    assert r2.t_final == fallback_final(request.agent_view("R2"))
+
+
+def test_garbage_for_r1_falls_back_r1_alone() -> None:
+    request = joint_request()
+    response = edit(request, answer(straight(N - 3), [{"agent_id": "R2", "waypoints": KEEP_LANE}])).response
+    assert response.status == "fallback" and "expected 40 waypoints" in response.reason
+    assert response.t_final == fallback_final(request)
+    assert [e.status for e in response.co_agents] == ["edited"]
+
+
+def test_an_unreadable_co_agent_entry_falls_back_that_agent_alone() -> None:
+    request = joint_request(co_agent("R2"), co_agent("R3", x=-10.0))
+    reply = answer(
+        BRAKE,
+        [{"agent_id": "R2", "waypoints": [["left", "fast"]] * N}, {"agent_id": "R3", "waypoints": KEEP_LANE}],
+    )
+    response = edit(request, reply).response
+    r2, r3 = response.co_agents
+    assert r2.status == "fallback" and r2.reason.startswith(
+        "invalid answer: R2: its entry is malformed: waypoints"
+    )
+    assert (response.status, r3.status) == ("edited", "edited")
+
+
+def test_a_backend_failure_falls_back_every_agent() -> None:
+    request = joint_request(co_agent("R2"), co_agent("R3", x=-10.0))
+    response = edit(request, BackendError("quota exhausted")).response
+    assert response.status == "fallback" and response.reason == "backend: quota exhausted"
+    assert [(e.agent_id, e.status, e.reason) for e in response.co_agents] == [
+        ("R2", "fallback", "backend: quota exhausted"),
+        ("R3", "fallback", "backend: quota exhausted"),
+    ]
+    for e in response.co_agents:
+        assert e.t_final == fallback_final(request.agent_view(e.agent_id))
+
+
+def test_an_answer_without_co_agents_falls_back_the_co_agents() -> None:
+    response = edit(joint_request(), answer(BRAKE)).response
+    assert response.status == "edited"
+    assert response.co_agents[0].status == "fallback"
+    assert "no co_agents entry with agent_id 'R2'" in response.co_agents[0].reason
+
+
+# --- the joint check -------------------------------------------------------------------------------
+
+
+def test_a_co_agent_cutting_into_the_braking_r1_falls_back() -> None:
+    request = joint_request()
+    # R2 accelerates to 9 m/s and moves into R1's lane while R1 brakes: it runs into R1
+    reply = answer(BRAKE, [{"agent_id": "R2", "waypoints": cut_in()}])
+    alone = edit(request.agent_view("R2"), answer(cut_in())).response
+    r1 = edit(make_request("same_ahead", "sudden_brake"), answer(BRAKE)).response
+    assert min_gap(r1.t_final, request.risky, alone.t_final, request.co_agents[0].state) <= CONTACT_MARGIN_M
+
+    with_log = logging.getLogger("editor_service.joint")
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append  # type: ignore[method-assign]
+    with_log.addHandler(handler)
+    try:
+        response = edit(request, reply).response
+    finally:
+        with_log.removeHandler(handler)
+    [r2] = response.co_agents
+    assert response.status == "edited" and response.t_final == r1.t_final  # R1 keeps its edit
+    assert r2.status == "fallback" and r2.reason.startswith("joint check: R1 and R2 in contact from frame ")
+    assert r2.t_final == fallback_final(request.agent_view("R2"))
+    assert re.fullmatch(
+        r"joint check: R2 fell back for R1 and R2 in contact from frame \d+ \(t = \+\d\.\d\d s\), "
+        r"gap \d\.\d\d m <= 0\.2 m; no contact remains",
+        response.joint_reason,
+    ), response.joint_reason
+    assert min_gap(response.t_final, request.risky, r2.t_final, request.co_agents[0].state) > CONTACT_MARGIN_M
+    assert [r.getMessage() for r in records] == [f"{request.request_id}: {response.joint_reason}"]
+
+
+def test_when_the_bases_collide_too_every_agent_falls_back_and_the_contact_is_named() -> None:
+    # R2 behind R1 in R1's lane, its T_base 10 m/s: it drives into R1 whatever either does
+    fast = co_agent(
+        "R2", x=10.0, y=-2.0, speed=10.0, maneuver="aggressive_overtake", relative_mode="same_ahead"
+    )
+    request = joint_request(fast)
+    reply = answer(BRAKE, [{"agent_id": "R2", "waypoints": straight(N, 10.0 / FPS)}])
+    response = edit(request, reply).response
+    [r2] = response.co_agents
+    assert (response.status, r2.status) == ("fallback", "fallback")
+    assert response.reason.startswith("joint check: R1 and R2 in contact")
+    assert r2.reason.startswith("joint check: R1 and R2 in contact")
+    assert response.t_final == fallback_final(request) and response.t_edit is None
+    assert response.joint_reason.startswith("joint check: R2 fell back for R1 and R2 in contact from frame ")
+    assert "; R1 fell back for R1 and R2 in contact" in response.joint_reason
+    assert "; still in contact: R1 and R2 in contact from frame" in response.joint_reason
+    # no edited T_final is in contact with another adversary's
+    assert all(e.status == "fallback" for e in [response, *response.co_agents])
+
+
+def test_two_co_agents_in_contact_the_later_one_falls_back() -> None:
+    # R2 and R3 both in the kerb lane; R3 (behind) speeds into R2, R1 is clear of both
+    request = joint_request(co_agent("R2", x=0.0), co_agent("R3", x=-12.0))
+    reply = answer(
+        BRAKE,
+        [
+            {"agent_id": "R2", "waypoints": straight(N, 0.3)},
+            {"agent_id": "R3", "waypoints": straight(N, 0.7)},
+        ],
+    )
+    response = edit(request, reply).response
+    r2, r3 = response.co_agents
+    assert (response.status, r2.status, r3.status) == ("edited", "edited", "fallback")
+    assert r3.reason.startswith("joint check: R2 and R3 in contact from frame")
+    assert response.joint_reason.endswith("no contact remains")
+
+
+def test_a_co_agent_driving_into_traffic_falls_back() -> None:
+    # a car stands in the kerb lane 25 m ahead of R2; R2's edit drives into it, its T_base stops short
+    standing = VehicleState(x=35.0, y=-6.0, heading=0.0, speed=0.0)
+    request = joint_request(co_agent("R2", speed=4.0)).model_copy(update={"nearby": [standing]})
+    request = request.model_copy(
+        update={
+            "co_agents": [
+                co_agent("R2", speed=4.0).model_copy(
+                    update={
+                        "t_base": _constant_velocity(8.0, -6.0, 0.0, 4.0, N).model_copy(
+                            update={"x": list(np.minimum(8.0 + 4.0 * np.arange(N) / FPS, 25.0))}
+                        )
+                    }
+                )
+            ]
+        }
+    )
+    reply = answer(BRAKE, [{"agent_id": "R2", "waypoints": straight(N, 0.8)}])
+    response = edit(request, reply).response
+    [r2] = response.co_agents
+    assert r2.status == "fallback" and r2.reason.startswith(
+        "joint check: R2 and traffic 0 in contact from frame"
+    )
+    assert response.status == "edited"
+    assert response.joint_reason.endswith("no contact remains")
+
+
+def test_traffic_at_a_risky_agents_place_is_that_agent() -> None:
+    request = joint_request()
+    itself = [request.co_agents[0].state, request.risky]  # the actor lists the agents among nearby cars
+    request = request.model_copy(update={"nearby": itself})
+    assert traffic_footprints(request) == {}
+    response = edit(request, answer(BRAKE, [{"agent_id": "R2", "waypoints": KEEP_LANE}])).response
+    assert response.co_agents[0].status == "edited" and response.joint_reason is None
+
+
+def test_r1_against_traffic_is_named_but_not_changed() -> None:
+    # a car standing in R1's lane 8 m ahead of it: R1's edit (and T_base) run into it
+    request = joint_request().model_copy(
+        update={"nearby": [VehicleState(x=28.0, y=-2.0, heading=0.0, speed=0.0)]}
+    )
+    response = edit(request, answer(BRAKE, [{"agent_id": "R2", "waypoints": KEEP_LANE}])).response
+    assert response.status == "edited" and response.co_agents[0].status == "edited"
+    assert response.joint_reason.startswith(
+        "joint check: still in contact: R1 and traffic 0 in contact from frame"
+    )
