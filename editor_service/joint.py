@@ -65,6 +65,11 @@ def _agent_states(request: EditRequest) -> dict[str, VehicleState]:
     return {PRIMARY_AGENT_ID: request.risky} | {co.agent_id: co.state for co in request.co_agents}
 
 
+def is_risky_agent(car: VehicleState, request: EditRequest) -> bool:
+    """Whether a nearby car is one of the request's risky agents (within :data:`SAME_CAR_M` of one)."""
+    return any(np.hypot(car.x - a.x, car.y - a.y) < SAME_CAR_M for a in _agent_states(request).values())
+
+
 def _footprints(t_final: Trajectory, state: VehicleState) -> Footprints:
     xy = t_final.xy()
     heading = (
@@ -78,11 +83,10 @@ def _footprints(t_final: Trajectory, state: VehicleState) -> Footprints:
 def traffic_footprints(request: EditRequest) -> dict[str, Footprints]:
     """``request.nearby`` at constant speed along its heading over the horizon, keyed ``traffic <i>``;
     the nearby cars that are the request's risky agents left out."""
-    agents = list(_agent_states(request).values())
     t = np.arange(request.horizon) / request.fps
     out: dict[str, Footprints] = {}
     for i, car in enumerate(request.nearby):
-        if any(np.hypot(car.x - a.x, car.y - a.y) < SAME_CAR_M for a in agents):
+        if is_risky_agent(car, request):
             continue
         xy = np.stack(
             [car.x + car.speed * np.cos(car.heading) * t, car.y + car.speed * np.sin(car.heading) * t], axis=1
