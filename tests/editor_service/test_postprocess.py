@@ -308,6 +308,7 @@ def test_lqr_turns_round_for_a_reference_behind_it_instead_of_circling(offset):
     assert np.abs(np.diff(out["heading"])).sum() < 1.5 * math.pi  # one half turn, not several loops
 
 
+# within: along-track lag at the end (r=3: 2.65 m left of the 18 m its own 7.7 m loop cost; course <= 6 m/s^2)
 @pytest.mark.parametrize(("radius", "loops", "within"), [(1.0, 1, 1.5), (3.0, 1, 3.0)])
 def test_lqr_skips_loops_tighter_than_it_can_turn(radius, loops, within):
     """A reference that loops faster than the car can turn (its tightest radius is 7.7 m) gets ahead
