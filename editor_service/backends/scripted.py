@@ -19,7 +19,8 @@ and lateral offset to its LEFT. The ego's future is its constant-speed predictio
 ``cut_in_right`` = it is on the ego's right and cuts in leftward. Both end on the ego's lane centre.
 
 The geometry it shares with the resample baseline (``Polyline``, ``ego_prediction``, ``joining_path``,
-``build_answer``) lives in ``editor_service.geometry``.
+``build_answer``) lives in ``editor_service.geometry``; joint encounters (co-agents R2, ...) are
+planned agent by agent, each clear of the others, in ``editor_service.backends.joint_plan``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from editor_service.answer import AnswerError, VlmAnswer, validate_answer
+from editor_service.backends.joint_plan import plan_joint
 from editor_service.backends.registry import BackendError, register_backend
 from editor_service.geometry import (
     EGO_BRAKE_DECEL,
@@ -53,10 +55,6 @@ from proto.threat_measure import CONFLICT_GAP_M, CONFLICT_TTC_S, Threat, route_a
 
 MAX_ROUTE_OFFSET = 2.5 * LANE_WIDTH
 """[m] lateral edits toward the ego's lane need an agent within this of the ego's route."""
-
-
-# --------------------------------------------------------------------------------------------
-# The scripted adversary
 
 
 @dataclass(frozen=True)
@@ -168,11 +166,8 @@ def _make_scene(request: EditRequest) -> _Scene:
         is_intersection=request.is_intersection,
         basis=basis,
         stages=request.postprocess,
-        t_base=(
-            request.t_base.xy()
-            if request.mode == "edit"
-            else None  # generate mode never reads T_base (and the pipeline fuses nothing there)
-        ),
+        # generate mode never reads T_base (and the pipeline fuses nothing there)
+        t_base=request.t_base.xy() if request.mode == "edit" else None,
         steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
         ego_size=(request.ego.length, request.ego.width),
     )
@@ -575,12 +570,17 @@ class ScriptedBackend:
     can_generate = True
 
     def plan(self, request: EditRequest) -> VlmAnswer:
-        """The answer, synchronously (what :meth:`edit` awaits)."""
+        """The answer, synchronously (what :meth:`edit` awaits); with co-agents, agent by agent
+        (:func:`~editor_service.backends.joint_plan.plan_joint`)."""
+        if request.co_agents:
+            return plan_joint(request, self.plan_agent)
+        return self.plan_agent(request, [request.seed, stable_hash(request.request_id)])
+
+    def plan_agent(self, request: EditRequest, entropy: list[int]) -> VlmAnswer:
+        """The answer for the request's risky car alone, its draws seeded by ``entropy`` (mode
+        ``generate`` on its own stream: the generator does not share the editor's draws)."""
         scene = _make_scene(request)
-        entropy = [request.seed, stable_hash(request.request_id)]
-        if request.mode == "generate":
-            entropy.append(1)  # its own stream: the generator does not share the editor's draws
-        rng = np.random.default_rng(entropy)
+        rng = np.random.default_rng([*entropy, 1] if request.mode == "generate" else entropy)
         xy, did = _MANEUVERS[request.maneuver](scene, rng)
         min_distance = float(np.hypot(*(xy - scene.ego_xy).T).min())
         analysis = (

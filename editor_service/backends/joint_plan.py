@@ -1,0 +1,238 @@
+"""Joint encounters for the offline backends (``scripted``, ``resample``): two or more risky agents
+planned together, none in contact with another.
+
+Each agent is planned alone on its own view of the request (:meth:`EditRequest.agent_view`), in the
+request's order: R1 exactly as the same request without co-agents gets it, then R2 kept clear of
+R1's path and of other traffic (``nearby``, extrapolated as the editor's joint check does it), R3 of
+those and R2's, and so on. An agent's path is what the editor will make of its answer: the
+post-processing the pipeline runs (:func:`executed`), so the check sees the car the env will drive.
+Clear means footprints (:mod:`proto.threat_measure`) at least :data:`JOINT_CLEARANCE_M` apart at
+every frame.
+
+The scripted backend draws several candidate plans per co-agent (its maneuver's planner under seeds
+derived from the request's) and keeps the clear one that leaves the ego an escape by braking and
+threatens it most (:func:`plan_joint`); the resample backend walks its candidates in its own order
+and keeps the first clear one (:mod:`.resample`). A co-agent with no clear plan gets no entry in the
+answer (the editor falls it back to its ``T_base`` alone), and the analysis says why.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from editor_service.answer import AnswerError, CoAgentAnswer, VlmAnswer, validate_answer
+from editor_service.backends.registry import BackendError
+from editor_service.geometry import EGO_BRAKE_DECEL, ego_prediction, stable_hash
+from editor_service.joint import traffic_footprints
+from editor_service.postprocess import postprocess, steering_now
+from proto.edit import PRIMARY_AGENT_ID, EditRequest
+from proto.threat_measure import (
+    CONFLICT_GAP_M,
+    CONFLICT_TTC_S,
+    Footprints,
+    avoidable_by_braking,
+    footprint_gap,
+    headings_along,
+    threat,
+)
+
+JOINT_CLEARANCE_M = 0.5
+"""[m] The footprint gap a co-agent keeps from every agent planned before it, at every frame: more
+than not touching, so that a plan judged clear stays clear once its waypoints are rounded."""
+
+SCRIPTED_CANDIDATES = 8
+"""How many candidate plans the scripted backend draws per co-agent."""
+
+_RISK_ORDER = ("High", "Medium", "Low")
+
+
+@dataclass(frozen=True)
+class AgentPath:
+    """An agent's planned path, as the editor will drive it."""
+
+    agent_id: str
+    footprints: Footprints
+
+
+def executed(view: EditRequest, world_xy: np.ndarray) -> Footprints:
+    """The footprints of the ``T_final`` the pipeline makes of world waypoints ``world_xy`` (N, 2) for
+    the risky car of ``view``: its post-processing stages, ``T_base`` fused in mode ``edit`` only.
+    ``ValueError`` where post-processing fails (the pipeline then falls that agent back)."""
+    agent, spec = view.risky, view.risky_spec
+    base = view.t_base.xy() if view.mode == "edit" else None
+    steering = steering_now(view.risky_past, spec.wheelbase)
+    final = postprocess(
+        world_xy, base, agent, spec, view.fps, view.postprocess, initial_steering=steering
+    ).t_final
+    xy = np.stack([np.asarray(final["x"], float), np.asarray(final["y"], float)], axis=1)
+    heading = final["heading"] if "heading" in final else headings_along(xy, agent.heading, view.fps)
+    return Footprints.of(xy, heading, agent.length, agent.width)
+
+
+def driven(view: EditRequest, answer: VlmAnswer) -> Footprints:
+    """The path of an agent's answer as the editor drives it; where that fails, its ``T_base`` (the
+    editor's fallback drives that)."""
+    try:
+        return executed(view, validate_answer(answer, view))
+    except ValueError:
+        xy = view.t_base.xy()
+        heading = headings_along(xy, view.risky.heading, view.fps)
+        return Footprints.of(xy, heading, view.risky.length, view.risky.width)
+
+
+def gaps_to(
+    planned: Sequence[AgentPath], xy: np.ndarray, heading: np.ndarray, length: float, width: float
+) -> np.ndarray:
+    """Per candidate, the smallest footprint gap [m] to any of ``planned`` over the horizon: ``xy``
+    (C, N, 2) and ``heading`` (C, N) are C candidate paths of a ``length x width`` car. (C,) array;
+    inf with nothing planned."""
+    count, n = xy.shape[:2]
+    candidates = Footprints.of(xy.reshape(-1, 2), heading.reshape(-1), length, width)
+    best = np.full(count, np.inf)
+    for other in planned:
+        fp = other.footprints
+        tiled = Footprints(np.tile(fp.xy, (count, 1)), np.tile(fp.heading, count), fp.length, fp.width)
+        best = np.minimum(best, footprint_gap(candidates, tiled).reshape(count, n).min(axis=1))
+    return best
+
+
+def others_of(request: EditRequest) -> list[AgentPath]:
+    """The other traffic a co-agent keeps clear of: ``request.nearby`` as the editor's joint check
+    extrapolates it (:func:`editor_service.joint.traffic_footprints`), the risky agents left out."""
+    return [AgentPath(name, footprints) for name, footprints in traffic_footprints(request).items()]
+
+
+def clearance(path: Footprints, planned: Sequence[AgentPath]) -> tuple[float, str | None]:
+    """The smallest footprint gap [m] between ``path`` and any of ``planned``, and whose it is."""
+    gaps = [
+        float(gaps_to([other], path.xy[None], path.heading[None], path.length, path.width)[0])
+        for other in planned
+    ]
+    if not gaps:
+        return math.inf, None
+    k = int(np.argmin(gaps))
+    return gaps[k], planned[k].agent_id
+
+
+@dataclass(frozen=True)
+class EgoCheck:
+    """How a candidate path threatens the ego: against its prediction (the backends' constant-speed
+    one, :func:`~editor_service.geometry.ego_prediction`) and against an ego that brakes now."""
+
+    request: EditRequest
+    xy: np.ndarray
+    heading: np.ndarray
+    braking_path: np.ndarray
+
+    @classmethod
+    def of(cls, request: EditRequest) -> EgoCheck:
+        route, ego_s, ego_xy = ego_prediction(request)
+        stop = request.ego.speed**2 / (2.0 * EGO_BRAKE_DECEL)
+        ahead = route.at(float(ego_s[0]) + np.arange(0.0, stop + 10.0, 0.5))
+        return cls(request, ego_xy, headings_along(ego_xy, request.ego.heading, request.fps), ahead)
+
+    def score(self, path: Footprints) -> tuple[bool, bool, float]:
+        """Smaller is better: (no escape by braking, no close call, how far from one). The last is
+        ``min(gap / CONFLICT_GAP_M, ttc / CONFLICT_TTC_S)``, rounded to 0.01 so near ties go to the
+        earlier candidate."""
+        ego = self.request.ego
+        measure = threat(
+            self.xy, self.heading, path.xy, path.heading, self.request.fps,
+            (ego.length, ego.width), (path.length, path.width),
+        )  # fmt: skip
+        escapes = avoidable_by_braking(
+            self.braking_path,
+            ego.heading,
+            ego.speed,
+            EGO_BRAKE_DECEL,
+            path.xy,
+            path.heading,
+            self.request.fps,
+        )
+        closeness = min(measure.min_gap_m / CONFLICT_GAP_M, measure.min_ttc_s / CONFLICT_TTC_S)
+        return not escapes, not measure.conflict, round(closeness, 2)
+
+
+def joint_answer(
+    request: EditRequest, primary: VlmAnswer, chosen: Sequence[tuple[str, VlmAnswer]], notes: Sequence[str]
+) -> VlmAnswer:
+    """R1's answer made the joint one: the co-agents' waypoints (``chosen``: id and that agent's own
+    answer), the joint maneuver as the category, the highest of the agents' risk levels, and an
+    analysis that names the joint maneuver and says what each agent does (``notes``)."""
+    levels = [primary.risk_level] + [answer.risk_level for _, answer in chosen]
+    return primary.model_copy(
+        update={
+            "risk_category": request.joint_maneuver,
+            "risk_level": min(levels, key=_RISK_ORDER.index),
+            "analysis": f"Joint maneuver {request.joint_maneuver}. R1: {primary.analysis} " + " ".join(notes),
+            "co_agents": [CoAgentAnswer(agent_id=agent_id, waypoints=a.waypoints) for agent_id, a in chosen],
+        }
+    )
+
+
+PlanAgent = Callable[[EditRequest, list[int]], VlmAnswer]
+"""A single-agent planner: the answer for a request's risky car from an rng's entropy (raises
+:class:`BackendError` where its maneuver does not fit the scene)."""
+
+
+def plan_joint(
+    request: EditRequest, plan_agent: PlanAgent, candidates: int = SCRIPTED_CANDIDATES
+) -> VlmAnswer:
+    """The joint answer of a request with co-agents, each agent planned by ``plan_agent`` on its view.
+
+    R1: ``plan_agent(agent_view('R1'), [seed, stable_hash(request_id)])``, the entropy the same
+    request without co-agents is planned with. Each co-agent: ``candidates`` plans, candidate ``c``
+    from ``[seed, stable_hash(request_id), stable_hash(agent_id), c]``; of those whose driven path
+    keeps :data:`JOINT_CLEARANCE_M` from the agents planned before it, the best by
+    :meth:`EgoCheck.score` (ties to the earlier candidate). R1's failure to fit raises
+    :class:`BackendError` (the encounter falls back); a co-agent's leaves it out.
+    """
+    entropy = [request.seed, stable_hash(request.request_id)]
+    first = request.agent_view(PRIMARY_AGENT_ID)
+    primary = plan_agent(first, entropy)
+    planned = [*others_of(request), AgentPath(PRIMARY_AGENT_ID, driven(first, primary))]
+    ego = EgoCheck.of(request)
+    chosen: list[tuple[str, VlmAnswer]] = []
+    notes: list[str] = []
+    for co in request.co_agents:
+        view = request.agent_view(co.agent_id)
+        best: tuple[tuple[bool, bool, float, int], VlmAnswer, Footprints, float, str | None] | None = None
+        problems: list[str] = []
+        closest: tuple[float, str | None] = (math.inf, None)
+        for c in range(candidates):
+            try:
+                answer = plan_agent(view, [*entropy, stable_hash(co.agent_id), c])
+                path = executed(view, validate_answer(answer, view))
+            except (BackendError, AnswerError, ValueError) as err:
+                problems.append(str(err))
+                continue
+            gap, whose = clearance(path, planned)
+            closest = min(closest, (gap, whose), key=lambda pair: pair[0])
+            if gap < JOINT_CLEARANCE_M:
+                continue
+            key = (*ego.score(path), c)
+            if best is None or key < best[0]:
+                best = (key, answer, path, gap, whose)
+            if key[:3] == (False, False, 0.0):
+                break  # it escapes by braking from a plan that touches the ego's prediction: none beats it
+        if best is None:
+            why = (
+                f"its maneuver does not fit: {problems[0]}"
+                if len(problems) == candidates
+                else f"each of its {candidates} candidate plans came within {JOINT_CLEARANCE_M:g} m of an "
+                f"agent planned before it or of other traffic (closest {closest[0]:.1f} m, to {closest[1]})"
+            )
+            notes.append(f"{co.agent_id} ({co.maneuver}): not edited, {why}; it keeps T_base.")
+            continue
+        key, answer, path, gap, whose = best
+        planned.append(AgentPath(co.agent_id, path))
+        chosen.append((co.agent_id, answer))
+        notes.append(
+            f"{co.agent_id}: candidate {key[-1] + 1} of {candidates}, at least {gap:.1f} m from {whose}: "
+            f"{answer.analysis}"
+        )
+    return joint_answer(request, primary, chosen, notes)
