@@ -84,22 +84,6 @@ def driven(view: EditRequest, answer: VlmAnswer) -> Footprints:
         return Footprints.of(xy, heading, view.risky.length, view.risky.width)
 
 
-def gaps_to(
-    planned: Sequence[AgentPath], xy: np.ndarray, heading: np.ndarray, length: float, width: float
-) -> np.ndarray:
-    """Per candidate, the smallest footprint gap [m] to any of ``planned`` over the horizon: ``xy``
-    (C, N, 2) and ``heading`` (C, N) are C candidate paths of a ``length x width`` car. (C,) array;
-    inf with nothing planned."""
-    count, n = xy.shape[:2]
-    candidates = Footprints.of(xy.reshape(-1, 2), heading.reshape(-1), length, width)
-    best = np.full(count, np.inf)
-    for other in planned:
-        fp = other.footprints
-        tiled = Footprints(np.tile(fp.xy, (count, 1)), np.tile(fp.heading, count), fp.length, fp.width)
-        best = np.minimum(best, footprint_gap(candidates, tiled).reshape(count, n).min(axis=1))
-    return best
-
-
 def others_of(request: EditRequest) -> list[AgentPath]:
     """The other traffic a co-agent keeps clear of: ``request.nearby`` as the editor's joint check
     extrapolates it (:func:`editor_service.joint.traffic_footprints`), the risky agents left out."""
@@ -107,11 +91,9 @@ def others_of(request: EditRequest) -> list[AgentPath]:
 
 
 def clearance(path: Footprints, planned: Sequence[AgentPath]) -> tuple[float, str | None]:
-    """The smallest footprint gap [m] between ``path`` and any of ``planned``, and whose it is."""
-    gaps = [
-        float(gaps_to([other], path.xy[None], path.heading[None], path.length, path.width)[0])
-        for other in planned
-    ]
+    """The smallest footprint gap [m] between ``path`` and any of ``planned`` over the horizon, and
+    whose it is (inf and None with nothing planned)."""
+    gaps = [float(footprint_gap(path, other.footprints).min()) for other in planned]
     if not gaps:
         return math.inf, None
     k = int(np.argmin(gaps))

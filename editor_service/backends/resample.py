@@ -26,6 +26,9 @@ kinematically, which is sound for a learnt predictor's futures. Ours are not all
 pick with the LQR alone (no B-spline, no fusion: those are VILTA's editing stages): the same
 vehicle model and :class:`~editor_service.postprocess.MotionLimits` every ``T_final`` obeys.
 
+Joint encounters (co-agents R2, ...): each agent is resampled from its own candidates, its pick kept
+clear of the agents picked before it (:meth:`ResampleBackend.resample_joint`).
+
 It picks among futures of the current scene and does not write a trajectory from scratch, so it
 cannot serve mode ``generate`` (the w/o-VLE ablation): ``can_generate`` is False and it raises
 :class:`BackendError` there.
@@ -38,6 +41,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from editor_service.answer import VlmAnswer
+from editor_service.backends.joint_plan import (
+    JOINT_CLEARANCE_M,
+    AgentPath,
+    clearance,
+    driven,
+    joint_answer,
+    others_of,
+)
 from editor_service.backends.registry import BackendError, register_backend
 from editor_service.geometry import (
     LANE_WIDTH,
@@ -48,7 +59,7 @@ from editor_service.geometry import (
     joining_path,
 )
 from editor_service.postprocess import MOTION_LIMITS
-from proto.edit import EditRequest
+from proto.edit import PRIMARY_AGENT_ID, EditRequest
 
 
 @dataclass(frozen=True)
@@ -160,13 +171,28 @@ class ResampleBackend:
         return _Candidates(np.concatenate(blocks, axis=0), labels)
 
     def resample(self, request: EditRequest) -> VlmAnswer:
-        """The candidate most likely to collide with the ego's prediction, as an answer."""
+        """The candidate most likely to collide with the ego's prediction, as an answer; with
+        co-agents, each agent's (:meth:`resample_joint`)."""
+        if request.co_agents:
+            return self.resample_joint(request)
+        found, closest, distance = self._ranked(request)
+        return self._answer(request, found, closest, distance, self._most_likely(closest))
+
+    def _ranked(self, request: EditRequest) -> tuple[_Candidates, np.ndarray, np.ndarray]:
+        """The candidates, their closest approach (C,) and centre distance (C, N) to the ego's prediction."""
         found = self.candidates(request)
         _, _, ego_xy = ego_prediction(request)
         gap = found.xy - ego_xy[None]
-        distance = np.hypot(gap[..., 0], gap[..., 1])  # (C, N)
-        closest = distance.min(axis=1)
-        best = int(np.flatnonzero(closest <= closest.min() + self.tie_tolerance_m)[0])
+        distance = np.hypot(gap[..., 0], gap[..., 1])
+        return found, distance.min(axis=1), distance
+
+    def _most_likely(self, closest: np.ndarray) -> int:
+        """The closest approach's candidate; near ties (``tie_tolerance_m``) to the most plausible."""
+        return int(np.flatnonzero(closest <= closest.min() + self.tie_tolerance_m)[0])
+
+    def _answer(
+        self, request: EditRequest, found: _Candidates, closest: np.ndarray, distance: np.ndarray, best: int
+    ) -> VlmAnswer:
         likelihood = float(np.exp(-(closest[best] ** 2) / (2.0 * self.sigma_m**2)))
         when = int(np.argmin(distance[best])) / request.fps
         analysis = (
@@ -176,3 +202,44 @@ class ResampleBackend:
             f"{when:.2f} s)."
         )
         return build_answer(request, found.xy[best], "collision_resample", analysis, float(closest[best]))
+
+    def resample_joint(self, request: EditRequest) -> VlmAnswer:
+        """Each agent resampled on its own view (:meth:`EditRequest.agent_view`), in order: R1 as
+        without co-agents, then each co-agent's most likely candidate (the same rule, near ties and
+        all) among those whose driven path (:func:`~editor_service.backends.joint_plan.driven`: the
+        request's post-processing, fusion included, so a candidate's own positions do not tell) keeps
+        :data:`~editor_service.backends.joint_plan.JOINT_CLEARANCE_M` from the agents picked before it
+        and from other traffic. The candidates are driven most likely first until one keeps clear."""
+        first = request.agent_view(PRIMARY_AGENT_ID)
+        primary = self.resample(first)
+        planned = [*others_of(request), AgentPath(PRIMARY_AGENT_ID, driven(first, primary))]
+        chosen: list[tuple[str, VlmAnswer]] = []
+        notes: list[str] = []
+        for co in request.co_agents:
+            view = request.agent_view(co.agent_id)
+            found, closest, distance = self._ranked(view)
+            untried = np.ones(len(closest), dtype=bool)
+            picked: tuple[VlmAnswer, float, str | None] | None = None
+            while picked is None and untried.any():
+                best = self._most_likely(np.where(untried, closest, np.inf))
+                untried[best] = False
+                answer = self._answer(view, found, closest, distance, best)
+                path = driven(view, answer)
+                gap, whose = clearance(path, planned)
+                if gap >= JOINT_CLEARANCE_M:
+                    planned.append(AgentPath(co.agent_id, path))
+                    picked = (answer, gap, whose)
+            if picked is None:
+                notes.append(
+                    f"{co.agent_id}: not edited, none of its {len(closest)} candidates keeps "
+                    f"{JOINT_CLEARANCE_M:g} m from the agents picked before it and other traffic; "
+                    "it keeps T_base."
+                )
+                continue
+            answer, gap, whose = picked
+            chosen.append((co.agent_id, answer))
+            notes.append(
+                f"{co.agent_id}: the most likely of those at least {JOINT_CLEARANCE_M:g} m from the "
+                f"others ({gap:.1f} m from {whose}): {answer.analysis}"
+            )
+        return joint_answer(request, primary, chosen, notes)
