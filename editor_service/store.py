@@ -42,6 +42,7 @@ class EditSummary:
     reason: str | None
     backend: str
     maneuver: str
+    """The request's maneuver; a joint encounter's joint maneuver (``sudden_brake+cut_in_left``)."""
     latency_ms: float | None
     """The edit's ``timings_ms["total"]``, when the pipeline timed it."""
     tokens: int | None
@@ -59,7 +60,7 @@ class EditSummary:
             status=response.status,
             reason=response.reason,
             backend=response.backend,
-            maneuver=request.maneuver,
+            maneuver=request.joint_maneuver,
             latency_ms=response.timings_ms.get("total"),
             tokens=usage.total_tokens if usage is not None else None,
             cost_usd=usage.cost_usd if usage is not None else None,

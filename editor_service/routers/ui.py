@@ -6,7 +6,8 @@ step and no script: the page refreshes itself with a ``<meta http-equiv="refresh
     GET /ui                                  the newest 24 edits, counts by status, every 5 s
     GET /ui?status=fallback&limit=100&refresh=0
 
-Each edit shows its overlay (``GET /edits/{id}.png``), maneuver, status and reason, backend,
+Each edit shows its overlay (``GET /edits/{id}.png``), maneuver (a joint encounter's joint maneuver,
+e.g. ``sudden_brake+cut_in_left``, labelled so), status and reason, backend,
 latency, tokens and cost, and links to its record (``GET /edits/{id}``). With ``VILTA_API_TOKEN``
 set, the page asks for the token once (``POST /ui/login``) and keeps it in an HttpOnly cookie, which
 the API's token rule accepts as it accepts the ``Authorization`` header (``editor_service.deps``).
@@ -55,6 +56,7 @@ def _card(summary: EditSummary) -> dict[str, object]:
         "status": summary.status,
         "reason": summary.reason,
         "maneuver": summary.maneuver,
+        "joint": "+" in summary.maneuver,  # a joint encounter's maneuvers are joined by "+"
         "backend": summary.backend,
         "transport": summary.transport,
         "when": time.strftime("%H:%M:%S", time.localtime(summary.time)),
