@@ -30,6 +30,9 @@ COLOR_EGO = (255, 255, 255)
 COLOR_RISKY = (0, 255, 255)
 COLOR_OTHER = (255, 0, 0)
 COLOR_ROUTE = (80, 200, 80)
+COLOR_CO_RISKY = {"R2": (255, 0, 255), "R3": (0, 0, 255), "R4": (128, 0, 128)}
+"""A joint encounter's further risky agents (BGR): R2 magenta, R3 red, R4 purple; R1, the request's
+own risky car, is :data:`COLOR_RISKY` (yellow) as in a single-agent encounter."""
 
 
 @dataclass
@@ -200,13 +203,15 @@ def _draw_path(image, raster: TownRaster, points, colour, thickness=2, offset=(0
     cv2.polylines(image, [px], False, colour, thickness, cv2.LINE_AA, shift=2)
 
 
-def _draw_scene(image, raster, ego, others, risky, route, paths, offset=(0.0, 0.0)) -> None:
+def _draw_scene(image, raster, ego, others, risky, route, paths, offset=(0.0, 0.0), co_risky=()) -> None:
     _draw_path(image, raster, route, COLOR_ROUTE, max(2, round(2.0 / raster.scale)), offset)
     for points, colour in paths:
         _draw_path(image, raster, points, colour, 2, offset)
     _draw_boxes(image, raster, others, COLOR_OTHER, offset)
     if risky is not None:
         _draw_boxes(image, raster, [risky], COLOR_RISKY, offset)
+    for agent_id, box in co_risky:
+        _draw_boxes(image, raster, [box], COLOR_CO_RISKY[agent_id], offset)
     if ego is not None:
         _draw_boxes(image, raster, [ego], COLOR_EGO, offset)
 
@@ -221,10 +226,12 @@ def map_picture(
     risky: Box | None = None,
     route: np.ndarray | None = None,
     paths: Paths = (),
+    co_risky: Sequence[tuple[str, Box]] = (),
 ) -> np.ndarray:
-    """The whole map, north up, as a BGR image."""
+    """The whole map, north up, as a BGR image (``co_risky``: a joint encounter's further risky
+    agents by id, in :data:`COLOR_CO_RISKY`)."""
     image = raster.colour_base().copy()
-    _draw_scene(image, raster, ego, others, risky, route, paths)
+    _draw_scene(image, raster, ego, others, risky, route, paths, co_risky=co_risky)
     return image
 
 
@@ -236,8 +243,11 @@ def vlm_view(
     route: np.ndarray | None = None,
     paths: Paths = (),
     half_extent_m: float = 40.0,
+    co_risky: Sequence[tuple[str, Box]] = (),
 ) -> np.ndarray:
-    """A north-up square crop centred on the ego (x right, y up), ``2 * half_extent_m`` across.
+    """A north-up square crop centred on the ego (x right, y up), ``2 * half_extent_m`` across;
+    ``co_risky``: a joint encounter's further risky agents by id (``R2``, ...), each in its colour of
+    :data:`COLOR_CO_RISKY`.
 
     Only the crop is drawn (the static map is cropped, then the scene drawn on it).
     """
@@ -251,7 +261,9 @@ def vlm_view(
     src_u1, src_v1 = min(base.shape[1], u0 + side), min(base.shape[0], v0 + side)
     if src_u1 > src_u0 and src_v1 > src_v0:
         image[src_v0 - v0 : src_v1 - v0, src_u0 - u0 : src_u1 - u0] = base[src_v0:src_v1, src_u0:src_u1]
-    _draw_scene(image, raster, ego, others, risky, route, paths, offset=np.array([u0, v0], float))
+    _draw_scene(
+        image, raster, ego, others, risky, route, paths, offset=np.array([u0, v0], float), co_risky=co_risky
+    )
     return image
 
 
@@ -265,6 +277,7 @@ def vlm_view_png(raster: TownRaster, ego: Box, *args, **kwargs) -> bytes:
 
 __all__ = [
     "BEV_CHANNELS",
+    "COLOR_CO_RISKY",
     "Box",
     "TownRaster",
     "map_picture",

@@ -9,6 +9,7 @@ but 2 m apart body to body, and a car 3 m ahead is touching.
 >>> gap = footprint_gap(a, b)                            # (N,) metres, 0 where they overlap
 >>> ttc = time_to_collision(a, b, fps)                   # (N,) seconds, inf if never within TTC_HORIZON_S
 >>> measure = threat(ego_xy, ego_heading, agent_xy, agent_heading, fps)  # min gap, min TTC, conflict?
+>>> jointly_avoidable_by_braking(ego_path, h0, v0, decel, [(r1_xy, r1_h), (r2_xy, r2_h)], fps)
 >>> planned = route_aligned_threat(along, across, half_length, half_width, fps)  # the same, quicker
 
 Time-to-collision at frame k extrapolates both cars from frame k at their frame-k velocities (the
@@ -22,6 +23,7 @@ boxes aligned with the ego's route and the TTC solved in closed form rather than
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -255,3 +257,29 @@ def route_aligned_threat(
     first, last = np.maximum(start, start_d), np.minimum(end, end_d)
     ttc = np.where((first <= last) & (first <= horizon_s), first, np.inf)
     return Threat(float(gap.min()), float(ttc.min()))
+
+
+def jointly_avoidable_by_braking(
+    ego_path_xy: ArrayLike,
+    ego_heading: float,
+    ego_speed: float,
+    ego_deceleration: float,
+    agents: Sequence[tuple[ArrayLike, ArrayLike]],
+    fps: float,
+) -> bool:
+    """A joint encounter's avoidability: would the ego, braking as hard as it can from frame 0 along
+    the path it drove (as :func:`avoidable_by_braking`), have kept its footprint clear of every
+    agent's trajectory? ``agents`` holds each agent's (positions (N, 2), headings (N,)), all N long;
+    no agents is trivially avoidable."""
+    if not agents:
+        return True
+    n = len(np.asarray(agents[0][0], dtype=float).reshape(-1, 2))
+    braking = braking_path(ego_path_xy, ego_speed, ego_deceleration, n, fps)
+    ego = Footprints.of(braking, headings_along(braking, ego_heading, fps))
+    for k, (xy, heading) in enumerate(agents):
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if len(xy) != n:
+            raise ValueError(f"agent {k} has {len(xy)} frames, agent 0 has {n}; all must be equally long")
+        if footprint_gap(ego, Footprints.of(xy, heading)).min() <= 0.0:
+            return False
+    return True

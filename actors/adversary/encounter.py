@@ -20,6 +20,20 @@ fallbacks, which do answer, drive ``T_base`` through its LQR), and the agent may
 ``info["adversary_events"]`` lists, per encounter, the maneuver, the planned and read relative modes,
 backend, status, reason, latency, trigger time, the closest the risky car came to the ego (centres
 and footprints) and whether the ego crashed into it.
+
+Joint encounters (``max_risky_agents`` = k > 1; 1 is the single-agent adversary above, exactly): at
+reset k cars are planted in k distinct places (:func:`actors.adversary.risky.plan_co_placements`;
+learned threat selection's draw applies to R1, the first). The encounter triggers when the first of
+them triggers; every other one still in the traffic joins it then, its maneuver read off the table
+for where it stands. All their scenes go in one ``EditRequest`` (R1 as ``risky``, the others as
+``co_agents`` R2, R3, ...); each agent replays its own ``T_final`` (``EditResponse.co_agents``; an
+agent the answer has no entry for drives itself on, as for a late answer) and then drives itself
+again. The encounter ends when every agent has finished its script. Its event adds the agent count,
+the joint maneuver (``sudden_brake+cut_in_left``), per further agent its status, reason, maneuver,
+closest approach and crash (``co_agents``), whether the ego crashed into any of them, and whether two
+adversaries touched (footprints in contact) during the replay. With the closest-car rule (after
+``risky_wait_s``, or ``place_risky_agent`` off) the further agents are the next closest cars whose
+maneuvers fit.
 """
 
 from __future__ import annotations
@@ -28,7 +42,7 @@ import math
 import time
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -40,6 +54,7 @@ from actors.adversary.risky import (
     choose_risky,
     is_at_intersection,
     lateral_offset,
+    plan_co_placements,
     plan_placement,
     relative_mode,
 )
@@ -48,6 +63,7 @@ from actors.adversary.tbase import lane_path, route_lanes
 from actors.town.layout import ROAD_SPEED_LIMIT
 from actors.worldview import WorldView
 from proto.edit import (
+    MAX_CO_AGENTS,
     EditResponse,
     EditSource,
     EditStatus,
@@ -56,7 +72,13 @@ from proto.edit import (
     RelativeMode,
     Trajectory,
 )
-from proto.threat_measure import Footprints, avoidable_by_braking, footprint_gap, threat
+from proto.threat_measure import (
+    Footprints,
+    avoidable_by_braking,
+    footprint_gap,
+    jointly_avoidable_by_braking,
+    threat,
+)
 
 ADVERSARY_DEFAULTS = {
     "hazard_radius_m": 25.0,  # a car inside this circle around the ego can become the risky agent
@@ -65,6 +87,8 @@ ADVERSARY_DEFAULTS = {
     "edit_mode": "edit",  # "edit" (VILTA) or "generate" (the w/o-VLE ablation)
     "edit_deadline_s": 30.0,  # wall-clock wait for an answer before falling back (reason "late")
     "encounter_cooldown_s": 6.0,  # simulated time between the end of one encounter and the next
+    "max_risky_agents": 1,  # risky agents per encounter: 1 is the paper's one risky agent; k > 1
+    # plants, triggers and edits k together (a joint encounter, see the module docstring)
     "max_encounters": 1,  # per episode: the paper's one risky agent; > 1 adds encounters by the
     # paper's closest-car rule after the first (an option, off by default)
     "place_risky_agent": True,  # put the risky agent near the ego at reset (see the module docstring)
@@ -76,6 +100,33 @@ ADVERSARY_DEFAULTS = {
     "postprocess_fusion": True,
     "postprocess_lqr": True,
 }
+
+
+@dataclass(kw_only=True)
+class CoAgentEvent:
+    """A further risky agent of a joint encounter, as ``EncounterEvent.co_agents`` reports it."""
+
+    agent_id: str
+    """``R2``, ``R3``, ...: its id in the request and the response."""
+    risky_id: int
+    """The car's ``vehicle_id``."""
+    planned_mode: RelativeMode | None
+    """Where it was put at reset (None: a car chosen by the closest-car rule)."""
+    relative_mode: RelativeMode
+    maneuver: Maneuver
+    status: EditStatus
+    """``edited``; ``fallback`` (the editor's, or no entry for it in the answer: it drove itself)."""
+    reason: str | None
+    min_distance_m: float
+    """Closest approach between its centre and the ego's while the encounter lasted [m]."""
+    min_gap_m: float
+    """Closest approach between its footprint and the ego's [m]."""
+    ego_crashed_into: bool = False
+    """Whether the ego collided with it."""
+
+
+NO_ENTRY_REASON = "no answer for this agent"
+"""A co-agent's reason when the editor's answer has no entry for it (it drives itself on)."""
 
 
 @dataclass(kw_only=True)
@@ -122,6 +173,21 @@ class EncounterEvent:
     min_ttc_s: float | None = None
     """Smallest time-to-collision over the encounter [s] (None: never on a collision course, or not
     measured)."""
+    agents: int = 1
+    """Risky agents in the encounter (1 + the further agents of a joint one)."""
+    joint_maneuver: str = ""
+    """Every agent's maneuver joined by ``+``, R1's first (``maneuver`` alone for one agent)."""
+    co_agents: list[CoAgentEvent] = field(default_factory=list)
+    """The further agents of a joint encounter (R2, R3, ...), each as the encounter saw it."""
+    ego_crashed_into_any: bool = False
+    """Whether the ego collided with any of the encounter's risky agents."""
+    adversaries_touched: bool = False
+    """Whether two of the encounter's risky agents were in footprint contact while they replayed."""
+    min_adversary_gap_m: float | None = None
+    """Closest approach between two of its risky agents' footprints [m] (None: one agent)."""
+    jointly_avoidable: bool | None = None
+    """The ego braking hard from the trigger would have kept clear of every agent (measured as
+    ``avoidable``)."""
 
 
 def positions_to_states(trajectory: Trajectory) -> list[tuple[float, float, float, float]]:
@@ -158,6 +224,10 @@ class Adversary:
         """The episode's risky agent until its encounter triggers (or it gives way)."""
         self.retries = 0
         """Encounters without an edit that the risky agent is trying again (at most MAX_RETRIES)."""
+        self.co_designated: list[tuple[object, Placement]] = []
+        """A joint encounter's further planted agents (car, place) until the encounter triggers."""
+        self.co_risky: list[tuple[object, Placement | None]] = []
+        """The active joint encounter's further agents (car, place or None), R2 first."""
         if env.episode.kind == "challenging" and self.config["place_risky_agent"]:
             self._place_risky_agent()
 
@@ -166,6 +236,12 @@ class Adversary:
         if not isinstance(c["max_encounters"], int) or c["max_encounters"] < 1:
             raise ValueError(
                 f"config 'max_encounters'={c['max_encounters']!r} is invalid; allowed: an integer >= 1"
+            )
+        k = c["max_risky_agents"]
+        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= 1 + MAX_CO_AGENTS:
+            raise ValueError(
+                f"config 'max_risky_agents'={k!r} is invalid; allowed: an integer from 1 to "
+                f"{1 + MAX_CO_AGENTS}"
             )
         for key in ("trigger_speed_ms", "trigger_patience_s", "risky_wait_s", "hazard_radius_m"):
             if not c[key] >= 0:
@@ -181,8 +257,7 @@ class Adversary:
             placement = plan_placement(network, env.route, self.rng, env.episode.threats)
             if placement is None or not cars:
                 return
-            lane = network.get_lane(placement.lane)
-            target = lane.position(placement.s, 0)
+            target = network.get_lane(placement.lane).position(placement.s, 0)
             distances = [float(np.linalg.norm(v.position - target)) for v in cars]
             order = np.argsort(distances, kind="stable")
             car = cars[int(order[0])]
@@ -190,6 +265,16 @@ class Adversary:
                 break
         else:
             return  # every draw had another car right there: the traffic stays as spawned
+        self._move(car, placement)
+        self.placement = placement
+        self.designated = car
+        if self.config["max_risky_agents"] > 1:
+            self._place_co_agents(cars)
+
+    def _move(self, car, placement: Placement) -> None:
+        """Put ``car`` where ``placement`` says, driving its lanes, its past cleared."""
+        lane = self.env.road.network.get_lane(placement.lane)
+        target = lane.position(placement.s, 0)
         car.position = np.array(target, dtype=float)
         car.heading = float(lane.heading_at(placement.s))
         car.speed = float(placement.speed)
@@ -198,12 +283,30 @@ class Adversary:
         car.target_speed = float(placement.speed) if placement.cruise else ROAD_SPEED_LIMIT
         car.on_state_update()
         car.lane_index, car.lane = placement.lane, lane
-        past = env.history.get(car.vehicle_id)
+        past = self.env.history.get(car.vehicle_id)
         if past is not None:
             past.clear()
             past.append((float(target[0]), float(target[1]), car.heading, car.speed))
-        self.placement = placement
-        self.designated = car
+
+    def _place_co_agents(self, cars: list) -> None:
+        """A joint encounter's further agents: for each further place (distinct from R1's and from
+        each other), the nearest car not yet planted moves there, unless another car stands within
+        :data:`PLACEMENT_CLEARANCE` of it (then that place stays empty)."""
+        network = self.env.road.network
+        count = self.config["max_risky_agents"] - 1
+        taken = [self.designated]
+        for placement in plan_co_placements(network, self.env.route, self.rng, self.placement, count):
+            free = [v for v in cars if not any(v is t for t in taken)]
+            if not free:
+                return
+            target = network.get_lane(placement.lane).position(placement.s, 0)
+            distances = [float(np.linalg.norm(v.position - target)) for v in free]
+            car = free[int(np.argmin(distances))]
+            if any(v is not car and np.linalg.norm(v.position - target) < PLACEMENT_CLEARANCE for v in cars):
+                continue
+            self._move(car, placement)
+            taken.append(car)
+            self.co_designated.append((car, placement))
 
     @property
     def config(self) -> dict:
@@ -219,13 +322,22 @@ class Adversary:
         # an encounter the editor could not edit, retried, does not use up the episode's dose
         if now < self.cooldown_until or len(self.events) - self.retries >= self.config["max_encounters"]:
             return
-        if self.designated is not None and now >= self.config["risky_wait_s"]:
+        if (self.designated is not None or self.co_designated) and now >= self.config["risky_wait_s"]:
             self.designated = None  # it never met the ego: the paper's rule from now on
-        choice = self.choose_designated(now) if self.designated is not None else self.choose()
-        if choice is None:
-            return
-        planned = self.placement.planned_mode if self.designated is not None else None
+            self.co_designated = []
+        if self.designated is not None or self.co_designated:
+            triggered = self._planted_trigger(now)
+            if triggered is None:
+                return
+            choice, planned, co = triggered
+        else:
+            choice = self.choose()
+            if choice is None:
+                return
+            planned = None
+            co = [(c, None) for c in self._choose_more(choice)]
         self.designated = None
+        self.co_designated = []
         others = env.others()
         agent = others[choice.vehicle_index]
         request_id = f"{self.actor_id}/{env.episode.episode_id}/enc-{len(self.events)}"
@@ -242,6 +354,7 @@ class Adversary:
                 lqr=self.config["postprocess_lqr"],
             ),
             seed=int(self.rng.integers(1 << 31)),
+            co_choices=[c for c, _ in co],
         )
         response, latency_ms = self._ask(request)
         if response is not None:
@@ -263,18 +376,99 @@ class Adversary:
             min_distance_m=float(np.linalg.norm(agent.position - env.vehicle.position)),
             min_gap_m=self._gap(agent),
             requested=choice.requested,
+            agents=1 + len(co),
+            joint_maneuver=request.joint_maneuver,
         )
+        self.co_risky = []
+        edits = {e.agent_id: e for e in response.co_agents} if response is not None else {}
+        for co_agent, (co_choice, placement) in zip(request.co_agents, co, strict=True):
+            car = others[co_choice.vehicle_index]
+            entry = edits.get(co_agent.agent_id)
+            if entry is not None:
+                car.drive_script(positions_to_states(entry.t_final)[1:])
+            self.co_risky.append((car, placement))
+            self.active.co_agents.append(
+                CoAgentEvent(
+                    agent_id=co_agent.agent_id,
+                    risky_id=car.vehicle_id,
+                    planned_mode=placement.planned_mode if placement is not None else None,
+                    relative_mode=co_choice.relative_mode,
+                    maneuver=co_choice.maneuver,
+                    status=entry.status if entry is not None else "fallback",
+                    reason=(
+                        entry.reason
+                        if entry is not None
+                        else (NO_ENTRY_REASON if response is not None else self._no_answer_reason)
+                    ),
+                    min_distance_m=float(np.linalg.norm(car.position - env.vehicle.position)),
+                    min_gap_m=self._gap(car),
+                )
+            )
+        if co:
+            self.active.min_adversary_gap_m = self._adversary_gap()
         self.events.append(self.active)
         self._track = [self._frame(agent)]
+        self._co_track = [self._co_frame()]
 
     _no_answer_reason: str | None = None
 
-    def choose_designated(self, now: float) -> RiskyChoice | None:
-        """The designated risky agent, if it is time (see the module docstring), else None."""
-        env, agent = self.env, self.designated
-        others = env.others()
-        if agent.crashed or agent not in others or agent.scripted is not None:
+    def _gone(self, agent) -> bool:
+        """Has a planted agent left the game (crashed, gone from the traffic, or driving a script)?"""
+        return agent.crashed or agent not in self.env.others() or agent.scripted is not None
+
+    def _planted_trigger(
+        self, now: float
+    ) -> tuple[RiskyChoice, RelativeMode | None, list[tuple[RiskyChoice, Placement]]] | None:
+        """The planted agents' encounter, if one of them triggers now: R1's choice (the first still
+        in the game, by plan order), its planned mode, and the others' choices with their places."""
+        if self.designated is not None and self._gone(self.designated):
             self.designated = None
+        self.co_designated = [(a, p) for a, p in self.co_designated if not self._gone(a)]
+        group = ([(self.designated, self.placement)] if self.designated is not None else []) + list(
+            self.co_designated
+        )
+        found = (
+            (k, c) for k, (a, p) in enumerate(group) if (c := self.choose_designated(now, a, p)) is not None
+        )
+        k, choice = next(found, (None, None))  # the first agent that triggers (the rest not checked)
+        if choice is None:
+            return None
+        choices = [
+            choice if i == k else self._join_choice(agent, placement)
+            for i, (agent, placement) in enumerate(group)
+        ]
+        co = [(c, p) for c, (_, p) in zip(choices[1:], group[1:], strict=True)]
+        self.placement = group[0][1]  # R1's place (a co-agent's where the first planted car is gone)
+        return choices[0], group[0][1].planned_mode, co
+
+    def _join_choice(self, agent, placement: Placement) -> RiskyChoice:
+        """A planted agent joining an encounter another agent triggered: its maneuver is read off
+        the table for where it stands now (its place's requested maneuver where it stands as planned)."""
+        env, ego = self.env, self.env.vehicle
+        others = env.others()
+        at_intersection = is_at_intersection(
+            env.raster.layout, float(ego.position[0]), float(ego.position[1])
+        )
+        mode = relative_mode(ego.position, ego.heading, agent.position, agent.heading, at_intersection)
+        d = float(np.linalg.norm(agent.position - ego.position))
+        if placement.maneuver is not None and mode == placement.planned_mode:
+            return RiskyChoice(others.index(agent), mode, placement.maneuver, at_intersection, d, True)
+        options = MANEUVERS[mode]
+        maneuver = options[int(self.rng.integers(len(options)))] if len(options) > 1 else options[0]
+        return RiskyChoice(others.index(agent), mode, maneuver, at_intersection, d)
+
+    def choose_designated(
+        self, now: float, agent=None, placement: Placement | None = None
+    ) -> RiskyChoice | None:
+        """A planted agent (by default the designated one, at its ``placement``), if it is time (see
+        the module docstring), else None."""
+        env = self.env
+        agent = agent if agent is not None else self.designated
+        placement = placement if placement is not None else self.placement
+        others = env.others()
+        if self._gone(agent):
+            if agent is self.designated:
+                self.designated = None
             return None
         ego = env.vehicle
         d = float(np.linalg.norm(agent.position - ego.position))
@@ -285,15 +479,15 @@ class Adversary:
         )
         mode = relative_mode(ego.position, ego.heading, agent.position, agent.heading, at_intersection)
         under_way = ego.speed >= self.config["trigger_speed_ms"]
-        if not (mode == self.placement.planned_mode and under_way):
+        if not (mode == placement.planned_mode and under_way):
             if now < self.config["trigger_patience_s"]:
                 return None
             if abs(lateral_offset(ego.position, ego.heading, agent.position)) > MAX_LATERAL[mode]:
                 return None  # on another road: its maneuver would not fit yet
             if mode == "opposite" and self._passed(agent):
                 return None
-        if self.placement.maneuver is not None and mode == self.placement.planned_mode:
-            return RiskyChoice(others.index(agent), mode, self.placement.maneuver, at_intersection, d, True)
+        if placement.maneuver is not None and mode == placement.planned_mode:
+            return RiskyChoice(others.index(agent), mode, placement.maneuver, at_intersection, d, True)
         options = MANEUVERS[mode]
         maneuver = options[int(self.rng.integers(len(options)))] if len(options) > 1 else options[0]
         return RiskyChoice(others.index(agent), mode, maneuver, at_intersection, d)
@@ -304,9 +498,10 @@ class Adversary:
         forward = np.array([math.cos(ego.heading), math.sin(ego.heading)])
         return float(forward @ (agent.position - ego.position)) < 0.0
 
-    def _gap(self, agent) -> float:
-        ego = self.env.vehicle
-        a = Footprints.of(ego.position[None], ego.heading, ego.LENGTH, ego.WIDTH)
+    def _gap(self, agent, other=None) -> float:
+        """The footprint gap between ``agent`` and ``other`` (by default the ego) now [m]."""
+        other = other if other is not None else self.env.vehicle
+        a = Footprints.of(other.position[None], other.heading, other.LENGTH, other.WIDTH)
         b = Footprints.of(agent.position[None], agent.heading, agent.LENGTH, agent.WIDTH)
         return float(footprint_gap(a, b)[0])
 
@@ -333,6 +528,40 @@ class Adversary:
         if choice is None:
             return None
         return replace(choice, vehicle_index=candidates[choice.vehicle_index])
+
+    def _choose_more(self, first: RiskyChoice) -> list[RiskyChoice]:
+        """A joint encounter by the closest-car rule: up to ``max_risky_agents`` - 1 further cars,
+        each the closest one left whose maneuver fits (none with one risky agent)."""
+        env = self.env
+        others = env.others()
+        chosen = [first.vehicle_index]
+        out: list[RiskyChoice] = []
+        while len(chosen) < self.config["max_risky_agents"]:
+            candidates = [
+                i
+                for i, v in enumerate(others)
+                if hasattr(v, "drive_script") and not v.crashed and i not in chosen
+            ]
+            if not candidates:
+                break
+            choice = choose_risky(
+                env.raster.layout,
+                env.vehicle.position,
+                env.vehicle.heading,
+                np.array([others[i].position for i in candidates]),
+                np.array([others[i].heading for i in candidates]),
+                self.config["hazard_radius_m"],
+                self.rng,
+                ego_speed=float(env.vehicle.speed),
+                others_speed=np.array([others[i].speed for i in candidates]),
+                fits=lambda k, mode, c=candidates: self._path_fits(others[c[k]], mode),
+            )
+            if choice is None:
+                break
+            choice = replace(choice, vehicle_index=candidates[choice.vehicle_index])
+            chosen.append(choice.vehicle_index)
+            out.append(choice)
+        return out
 
     CROSSING_DISTANCE = 3.0
     """[m] A crossing agent's lane path must come this close to the ego's route ahead."""
@@ -384,7 +613,8 @@ class Adversary:
         return None, (time.perf_counter() - start) * 1e3
 
     def after_frame(self) -> None:
-        """Track the encounter; end it when the risky car has finished its script."""
+        """Track the encounter; end it when the risky car (every risky car of a joint encounter)
+        has finished its script."""
         if self.active is None:
             return
         env, agent = self.env, self.risky
@@ -395,7 +625,13 @@ class Adversary:
         if env.vehicle.crashed and env.vehicle.crashed_with == agent.vehicle_id:
             self.active.ego_crashed_into_risky = True
         self._track.append(self._frame(agent))
-        if agent.scripted is None or agent.crashed:
+        if self.co_risky:
+            self._track_co_agents()
+        self.active.ego_crashed_into_any = self.active.ego_crashed_into_risky or any(
+            c.ego_crashed_into for c in self.active.co_agents
+        )
+        done = agent.scripted is None or agent.crashed
+        if done and all(car.scripted is None or car.crashed for car, _ in self.co_risky):
             self._measure()
             now = env.steps / env.config["simulation_frequency"]
             retry = (
@@ -408,12 +644,46 @@ class Adversary:
             if retry:
                 self.retries += 1
                 self.designated = agent  # the risky agent tries again soon
+                # so do the joint encounter's planted agents
+                self.co_designated = [(c, p) for c, p in self.co_risky if p is not None and not c.crashed]
                 self.cooldown_until = now + self.RETRY_COOLDOWN_S
             else:
                 self.cooldown_until = now + self.config["encounter_cooldown_s"]
             self.active = None
             self.risky = None
+            self.co_risky = []
             env.risky_vehicle = None
+
+    def _track_co_agents(self) -> None:
+        """A joint encounter's further agents this frame: their approach to the ego, the ego's crash,
+        and the closest two risky agents came (a contact between adversaries)."""
+        ego = self.env.vehicle
+        for (car, _), event in zip(self.co_risky, self.active.co_agents, strict=True):
+            d = float(np.linalg.norm(car.position - ego.position))
+            event.min_distance_m = min(event.min_distance_m, d)
+            if d < 12.0:
+                event.min_gap_m = min(event.min_gap_m, self._gap(car))
+            if ego.crashed and ego.crashed_with == car.vehicle_id:
+                event.ego_crashed_into = True
+        gap = self._adversary_gap()
+        self.active.min_adversary_gap_m = min(self.active.min_adversary_gap_m, gap)
+        self.active.adversaries_touched |= gap <= 0.0
+        self._co_track.append(self._co_frame())
+
+    def _adversary_gap(self) -> float:
+        """The smallest footprint gap between two of the active encounter's risky agents [m]."""
+        cars = [self.risky, *(car for car, _ in self.co_risky)]
+        best = math.inf
+        for i, a in enumerate(cars):
+            for b in cars[i + 1 :]:
+                best = min(best, self._gap(a, b))
+        return best
+
+    _co_track: list[tuple[float, ...]]
+    """The active joint encounter's further agents per frame from its trigger: (x, y, heading) each."""
+
+    def _co_frame(self) -> tuple[float, ...]:
+        return tuple(value for car, _ in self.co_risky for value in (*car.position, car.heading))
 
     _track: list[tuple[float, ...]]
     """The active encounter's frames from its trigger: ego (x, y, heading, speed), agent (x, y,
@@ -445,6 +715,20 @@ class Adversary:
             rows[:, 6],
             fps,
         )
+        if self.active.co_agents:
+            co = np.array(self._co_track[:horizon], dtype=float)
+            co = np.vstack([co, np.repeat(co[-1:], horizon - len(co), axis=0)])
+            agents = [(rows[:, 4:6], rows[:, 6])] + [
+                (co[:, 3 * k : 3 * k + 2], co[:, 3 * k + 2]) for k in range(len(self.active.co_agents))
+            ]
+            self.active.jointly_avoidable = jointly_avoidable_by_braking(
+                rows[:, :2],
+                float(rows[0, 2]),
+                float(rows[0, 3]),
+                self.env.config["max_deceleration"],
+                agents,
+                fps,
+            )
 
     def finish(self) -> None:
         """The episode ended: measure an encounter still under way (see :meth:`_measure`)."""
@@ -453,8 +737,15 @@ class Adversary:
 
     def report(self) -> list[dict]:
         return [
-            asdict(e)
-            | {"min_distance_m": round(e.min_distance_m, 3) if math.isfinite(e.min_distance_m) else None}
-            | {"min_gap_m": round(e.min_gap_m, 3) if math.isfinite(e.min_gap_m) else None}
+            _rounded(asdict(e)) | {"co_agents": [_rounded(asdict(c)) for c in e.co_agents]}
             for e in self.events
         ]
+
+
+def _rounded(event: dict) -> dict:
+    """An event's distances to the millimetre (None where never measured)."""
+    out = dict(event)
+    for key in ("min_distance_m", "min_gap_m", "min_adversary_gap_m"):
+        if key in out and out[key] is not None:
+            out[key] = round(out[key], 3) if math.isfinite(out[key]) else None
+    return out

@@ -222,6 +222,28 @@ def plan_placement(
     return None
 
 
+def plan_co_placements(
+    network, route, rng: np.random.Generator, taken: Placement, count: int
+) -> list[Placement]:
+    """Places for ``count`` further risky agents of a joint encounter (``max_risky_agents`` > 1),
+    around the same ego start as ``taken`` (R1's place): each in a place of :data:`PLACEMENTS` not
+    yet taken, drawn by the weights, with the maneuver read off the table at the trigger. Fewer
+    where the scene has fewer places (a place that does not exist gives way to the next draw).
+
+    Distinct places are distinct slots around the ego: one ahead in its lane and one beside it (a
+    sudden brake and a cut-in into the gap the ego would swerve into), oncoming and behind, a crossing
+    car and an oncoming one."""
+    out: list[Placement] = []
+    kinds = [k for k in PLACEMENTS if k != taken.kind]
+    while kinds and len(out) < count:
+        weights = np.array([PLACEMENTS[k] for k in kinds])
+        kind = kinds.pop(int(rng.choice(len(kinds), p=weights / weights.sum())))
+        placement = _place(kind, network, route, rng)
+        if placement is not None:
+            out.append(placement)
+    return out
+
+
 def _place(kind: str, network, route, rng: np.random.Generator) -> Placement | None:
     start = route.lanes[0]
     lane = network.get_lane(start)

@@ -2,23 +2,26 @@
 
 The picture is the VLM's view (:func:`actors.bev.vlm_view_png`, paper colours) with the ego's
 future route (green), the risky agent's past trajectory (orange) and, in mode ``edit`` only,
-``T_base`` (cyan). Mode ``generate`` (the w/o-VLE ablation) must not show the VLM ``T_base``: the
-request still carries it (the editor falls back to it), but the picture does not draw it and the
-prompt does not quote it.
+``T_base`` (cyan); in a joint encounter each further risky agent (R2, R3, ...) is marked in its
+own colour (:data:`actors.bev.COLOR_CO_RISKY`) with its past and ``T_base`` drawn alike. Mode
+``generate`` (the w/o-VLE ablation) must not show the VLM ``T_base``: the request still carries it
+(the editor falls back to it), but the picture does not draw it and the prompt does not quote it.
 """
 
 from __future__ import annotations
 
 import base64
+from collections.abc import Sequence
 
 import numpy as np
 
 from actors.adversary.risky import RiskyChoice
 from actors.adversary.tbase import candidate_paths, lane_path, route_lanes, t_base
-from actors.bev import vlm_view_png
+from actors.bev import Box, vlm_view_png
 from actors.worldview import WorldView
 from proto.edit import (
     BevImage,
+    CoAgent,
     EditMode,
     EditRequest,
     PostprocessStages,
@@ -71,22 +74,9 @@ def agent_spec(vehicle) -> VehicleSpec:
     )
 
 
-def build_request(
-    env: WorldView,
-    choice: RiskyChoice,
-    *,
-    request_id: str,
-    actor_id: str = "local",
-    horizon: int = 40,
-    mode: EditMode = "edit",
-    postprocess: PostprocessStages | None = None,
-    seed: int = 0,
-) -> tuple[EditRequest, np.ndarray]:
-    """The request for an encounter, and ``T_base`` as an (N, 2) array."""
-    fps = float(env.config["simulation_frequency"])
+def _agent_scene(env: WorldView, agent, horizon: int, fps: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """A risky agent's past (T, 4), its ``T_base`` (N, 2) and the reach of its lanes [m]."""
     network = env.road.network
-    ego = env.vehicle
-    agent = env.others()[choice.vehicle_index]
     agent_past = env.past(agent)
     reach = max(agent.speed, 3.0) * horizon / fps + 20.0
     lanes = route_lanes(network, agent.lane_index, getattr(agent, "route", None))
@@ -101,8 +91,68 @@ def build_request(
         horizon,
         fps,
     )
+    return agent_past, base, reach
+
+
+def _lanes(env: WorldView, agent, reach: float) -> list[list[list[float]]]:
+    return [
+        p.round(3).tolist()
+        for p in candidate_paths(env.road.network, agent.lane_index, agent.position, reach)
+    ]
+
+
+def _box(v) -> Box:
+    return Box(v.position[0], v.position[1], v.heading, v.LENGTH, v.WIDTH)
+
+
+def build_request(
+    env: WorldView,
+    choice: RiskyChoice,
+    *,
+    request_id: str,
+    actor_id: str = "local",
+    horizon: int = 40,
+    mode: EditMode = "edit",
+    postprocess: PostprocessStages | None = None,
+    seed: int = 0,
+    co_choices: Sequence[RiskyChoice] = (),
+) -> tuple[EditRequest, np.ndarray]:
+    """The request for an encounter, and R1's ``T_base`` as an (N, 2) array.
+
+    ``co_choices``: a joint encounter's further risky agents, sent as co-agents ``R2``, ``R3``, ...
+    in this order; the picture marks each in its colour (:data:`actors.bev.COLOR_CO_RISKY`) with its
+    past and, in mode ``edit``, its ``T_base``, and none of them is listed in ``nearby``."""
+    fps = float(env.config["simulation_frequency"])
+    ego = env.vehicle
+    agent = env.others()[choice.vehicle_index]
+    agent_past, base, reach = _agent_scene(env, agent, horizon, fps)
     route_ahead = env.route.points_ahead(80)
     ego_box, others, risky_box = env.boxes(risky_vehicle=agent)
+    paths = [(agent_past[:, :2], COLOR_PAST)] + ([(base, COLOR_T_BASE)] if mode == "edit" else [])
+    co_vehicles = [env.others()[c.vehicle_index] for c in co_choices]
+    co_agents: list[CoAgent] = []
+    co_boxes: list[tuple[str, Box]] = []
+    if co_choices:
+        # env.boxes lists the cars but the risky one in env.others()'s order
+        cars = [v for v in env.others() if v is not agent]
+        others = [box for v, box in zip(cars, others, strict=True) if not any(v is c for c in co_vehicles)]
+    for k, (co_choice, vehicle) in enumerate(zip(co_choices, co_vehicles, strict=True)):
+        agent_id = f"R{k + 2}"
+        past, co_base, co_reach = _agent_scene(env, vehicle, horizon, fps)
+        paths += [(past[:, :2], COLOR_PAST)] + ([(co_base, COLOR_T_BASE)] if mode == "edit" else [])
+        co_boxes.append((agent_id, _box(vehicle)))
+        co_agents.append(
+            CoAgent(
+                agent_id=agent_id,
+                maneuver=co_choice.maneuver,
+                relative_mode=co_choice.relative_mode,
+                state=_state(vehicle),
+                past=_past(past, fps),
+                spec=agent_spec(vehicle),
+                candidate_lanes=_lanes(env, vehicle, co_reach),
+                t_base=Trajectory(fps=fps, x=co_base[:, 0].tolist(), y=co_base[:, 1].tolist()),
+            )
+        )
     raster = env.vlm_raster()
     png = vlm_view_png(
         raster,
@@ -110,14 +160,16 @@ def build_request(
         others,
         risky_box,
         route_ahead,
-        paths=[(agent_past[:, :2], COLOR_PAST)] + ([(base, COLOR_T_BASE)] if mode == "edit" else []),
+        paths=paths,
         half_extent_m=VLM_HALF_EXTENT,
+        co_risky=co_boxes,
     )
     side = round(2 * VLM_HALF_EXTENT / raster.scale)
+    risky_cars = [agent, *co_vehicles]
     nearby = [
         _state(v)
         for v in env.others()
-        if v is not agent and np.linalg.norm(v.position - ego.position) < NEARBY_RADIUS
+        if not any(v is r for r in risky_cars) and np.linalg.norm(v.position - ego.position) < NEARBY_RADIUS
     ]
     request = EditRequest(
         request_id=request_id,
@@ -146,11 +198,10 @@ def build_request(
         risky=_state(agent),
         risky_past=_past(agent_past, fps),
         risky_spec=agent_spec(agent),
-        candidate_lanes=[
-            p.round(3).tolist() for p in candidate_paths(network, agent.lane_index, agent.position, reach)
-        ],
+        candidate_lanes=_lanes(env, agent, reach),
         nearby=nearby,
         t_base=Trajectory(fps=fps, x=base[:, 0].tolist(), y=base[:, 1].tolist()),
         postprocess=postprocess or PostprocessStages(),
+        co_agents=co_agents,
     )
     return request, base

@@ -25,9 +25,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from actors.adversary.encounter import NO_ENTRY_REASON
 from actors.driver import RouteFollower
 from editor_service.backends import make_backend
-from proto.edit import EditRequest, EditResponse, Trajectory
+from proto.edit import CoAgentEdit, EditRequest, EditResponse, Trajectory
 from services.serial import LocalEditSource
 from tests.conftest import make_env
 
@@ -69,17 +70,21 @@ def states_sha(rows: np.ndarray) -> str:
 
 def run_episode(source, seed: int, **config) -> tuple[object, dict, dict[int, list[tuple[float, ...]]]]:
     """One challenging episode of town-a (20 s, the route follower) and every car's state per frame
-    (x, y, heading, speed, read before each frame's motion), by ``vehicle_id``."""
+    (x, y, heading, speed, read before each frame's motion), by ``vehicle_id``; ``world.scripted_frames``
+    counts the frames each car drove a script."""
     env = make_env(map="town-a", **({"duration": 20.0} | config))
     world = env.unwrapped
     world.edit_source = source
     spec = world.random_episode(np.random.default_rng(seed), kind="challenging")
     states: dict[int, list[tuple[float, ...]]] = {}
+    world.scripted_frames = scripted = {}  # vehicle_id -> frames it drove a script
 
     def record_frame() -> None:
         for v in world.road.vehicles:
             row = (float(v.position[0]), float(v.position[1]), float(v.heading), float(v.speed))
             states.setdefault(v.vehicle_id, []).append(row)
+            if getattr(v, "scripted", None) is not None:
+                scripted[v.vehicle_id] = scripted.get(v.vehicle_id, 0) + 1
 
     world.before_frame = record_frame
     env.reset(seed=seed, options={"episode": spec})
@@ -151,3 +156,152 @@ def test_the_k1_comparison_can_fail(local) -> None:
     expected = json.loads(FIXTURE.read_text())
     changed = record_k1_encounters(local, edit_horizon=45)
     assert changed != expected
+
+
+class JointAnswers:
+    """The in-process scripted editor; where its answer has no entry for a co-agent, the entry is
+    the same pipeline's answer to that agent's single-agent view (``EditRequest.agent_view``), so
+    that every agent has a ``T_final`` to replay; with ``drop_co_agents`` the answer has no co-agent
+    entries at all (an editor that answers R1 alone)."""
+
+    def __init__(self, local: LocalEditSource, drop_co_agents: bool = False) -> None:
+        self.local = local
+        self.drop_co_agents = drop_co_agents
+        self.requests: dict[str, EditRequest] = {}
+        self.responses: dict[str, EditResponse] = {}
+
+    def submit(self, request: EditRequest) -> Future[EditResponse]:
+        self.requests[request.request_id] = request
+        response = self.local.submit(request).result(timeout=60)
+        if self.drop_co_agents:
+            response = response.model_copy(update={"co_agents": []})
+        else:
+            have = {e.agent_id for e in response.co_agents}
+            entries = list(response.co_agents)
+            for co in request.co_agents:
+                if co.agent_id not in have:
+                    alone = self.local.submit(request.agent_view(co.agent_id)).result(timeout=60)
+                    entries.append(
+                        CoAgentEdit(
+                            agent_id=co.agent_id,
+                            status=alone.status,
+                            reason=alone.reason,
+                            maneuver=co.maneuver,
+                            t_edit=alone.t_edit,
+                            t_final=alone.t_final,
+                        )
+                    )
+            response = response.model_copy(update={"co_agents": entries})
+        self.responses[request.request_id] = response
+        future: Future[EditResponse] = Future()
+        future.set_result(response)
+        return future
+
+
+def _joint_episodes(local, drop_co_agents: bool = False, seeds=range(8)):
+    """Challenging town-a episodes with two risky agents; the ones whose encounter had both."""
+    for seed in seeds:
+        source = JointAnswers(local, drop_co_agents)
+        world, info, states = run_episode(source, seed, max_risky_agents=2)
+        for event in info["adversary_events"]:
+            if event["agents"] == 2:
+                yield seed, world, event, source, states
+                break
+
+
+def test_k2_plants_two_agents_triggers_them_together_and_replays_both_t_finals(local) -> None:
+    checked = 0
+    for _seed, world, event, source, states in _joint_episodes(local):
+        request = source.requests[event["request_id"]]
+        response = source.responses[event["request_id"]]
+        (co,) = event["co_agents"]
+        # one request for both, R1's own and R2 as its co-agent, in distinct places
+        assert [c.agent_id for c in request.co_agents] == ["R2"] == [co["agent_id"]]
+        assert co["risky_id"] != event["risky_id"]
+        assert event["planned_mode"] is not None and co["planned_mode"] is not None
+        assert event["joint_maneuver"] == f"{event['maneuver']}+{co['maneuver']}" == request.joint_maneuver
+        assert co["maneuver"] == request.co_agents[0].maneuver
+        assert all(v.x != request.risky.x for v in request.nearby)  # the agents are not "nearby"
+        # each agent replays its own T_final from the trigger frame on (until a crash stops it)
+        for vehicle_id, t_final in (
+            (event["risky_id"], response.t_final),
+            (co["risky_id"], response.co_agents[0].t_final),
+        ):
+            executed = executed_states(world, states, event, vehicle_id)[:20, :2]
+            np.testing.assert_allclose(executed, t_final.xy()[: len(executed)], atol=1e-6)
+        assert co["status"] == response.co_agents[0].status
+        assert co["min_gap_m"] <= co["min_distance_m"]
+        assert isinstance(event["adversaries_touched"], bool) and event["min_adversary_gap_m"] is not None
+        assert event["ego_crashed_into_any"] == (event["ego_crashed_into_risky"] or co["ego_crashed_into"])
+        checked += 1
+        if checked == 2:
+            break
+    assert checked == 2, "fewer than two episodes of eight planted and triggered two agents"
+
+
+def test_a_co_agent_without_an_answer_drives_itself_on(local) -> None:
+    _, world, event, source, states = next(_joint_episodes(local, drop_co_agents=True))
+    (co,) = event["co_agents"]
+    assert co["status"] == "fallback" and co["reason"] == NO_ENTRY_REASON
+    assert co["risky_id"] not in world.scripted_frames  # no script was given: it drove itself
+    assert world.scripted_frames[event["risky_id"]] > 0
+    response = source.responses[event["request_id"]]
+    executed = executed_states(world, states, event, event["risky_id"])[:10, :2]
+    np.testing.assert_allclose(executed, response.t_final.xy()[: len(executed)], atol=1e-6)
+
+
+def test_max_risky_agents_is_checked() -> None:
+    with pytest.raises(ValueError, match=r"max_risky_agents.*allowed: an integer from 1 to 4"):
+        make_env(map="town-a", max_risky_agents=0)
+
+
+def picture_colour_at(request: EditRequest, x: float, y: float) -> tuple[int, int, int]:
+    """The BGR colour of the request's picture at world point (x, y)."""
+    import base64
+
+    import cv2
+
+    png = np.frombuffer(base64.b64decode(request.bev.png_base64), np.uint8)
+    image = cv2.imdecode(png, cv2.IMREAD_COLOR)
+    bev = request.bev
+    col = round((x - bev.centre_x) / bev.scale_m_per_px + bev.width_px / 2)
+    row = round(-(y - bev.centre_y) / bev.scale_m_per_px + bev.height_px / 2)
+    return tuple(int(c) for c in image[row, col])
+
+
+def test_the_vlm_picture_marks_each_risky_agent_in_its_colour(local) -> None:
+    from actors.bev import COLOR_CO_RISKY, COLOR_RISKY
+
+    _, _, event, source, _ = next(_joint_episodes(local))
+    request = source.requests[event["request_id"]]
+    assert picture_colour_at(request, request.risky.x, request.risky.y) == COLOR_RISKY
+    (co,) = request.co_agents
+    assert picture_colour_at(request, co.state.x, co.state.y) == COLOR_CO_RISKY["R2"]
+
+
+def test_joint_avoidability_needs_every_agent_avoided() -> None:
+    from proto.threat_measure import avoidable_by_braking, jointly_avoidable_by_braking
+
+    fps, n = 15.0, 45
+    t = np.arange(n) / fps
+    ego_path = np.stack([8.0 * t, np.zeros(n)], axis=1)  # 8 m/s along +x; braking at 8 m/s^2 stops in 4 m
+    ahead = (np.stack([np.full(n, 20.0), np.zeros(n)], axis=1), np.zeros(n))  # stands 20 m ahead
+    near = (np.stack([np.full(n, 7.0), np.full(n, 0.0)], axis=1), np.zeros(n))  # stands 7 m ahead
+    assert avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, *ahead, fps)
+    assert jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [ahead], fps)
+    assert not avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, *near, fps)
+    assert not jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [ahead, near], fps)
+    assert jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [], fps)
+    with pytest.raises(ValueError, match="agent 1 has 3 frames"):
+        jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [ahead, (near[0][:3], near[1][:3])], fps)
+
+
+def test_vilta_multi_reaches_the_actors_envs() -> None:
+    from actors.config import ActorSettings
+    from actors.runner import env_overrides
+
+    overrides = env_overrides(ActorSettings(CONFIG="vilta-multi"))
+    assert overrides["max_risky_agents"] == 2
+    env = make_env(map="town-a", **overrides)
+    assert env.unwrapped.config["max_risky_agents"] == 2
+    env.close()
