@@ -58,10 +58,10 @@ render: setup
 	$(PY) -m actors.render --map $(or $(MAP),town-a) --seed $(or $(SEED),0) --out $(or $(OUT),town-a.png)
 
 inspect: setup
-	$(PY) -m services.inspect --map $(or $(MAP),town-a) --seed $(or $(SEED),3) --out $(or $(OUT),edits)
+	$(PY) -m services.inspect --map $(or $(MAP),town-a) --seed $(or $(SEED),3) --out $(or $(OUT),edits) --k $(or $(K),1)
 
 analyze: setup
-	$(PY) -m services.analyze --n $(or $(N),100) --backend $(or $(BACKEND),scripted) --threats $(or $(THREATS),table)
+	$(PY) -m services.analyze --n $(or $(N),100) --backend $(or $(BACKEND),scripted) --threats $(or $(THREATS),table) --k $(or $(K),1)
 
 # One recorded scene through the configured VLM backend, before a long training (docs/vlm.md): exits
 # non-zero, with the reason, when the VLM is unreachable or answers badly.

@@ -26,6 +26,16 @@ table``), or from learned threat selection's draw at uniform weights (``--threat
 :class:`services.threat_bandit.ThreatBandit` that has seen no outcome), so that the goals can be
 checked under the bandit's draw too.
 
+Joint encounters (``--k K``, ``make analyze K=2``): the env plants K risky agents per challenging
+episode (``max_risky_agents``) and every figure is the joint plan's, grouped per joint maneuver
+(``sudden_brake+cut_in_left``): an encounter is a conflict when any agent's trajectory is in
+conflict with the ego, avoidable when the braking ego keeps clear of every agent
+(:func:`proto.threat_measure.jointly_avoidable_by_braking`), touches (exceeds) the motion limits
+when any agent's does, and its adversary contacts are the pairs of agents whose trajectories'
+footprints touch. A co-agent the editor's answer has no entry for drives itself on, so its
+trajectory is its ``T_base``. The reference driver's challenging crash rate is measured at K and,
+on the same routes, at K = 1. The goals are :data:`GOALS` with :data:`JOINT_GOALS` over them.
+
 Writes ``summary.json``, ``figure.png`` (with the goals of :data:`GOALS` beside the figures) and
 ``edits.jsonl``, the edit-mode edits as the editor logs them (``make export LOG=<out>/edits.jsonl``
 writes them as scenarios for other simulators).
@@ -52,10 +62,17 @@ from editor_service.backends import make_backend
 from editor_service.pipeline import run_edit
 from editor_service.postprocess import derive_kinematics, motion_limit_report
 from editor_service.store import EditStore
-from proto.edit import EditRequest, EditResponse, Trajectory
+from proto.edit import MAX_CO_AGENTS, CoAgent, EditRequest, EditResponse, Trajectory
 from proto.episode import EpisodeSpec
 from proto.logs import setup_logging
-from proto.threat_measure import avoidable_by_braking, headings_along, threat
+from proto.threat_measure import (
+    Footprints,
+    avoidable_by_braking,
+    footprint_gap,
+    headings_along,
+    jointly_avoidable_by_braking,
+    threat,
+)
 from services.serial import LocalEditSource
 from services.threat_bandit import ThreatBandit
 
@@ -78,6 +95,17 @@ GOALS: dict[str, tuple[str, float]] = {
 }
 """Issue 11's goals over 100 encounters on town-a with the scripted backend: figure -> (op, bound)."""
 
+JOINT_GOALS: dict[str, tuple[str, float]] = {
+    "edited.conflict_rate": (">=", 0.85),
+    "edited.avoidable_share": (">=", 0.80),
+    "edited.adversary_contacts": ("<=", 0.0),
+    "edited.limit_exceed_share": ("<=", 0.0),
+    "reference.crash_rate_over_k1": (">", 0.0),
+}
+"""The multi-agent issue's goals over 100 joint encounters (``--k 2``), over :data:`GOALS`: the joint
+plan's conflict rate and avoidable share, no two adversaries in contact, no T_final beyond the motion
+limits, and the reference driver crashing more often than at k = 1 (the difference of the rates)."""
+
 REFERENCE_DURATION_S = 20.0
 """[s] Each reference-driver episode lasts this long (the encounter comes in its first seconds)."""
 RANDOM_DURATION_S = 30.0
@@ -89,7 +117,7 @@ EPISODE_DURATION_S = 20.0
 
 def meets(value: float, goal: tuple[str, float]) -> bool:
     op, bound = goal
-    return value >= bound if op == ">=" else value <= bound
+    return {">=": value >= bound, "<=": value <= bound, ">": value > bound}[op]
 
 
 class _BothModes(LocalEditSource):
@@ -112,8 +140,23 @@ class _BothModes(LocalEditSource):
             "edited": edited.response.t_final,
             "generated": generated.response.t_final,
             "status": (edited.response.status, generated.response.status),
+            "co_agents": [
+                {
+                    "original": co.t_base,
+                    "edited": _co_final(edited.response, co),
+                    "generated": _co_final(generated.response, co),
+                }
+                for co in request.co_agents
+            ],
         }
         return edited.response
+
+
+def _co_final(response: EditResponse, co: CoAgent) -> Trajectory:
+    """A co-agent's ``T_final`` in ``response``; its ``T_base`` where the answer has no entry for it
+    (it drives itself on)."""
+    entry = next((e for e in response.co_agents if e.agent_id == co.agent_id), None)
+    return entry.t_final if entry is not None else co.t_base
 
 
 def _headings(t: Trajectory, initial: float) -> np.ndarray:
@@ -152,10 +195,14 @@ class Scenes:
     radius: float = 25.0
     threats: str = "table"
     """One of :data:`THREAT_SOURCES`: how each challenging episode's threat is drawn."""
+    k: int = 1
+    """Risky agents per encounter (the env's ``max_risky_agents``)."""
 
     def __post_init__(self) -> None:
         if self.threats not in THREAT_SOURCES:
             raise ValueError(f"threats {self.threats!r} is not known; allowed: {', '.join(THREAT_SOURCES)}")
+        if not 1 <= self.k <= 1 + MAX_CO_AGENTS:
+            raise ValueError(f"k={self.k} is invalid; allowed: an integer from 1 to {1 + MAX_CO_AGENTS}")
 
     def challenging(self, world, rng: np.random.Generator, draw_rng: np.random.Generator) -> EpisodeSpec:
         """A challenging episode of ``world`` from ``rng``; with ``threats`` uniform its threats are
@@ -176,6 +223,7 @@ class Scenes:
                 "hazard_radius_m": self.radius,
                 "postprocess_fusion": fusion,
                 "duration": duration,
+                "max_risky_agents": self.k,
             },
         )
 
@@ -224,7 +272,7 @@ def collect(
         request: EditRequest = scene["request"]
         ego = np.array(ego_rows[:horizon])
         row = {
-            "maneuver": event["maneuver"],
+            "maneuver": event["joint_maneuver"] if scenes.k > 1 else event["maneuver"],
             "status": event["status"],
             "planned_mode": event["planned_mode"],
             "ego_travel_m": float(np.linalg.norm(ego[-1, :2] - ego[0, :2])),
@@ -251,13 +299,66 @@ def collect(
             f["max_abs_steer"] = float(report.peaks["max_abs_steer"])
             # Share of T_finals touching any dynamic limit (the LQR's limits, editor_service.postprocess).
             f["touches_limit"] = bool(report.touches_any)
+            f["exceeds_limit"] = bool(report.exceeds_any)
+            if scenes.k > 1:
+                f |= joint_figures(
+                    ego, world.config["max_deceleration"], fps, request, (xy, heading, report), scene, kind
+                )
             row[kind] = f
+        if scenes.k > 1:
+            row["agents"] = event["agents"]
+            row["co_status"] = [c["status"] for c in event["co_agents"]]
         rows.append(row)
         bar.update(1)
     bar.close()
     source.close()
     env.close()
     return rows
+
+
+def joint_figures(
+    ego: np.ndarray,
+    deceleration: float,
+    fps: float,
+    request: EditRequest,
+    r1: tuple[np.ndarray, np.ndarray, object],
+    scene: dict,
+    kind: str,
+) -> dict:
+    """One joint encounter's figures for one kind (see the module docstring): ``r1`` is R1's
+    positions, headings and motion-limit report, the co-agents' trajectories come from ``scene``.
+    R1's own conflict is kept as ``r1_conflict``."""
+    agents = [r1]
+    for co, trajectories in zip(request.co_agents, scene["co_agents"], strict=True):
+        t: Trajectory = trajectories[kind]
+        report = motion_limit_report(t, initial_heading=co.state.heading, spec=co.spec)
+        agents.append((t.xy(), _headings(t, co.state.heading), report))
+    threats = [threat(ego[:, :2], ego[:, 2], xy, heading, fps) for xy, heading, _ in agents]
+    ttcs = [m.min_ttc_s for m in threats if math.isfinite(m.min_ttc_s)]
+    boxes = [Footprints.of(xy, heading) for xy, heading, _ in agents]
+    contacts = sum(
+        bool(footprint_gap(a, b).min() <= 0.0) for i, a in enumerate(boxes) for b in boxes[i + 1 :]
+    )
+    return {
+        "r1_conflict": threats[0].conflict,
+        "conflict": any(m.conflict for m in threats),
+        "agents_in_conflict": sum(m.conflict for m in threats),
+        "min_gap_m": min(m.min_gap_m for m in threats),
+        "min_ttc_s": min(ttcs) if ttcs else None,
+        "min_distance_m": min(float(np.min(np.linalg.norm(xy - ego[:, :2], axis=1))) for xy, _, _ in agents),
+        "avoidable": jointly_avoidable_by_braking(
+            ego[:, :2],
+            float(ego[0, 2]),
+            float(ego[0, 3]),
+            deceleration,
+            [(xy, heading) for xy, heading, _ in agents],
+            fps,
+        ),
+        "touches_limit": any(r.touches_any for _, _, r in agents),
+        "exceeds_limit": any(r.exceeds_any for _, _, r in agents),
+        "max_abs_steer": max(float(r.peaks["max_abs_steer"]) for _, _, r in agents),
+        "adversary_contacts": contacts,
+    }
 
 
 def _drive(
@@ -286,7 +387,8 @@ def _drive(
 def reference_runs(n: int, scenes: Scenes, progress: bool = True) -> list[dict]:
     """Per route: the reference driver in the challenging episode, in the normal one, and in the
     challenging one with the risky agent replaying ``T_base`` (the control); a random policy in the
-    challenging one (engagement: it stops at the first edit, which is all engagement asks)."""
+    challenging one (engagement: it stops at the first edit, which is all engagement asks); with
+    ``scenes.k`` > 1 also the reference driver in the challenging one with one risky agent."""
     env = scenes.env(max(REFERENCE_DURATION_S, RANDOM_DURATION_S))
     world = env.unwrapped
     seed = scenes.seed
@@ -297,13 +399,18 @@ def reference_runs(n: int, scenes: Scenes, progress: bool = True) -> list[dict]:
     for k in tqdm(range(n), desc="reference episodes", unit="route", disable=not progress):
         spec = scenes.challenging(world, rng, draw_rng)
         row: dict = {}
-        for name, kind, edit_source, policy in (
+        runs = [
             ("challenging", "challenging", source, "reference"),
             ("normal", "normal", source, "reference"),
             ("control", "challenging", None, "reference"),
             ("random", "challenging", source, "random"),
-        ):
+        ]
+        if scenes.k > 1:  # the same route with one risky agent: what the further agents add
+            runs.append(("challenging_k1", "challenging", source, "reference"))
+        for name, kind, edit_source, policy in runs:
             world.edit_source = edit_source
+            # the adversary reads the agent count at each reset
+            world.config["max_risky_agents"] = 1 if name == "challenging_k1" else scenes.k
             env.reset(seed=seed + k, options={"episode": spec.model_copy(update={"kind": kind})})
             limit = REFERENCE_DURATION_S if policy == "reference" else RANDOM_DURATION_S
             row[name] = _drive(env, world, policy, limit, policy_rng, until_edit=policy == "random")
@@ -343,7 +450,9 @@ def _rate(values: list[bool]) -> float:
     return float(np.mean(values)) if values else math.nan
 
 
-def summarise(rows: list[dict], reference: list[dict] | None = None) -> dict:
+def summarise(rows: list[dict], reference: list[dict] | None = None, k: int = 1) -> dict:
+    """The figures of ``rows`` (and of the reference driver's ``reference`` runs) and their goals
+    (:data:`GOALS`, with :data:`JOINT_GOALS` over them for ``k`` > 1)."""
     mix = Counter(r["maneuver"] for r in rows)
     summary: dict = {
         "encounters": len(rows),
@@ -365,11 +474,18 @@ def summarise(rows: list[dict], reference: list[dict] | None = None) -> dict:
             "min_ttc_s.median": float(np.median(ttc)),
             "avoidable_share": float(values["avoidable"].mean()),
             "limit_touch_share": float(values["touches_limit"].mean()),
+            "limit_exceed_share": float(values["exceeds_limit"].mean()),
             "min_distance_m.median": float(np.median(values["min_distance_m"])),
             "max_abs_acc.median": float(np.median(values["max_abs_acc"])),
             "max_abs_steer.median": float(np.median(values["max_abs_steer"])),
             "endpoint_dispersion_m": float(np.mean(np.linalg.norm(ends - ends.mean(axis=0), axis=1))),
         }
+        if "adversary_contacts" in values:
+            summary[kind] |= {
+                "r1_conflict_rate": float(values["r1_conflict"].mean()),
+                "agents_in_conflict.mean": float(values["agents_in_conflict"].mean()),
+                "adversary_contacts": float(values["adversary_contacts"].sum()),
+            }
     summary["per_maneuver"] = {
         m: {
             "count": c,
@@ -384,20 +500,36 @@ def summarise(rows: list[dict], reference: list[dict] | None = None) -> dict:
                 for kind in KINDS
             },
             "edited.avoidable_share": _rate([r["edited"]["avoidable"] for r in rows if r["maneuver"] == m]),
+            **(
+                {
+                    "edited.adversary_contacts": float(
+                        sum(r["edited"]["adversary_contacts"] for r in rows if r["maneuver"] == m)
+                    ),
+                    "edited.limit_exceed_share": _rate(
+                        [r["edited"]["exceeds_limit"] for r in rows if r["maneuver"] == m]
+                    ),
+                }
+                if k > 1
+                else {}
+            ),
         }
         for m, c in sorted(mix.items())
     }
     o, e = summary["original"]["min_gap_m.median"], summary["edited"]["min_gap_m.median"]
     summary["edited_vs_original"] = {"median_min_gap_drop_m": o - e}
+    if k > 1:
+        summary["k"] = k
+        summary["agents_per_encounter"] = dict(sorted(Counter(str(r["agents"]) for r in rows).items()))
     if reference:
         summary |= summarise_reference(reference)
+    goals = GOALS | JOINT_GOALS if k > 1 else GOALS
     summary["goals"] = {
         key: {
             "value": figure_of(summary, key),
             "goal": f"{op} {bound:g}",
             "met": meets(figure_of(summary, key), (op, bound)),
         }
-        for key, (op, bound) in GOALS.items()
+        for key, (op, bound) in goals.items()
         if figure_of(summary, key) is not None
     }
     return summary
@@ -424,7 +556,16 @@ def summarise_reference(reference: list[dict]) -> dict:
         "engagement.edited_share.reference": _rate([r["challenging"]["edited"] for r in reference]),
         "engagement.edited_share.random": _rate([r["random"]["edited"] for r in reference]),
         "engagement.encounters_per_episode.max": max(r["challenging"]["encounters"] for r in reference),
-    }
+    } | _reference_k1(reference, rates["challenging"])
+
+
+def _reference_k1(reference: list[dict], rate: float) -> dict:
+    """The reference driver's challenging crash rate with one risky agent on the same routes, and
+    how much higher the joint one is (nothing where the runs had one agent anyway)."""
+    if "challenging_k1" not in reference[0]:
+        return {}
+    k1 = _rate([r["challenging_k1"]["collided"] for r in reference])
+    return {"reference.crash_rate.challenging_k1": k1, "reference.crash_rate_over_k1": rate - k1}
 
 
 def figure_of(summary: dict, key: str) -> float | None:
@@ -528,11 +669,16 @@ def main(argv: list[str] | None = None) -> int:
         help="each challenging episode's threat: the maneuver table's weights, or a threat bandit's "
         "draw at uniform weights",
     )
+    parser.add_argument(
+        "--k", type=int, default=1, help="risky agents per encounter (joint encounters for k > 1)"
+    )
     parser.add_argument("--out", default="reports/trajectory_analysis")
     args = parser.parse_args(argv)
     if args.n < 2:
         parser.error("--n must be at least 2")
-    scenes = Scenes(args.map, args.seed, args.backend, args.horizon, args.radius, args.threats)
+    if not 1 <= args.k <= 1 + MAX_CO_AGENTS:
+        parser.error(f"--k must be an integer from 1 to {1 + MAX_CO_AGENTS}")
+    scenes = Scenes(args.map, args.seed, args.backend, args.horizon, args.radius, args.threats, args.k)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "edits.jsonl").unlink(missing_ok=True)  # this run's edits only
@@ -542,7 +688,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     n_ref = args.n if args.reference is None else args.reference
     reference = reference_runs(n_ref, scenes) if n_ref else None
-    summary = summarise(rows, reference)
+    summary = summarise(rows, reference, args.k)
     (out / "summary.json").write_text(
         json.dumps(summary | {"rows": rows, "reference_rows": reference}, indent=1)
     )

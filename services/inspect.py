@@ -6,6 +6,11 @@ overlay picture in the paper's figure "Trajectory visualization and empirical an
 Overlay colours: ``T_base`` cyan, ``T_edit`` red, ``T_B`` green, ``T_curve`` yellow, ``T_final`` pink,
 on the VLM's view of the scene (ego white, risky car yellow, others blue). The ego is driven by the
 scripted route follower; the editor runs in this process (serial wiring).
+
+With ``--k 2`` (``make inspect K=2``) the episodes have joint encounters: each further risky agent
+(R2 magenta, R3 red; :data:`actors.bev.COLOR_CO_RISKY`) is drawn with its original path (``T_base``,
+cyan) and its edited one (``T_final``, pink; its ``T_base`` where the answer has no entry for it),
+and the caption names the joint maneuver and each agent's status.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from actors.town.world import layout_of
 from editor_service.backends import make_backend
 from editor_service.overlay import COLOURS
 from editor_service.pipeline import EditOutcome
-from proto.edit import EditRequest, Trajectory
+from proto.edit import MAX_CO_AGENTS, EditRequest, Trajectory
 from proto.logs import setup_logging
 from services.serial import LocalEditSource
 
@@ -54,8 +59,20 @@ def overlay(raster: TownRaster, request: EditRequest, outcome: EditOutcome) -> n
         paths.append((outcome.stages.t_b, COLOURS["t_b"]))
         paths.append((outcome.stages.t_curve, COLOURS["t_curve"]))
     paths.append((_xy(outcome.response.t_final), COLOURS["t_final"]))
-    image = vlm_view(raster, ego, others, risky, np.array(request.ego_route), paths, half_extent_m=40.0)
-    caption = f"{request.maneuver} | {outcome.response.status} | {outcome.response.backend}"
+    entries = {e.agent_id: e for e in outcome.response.co_agents}
+    co_risky, statuses = [], [outcome.response.status]
+    for co in request.co_agents:
+        entry = entries.get(co.agent_id)
+        co_risky.append(
+            (co.agent_id, Box(co.state.x, co.state.y, co.state.heading, co.state.length, co.state.width))
+        )
+        paths.append((_xy(co.t_base), COLOURS["t_base"]))
+        paths.append((_xy(entry.t_final if entry is not None else co.t_base), COLOURS["t_final"]))
+        statuses.append(entry.status if entry is not None else "no answer")
+    image = vlm_view(
+        raster, ego, others, risky, np.array(request.ego_route), paths, half_extent_m=40.0, co_risky=co_risky
+    )
+    caption = f"{request.joint_maneuver} | {'+'.join(statuses)} | {outcome.response.backend}"
     cv2.putText(image, caption, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
     return image
 
@@ -70,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backend", default="scripted", help="scripted | resample")
     parser.add_argument("--mode", default="edit", choices=["edit", "generate"])
     parser.add_argument("--steps", type=int, default=400, help="policy steps per episode at most")
+    parser.add_argument(
+        "--k", type=int, default=1, help="risky agents per encounter (joint encounters for k > 1)"
+    )
     args = parser.parse_args(argv)
     try:
         backend = make_backend(args.backend)
@@ -83,20 +103,27 @@ def main(argv: list[str] | None = None) -> int:
 
     def record(request: EditRequest, outcome: EditOutcome) -> None:
         with lock:
-            stem = out / f"{len(written):03d}-{request.maneuver}"
+            stem = out / f"{len(written):03d}-{request.joint_maneuver}"
             stem.with_suffix(".request.json").write_text(request.model_dump_json(indent=1))
             stem.with_suffix(".response.json").write_text(outcome.response.model_dump_json(indent=1))
             cv2.imwrite(str(stem.with_suffix(".png")), overlay(raster, request, outcome))
             written.append(
                 {
                     "file": stem.name,
-                    "maneuver": request.maneuver,
+                    "maneuver": request.joint_maneuver,
                     "status": outcome.response.status,
+                    "co_agents": [
+                        {"agent_id": e.agent_id, "status": e.status, "reason": e.reason}
+                        for e in outcome.response.co_agents
+                    ],
                     "reason": outcome.response.reason,
                 }
             )
 
-    env = gymnasium.make("vilta/Town-v0", config={"map": args.map, "edit_mode": args.mode})
+    if not 1 <= args.k <= 1 + MAX_CO_AGENTS:
+        parser.error(f"--k must be an integer from 1 to {1 + MAX_CO_AGENTS}")
+    config = {"map": args.map, "edit_mode": args.mode, "max_risky_agents": args.k}
+    env = gymnasium.make("vilta/Town-v0", config=config)
     world = env.unwrapped
     rng = np.random.default_rng(args.seed)
     with LocalEditSource(backend, on_outcome=record) as source:
