@@ -18,7 +18,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 
-from proto.edit import EditRequest
+from proto.edit import PRIMARY_AGENT_ID, EditRequest
 
 
 class AnswerError(ValueError):
@@ -242,3 +242,44 @@ def validate_co_agents(answer: VlmAnswer, request: EditRequest) -> dict[str, np.
             except AnswerError as err:
                 results[agent_id] = AnswerError(f"{agent_id}: {err}")
     return results
+
+
+def answer_problems(answer: VlmAnswer, request: EditRequest) -> dict[str, str]:
+    """Per agent id (``R1`` first) whose trajectory in ``answer`` is unusable, why; empty: all usable."""
+    problems: dict[str, str] = {}
+    try:
+        validate_answer(answer, request)
+    except AnswerError as err:
+        problems[PRIMARY_AGENT_ID] = f"{PRIMARY_AGENT_ID}: {err}" if request.co_agents else str(err)
+    for agent_id, result in validate_co_agents(answer, request).items():
+        if isinstance(result, AnswerError):
+            problems[agent_id] = str(result)
+    return problems
+
+
+def merge_answers(
+    first: VlmAnswer | None, second: VlmAnswer | None, request: EditRequest
+) -> VlmAnswer | None:
+    """One answer from an answer and its repair: each agent's trajectory from ``second`` where it is
+    usable there, else from ``first`` where it is usable there, else ``second``'s (or ``first``'s)
+    unusable one, so that the pipeline falls that agent back with its reason. The analysis and risk
+    fields are the latest answer's. ``None`` when no agent has a usable trajectory in either."""
+    answers = [a for a in (second, first) if a is not None]
+    if not answers:
+        return None
+    judged = [(a, answer_problems(a, request)) for a in answers]
+    base = answers[0]
+    if not judged[0][1]:
+        return base
+
+    def usable(agent_id: str) -> VlmAnswer | None:
+        return next((a for a, problems in judged if agent_id not in problems), None)
+
+    if all(usable(agent_id) is None for agent_id in request.agent_ids):
+        return None
+    waypoints = (usable(PRIMARY_AGENT_ID) or base).waypoints
+    entries: list[CoAgentAnswer] = []
+    for agent_id in request.agent_ids[1:]:
+        source = usable(agent_id) or base
+        entries += [e for e in source.co_agents if e.agent_id == agent_id][:1]
+    return base.model_copy(update={"waypoints": waypoints, "co_agents": entries})

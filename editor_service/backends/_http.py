@@ -7,10 +7,17 @@ with exponential backoff and full jitter, or after the server's own delay when i
 the status and the server's message. No message or log ever contains the API key.
 
 The edit loop (:meth:`HttpVlmBackend.edit`): prompt -> model -> :func:`parse_answer` ->
-:func:`validate_answer`; on a bad answer ONE repair call follows with :func:`repair_prompt` appended.
+:func:`answer_problems` (:func:`validate_answer` per agent); on a bad answer ONE repair call follows
+with :func:`repair_prompt` appended.
 A reply that is no answer at all (cut off at the token limit, blocked, refused) is a
 :class:`BackendError` naming the reason, with no repair call (it would be cut off or blocked again);
 its tokens are billed, so they are recorded like those of an answer (:meth:`HttpVlmBackend.usage_for`).
+
+A joint encounter (``request.co_agents``) asks for the joint schema and repairs per agent: the repair
+call names every agent whose trajectory is unusable, and the answer returned takes each agent's
+usable trajectory from the repair, else from the first answer (:func:`merge_answers`); an agent
+usable in neither is left for the pipeline to fall back alone. Only an exchange in which no agent has
+a usable trajectory is a :class:`BackendError`.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from typing import TYPE_CHECKING, Any, Literal, Self, TypedDict
 
 import httpx
 
-from editor_service.answer import AnswerError, VlmAnswer, validate_answer
+from editor_service.answer import AnswerError, VlmAnswer, answer_problems, merge_answers
 from editor_service.backends.registry import BackendError
 from editor_service.parse import parse_answer
 from editor_service.prompt import build_prompt, repair_prompt
@@ -344,32 +351,40 @@ class HttpVlmBackend(ABC):
         return self._usage_by_request.pop(request_id, None)
 
     async def edit(self, request: EditRequest) -> VlmAnswer:
+        """Prompt -> model -> parse and validate; one repair call on a bad answer (the module docstring)."""
         prompt = build_prompt(request)
         try:
             text, usage = await self._call(request, prompt)
         except BackendError as err:
             self._record(request, err.usage)
             raise
-        try:
-            answer = parse_answer(text)
-            validate_answer(answer, request)
+        first, first_error = _judged(text, request)
+        if first is not None and not first_error:
             self._record(request, usage)
-            return answer
-        except AnswerError as err:
-            first_error = str(err)
+            return first
         log.info("answer for %s rejected (%s); asking for a repair", request.request_id, first_error)
         try:
             text2, usage2 = await self._call(request, prompt + "\n\n" + repair_prompt(text, first_error))
         except BackendError as err:
             self._record(request, add_usage(usage, err.usage))
-            raise
-        usage = add_usage(usage, usage2)
-        self._record(request, usage)
-        try:
-            answer = parse_answer(text2)
-            validate_answer(answer, request)
-        except AnswerError as err:
+            kept = merge_answers(first, None, request)  # a joint answer's usable agents survive
+            if kept is None:
+                raise
+            return kept
+        self._record(request, add_usage(usage, usage2))
+        second, second_error = _judged(text2, request)
+        merged = merge_answers(first, second, request)
+        if merged is None:
             raise BackendError(
-                f"invalid answer after one repair attempt: {err} (first answer: {first_error})"
-            ) from None
-        return answer
+                f"invalid answer after one repair attempt: {second_error} (first answer: {first_error})"
+            )
+        return merged
+
+
+def _judged(text: str, request: EditRequest) -> tuple[VlmAnswer | None, str]:
+    """The answer in ``text`` (``None``: none could be read) and what is wrong with it ('' if nothing)."""
+    try:
+        answer = parse_answer(text)
+    except AnswerError as err:
+        return None, str(err)
+    return answer, "; ".join(answer_problems(answer, request).values())

@@ -4,7 +4,9 @@ The BEV PNG goes first as ``inline_data``, then the prompt text. The answer is c
 ``responseMimeType: application/json`` and a ``responseSchema`` derived from
 :func:`answer_json_schema` (the OpenAPI subset Gemini accepts: upper-case types, no
 ``additionalProperties``/``title``/``$schema``, ``propertyOrdering`` to keep analysis before
-waypoints). The key travels only in the ``x-goog-api-key`` header.
+waypoints; nested objects and arrays converted alike, so a joint encounter's ``co_agents`` array
+of ``{agent_id: enum, waypoints}`` objects goes as it is). The key travels only in the
+``x-goog-api-key`` header.
 
 **Thinking**, per model family (Google's thinking guide), never both fields at once:
 
@@ -190,7 +192,7 @@ class GeminiBackend(HttpVlmBackend):
         """The exact JSON body sent for ``request`` with ``prompt``."""
         config: dict[str, Any] = {
             "responseMimeType": "application/json",
-            "responseSchema": gemini_schema(answer_json_schema(request.horizon)),
+            "responseSchema": gemini_schema(answer_json_schema(request.horizon, request.agent_ids[1:])),
         }
         if self.temperature is not None:
             config["temperature"] = self.temperature

@@ -1,8 +1,9 @@
 """``openai``: any OpenAI-compatible chat server (vLLM, Ollama, LM Studio, OpenAI) via ``/chat/completions``.
 
 The BEV PNG goes as a ``data:`` URL ``image_url`` content part, then the prompt text; the answer is
-constrained with ``response_format`` ``json_schema`` (strict) from :func:`answer_json_schema`. The
-key, when set, travels only in the ``Authorization: Bearer`` header.
+constrained with ``response_format`` ``json_schema`` (strict) from :func:`answer_json_schema` (with
+a ``co_agents`` array for a joint encounter). The key, when set, travels only in the
+``Authorization: Bearer`` header.
 
 **Temperature**: 0.2 by default (Ollama's OpenAI endpoint otherwise uses 1.0). OpenAI's reasoning
 models (the o-series, the gpt-5 family but ``gpt-5-chat``) reject any value but 1, so it is left out
@@ -121,7 +122,7 @@ class OpenAIBackend(HttpVlmBackend):
                 "type": "json_schema",
                 "json_schema": {
                     "name": "vilta_edit",
-                    "schema": answer_json_schema(request.horizon),
+                    "schema": answer_json_schema(request.horizon, request.agent_ids[1:]),
                     "strict": True,
                 },
             },

@@ -17,6 +17,8 @@ from editor_service.answer import (
     CoAgentAnswer,
     VlmAnswer,
     answer_json_schema,
+    answer_problems,
+    merge_answers,
     validate_co_agents,
 )
 from editor_service.backends import BackendError
@@ -556,3 +558,23 @@ def test_the_joint_prompt_in_generate_mode_shows_no_base() -> None:
     prompt = build_prompt(request)
     assert "WRITE future trajectories for the 2 risky agents (R1, R2) together" in prompt
     assert "T_base of" not in prompt and "[0.4, 0.0], [0.8, 0.0]" not in prompt
+
+
+def test_merging_an_answer_and_its_repair_keeps_each_agents_usable_trajectory() -> None:
+    request = joint_request()
+    good_r2 = [{"agent_id": "R2", "waypoints": KEEP_LANE}]
+    bad_r2 = [{"agent_id": "R2", "waypoints": straight(N, 9.0)}]
+    first = answer(straight(N - 1), good_r2)  # R1 short, R2 fine
+    second = answer(BRAKE, bad_r2)  # R1 fine, R2 absurd
+    assert set(answer_problems(first, request)) == {"R1"} and set(answer_problems(second, request)) == {"R2"}
+    merged = merge_answers(first, second, request)
+    assert merged is not None and answer_problems(merged, request) == {}
+    assert merged.waypoints == BRAKE and merged.co_agents == [
+        CoAgentAnswer(agent_id="R2", waypoints=KEEP_LANE)
+    ]
+    assert merge_answers(second, None, request) == second  # only R2 unusable: the pipeline falls it back
+    assert merge_answers(answer(straight(N - 1), bad_r2), None, request) is None
+    assert merge_answers(None, None, request) is None
+    assert answer_problems(answer(straight(N - 1)), make_request("same_ahead")) == {
+        "R1": "expected 40 waypoints (the horizon), got 39"  # a single-agent problem reads as before
+    }

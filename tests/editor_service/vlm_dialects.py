@@ -52,18 +52,27 @@ def has_image(body: dict[str, Any]) -> bool:
 
 
 def schema_answer(schema: dict[str, Any]) -> str:
-    """A JSON object that fits the editor's answer schema: the agent brakes to a stop ahead of itself."""
+    """A JSON object that fits the editor's answer schema: the agent brakes to a stop ahead of itself;
+    where the schema asks for ``co_agents`` (a joint encounter), each co-agent named in its ``agent_id``
+    enum keeps going at a steady 6 m/s (0.4 m per frame at 15 fps) with its own waypoint count."""
     n = schema["properties"]["waypoints"]["minItems"]
     waypoints = [[round(0.35 * i - 0.004 * i * i, 3), 0.0] for i in range(n)]
-    return json.dumps(
-        {
-            "risk_level": "High",
-            "risk_category": "sudden_brake",
-            "is_intersection": False,
-            "analysis": "The car ahead brakes hard in the ego's lane.",
-            "waypoints": waypoints,
-        }
-    )
+    answer: dict[str, Any] = {
+        "risk_level": "High",
+        "risk_category": "sudden_brake",
+        "is_intersection": False,
+        "analysis": "The car ahead brakes hard in the ego's lane.",
+        "waypoints": waypoints,
+    }
+    co_agents = schema["properties"].get("co_agents")
+    if co_agents is not None:
+        item = co_agents["items"]["properties"]
+        count = item["waypoints"]["minItems"]
+        answer["co_agents"] = [
+            {"agent_id": agent_id, "waypoints": [[round(0.4 * i, 3), 0.0] for i in range(count)]}
+            for agent_id in item["agent_id"]["enum"][: co_agents["minItems"]]
+        ]
+    return json.dumps(answer)
 
 
 def _usage(body: dict[str, Any], answer: str) -> dict[str, int]:
