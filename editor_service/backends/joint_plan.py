@@ -28,6 +28,7 @@ from editor_service.answer import AnswerError, CoAgentAnswer, VlmAnswer, validat
 from editor_service.backends.registry import BackendError
 from editor_service.geometry import EGO_BRAKE_DECEL, ego_prediction, stable_hash
 from editor_service.joint import traffic_footprints
+from editor_service.pipeline import fallback_final
 from editor_service.postprocess import postprocess, steering_now
 from proto.edit import PRIMARY_AGENT_ID, EditRequest
 from proto.threat_measure import (
@@ -74,13 +75,14 @@ def executed(view: EditRequest, world_xy: np.ndarray) -> Footprints:
 
 
 def driven(view: EditRequest, answer: VlmAnswer) -> Footprints:
-    """The path of an agent's answer as the editor drives it; where that fails, its ``T_base`` (the
-    editor's fallback drives that)."""
+    """The path of an agent's answer as the editor drives it; where that fails, the editor's
+    fallback (:func:`~editor_service.pipeline.fallback_final`: ``T_base`` driven by the LQR)."""
     try:
         return executed(view, validate_answer(answer, view))
     except ValueError:
-        xy = view.t_base.xy()
-        heading = headings_along(xy, view.risky.heading, view.fps)
+        t = fallback_final(view)
+        xy = t.xy()
+        heading = t.heading if t.heading is not None else headings_along(xy, view.risky.heading, view.fps)
         return Footprints.of(xy, heading, view.risky.length, view.risky.width)
 
 
