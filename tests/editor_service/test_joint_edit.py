@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import asyncio
+import base64
 import hashlib
 import json
 import logging
 import math
 import re
 
+import cv2
+import httpx
 import numpy as np
 import pytest
 
@@ -21,16 +24,20 @@ from editor_service.answer import (
     merge_answers,
     validate_co_agents,
 )
+from editor_service.app import create_app
 from editor_service.backends import BackendError
 from editor_service.joint import CONTACT_MARGIN_M, traffic_footprints
 from editor_service.parse import parse_answer
 from editor_service.pipeline import EditOutcome, fallback_final, run_edit
 from editor_service.prompt import build_prompt
-from proto.edit import CoAgent, EditRequest, Trajectory, VehicleSpec, VehicleState
+from editor_service.settings import EditorSettings
+from proto.edit import CoAgent, EditRequest, EditResponse, Trajectory, VehicleSpec, VehicleState
 from proto.threat_measure import Footprints, footprint_gap
+from tests.editor_service.server import serve
 from tests.editor_service.test_backends import FPS, _constant_velocity, _line, make_request
 
 N = 40
+TEST_PNG = base64.b64encode(cv2.imencode(".png", np.full((64, 64, 3), 128, np.uint8))[1].tobytes()).decode()
 
 SINGLE_AGENT_SCHEMA_4 = json.loads(
     """{"description": "One answer: the scene analysis and N waypoints relative to the risky agent's current
@@ -578,3 +585,30 @@ def test_merging_an_answer_and_its_repair_keeps_each_agents_usable_trajectory() 
     assert answer_problems(answer(straight(N - 1)), make_request("same_ahead")) == {
         "R1": "expected 40 waypoints (the horizon), got 39"  # a single-agent problem reads as before
     }
+
+
+# --- the service, over real HTTP -------------------------------------------------------------------
+
+
+def test_a_joint_edit_through_the_service_keeps_every_agent(tmp_path) -> None:
+    """``POST /edit`` with co-agents (scripted backend, real uvicorn): the response, ``/edits/{id}`` and
+    the edit log hold every agent's trajectory."""
+    log = tmp_path / "edits.jsonl"
+    settings = EditorSettings(VILTA_EDIT_LOG=log, VILTA_ZENOH=False)
+    request = joint_request(co_agent("R2"), co_agent("R3", x=-12.0, maneuver="aggressive_overtake"))
+    body = request.model_dump(mode="json")
+    body["bev"] |= {"png_base64": TEST_PNG, "width_px": 64, "height_px": 64}
+    with serve(create_app(settings)) as url, httpx.Client(base_url=url, timeout=60) as client:
+        reply = client.post("/edit", json=body)
+        assert reply.status_code == 200, reply.text
+        response = EditResponse.model_validate(reply.json())
+        stored = client.get(f"/edits/{request.request_id}").json()
+    assert [e.agent_id for e in response.co_agents] == ["R2", "R3"]
+    for entry in response.co_agents:
+        assert len(entry.t_final) == N and entry.maneuver == request.agent_view(entry.agent_id).maneuver
+        assert entry.status == "fallback" or entry.t_edit is not None
+    assert EditResponse.model_validate(stored["response"]).co_agents == response.co_agents
+    record = json.loads(log.read_text().splitlines()[-1])
+    assert [e["agent_id"] for e in record["response"]["co_agents"]] == ["R2", "R3"]
+    answered = {e["agent_id"] for e in record["answer"].get("co_agents", [])}
+    assert {e.agent_id for e in response.co_agents if e.status == "edited"} <= answered
