@@ -283,3 +283,50 @@ def jointly_avoidable_by_braking(
         if footprint_gap(ego, Footprints.of(xy, heading)).min() <= 0.0:
             return False
     return True
+
+
+SWERVE_LATERAL_ACCELERATION = 4.0
+"""[m/s^2] The sideways acceleration of the swerve in :func:`avoidable_by_braking_and_steering`
+(below the 6 m/s^2 lateral limit every ``T_final`` keeps)."""
+SWERVE_MAX_OFFSET_M = 3.5
+"""[m] The swerve moves the ego at most one lane width aside."""
+SWERVE_OFFSET_PER_METRE = 0.5
+"""The swerve moves the ego aside at most this much per metre it travels (a heading change of
+about 27 degrees: a car does not move sideways without moving forwards)."""
+
+
+def avoidable_by_braking_and_steering(
+    ego_path_xy: ArrayLike,
+    ego_heading: float,
+    ego_speed: float,
+    ego_deceleration: float,
+    agents: Sequence[tuple[ArrayLike, ArrayLike]],
+    fps: float,
+) -> bool:
+    """A joint encounter's avoidability by braking, or by braking and swerving: the ego brakes as
+    :func:`jointly_avoidable_by_braking` and, failing that, brakes along the same path while moving
+    to its left or to its right by ``min(a t^2 / 2, SWERVE_MAX_OFFSET_M, SWERVE_OFFSET_PER_METRE s)``
+    (``a`` = :data:`SWERVE_LATERAL_ACCELERATION`, ``s`` the distance braked); avoidable when one of
+    the three keeps its footprint clear of every agent's trajectory."""
+    if jointly_avoidable_by_braking(ego_path_xy, ego_heading, ego_speed, ego_deceleration, agents, fps):
+        return True
+    n = len(np.asarray(agents[0][0], dtype=float).reshape(-1, 2))
+    braking = braking_path(ego_path_xy, ego_speed, ego_deceleration, n, fps)
+    heading = headings_along(braking, ego_heading, fps)
+    t = np.arange(n) / fps
+    travelled = np.r_[0.0, np.cumsum(np.hypot(*np.diff(braking, axis=0).T))]
+    offset = np.minimum.reduce(
+        [
+            0.5 * SWERVE_LATERAL_ACCELERATION * t**2,
+            np.full(n, SWERVE_MAX_OFFSET_M),
+            SWERVE_OFFSET_PER_METRE * travelled,
+        ]
+    )
+    left = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+    others = [Footprints.of(xy, h) for xy, h in agents]
+    for side in (1.0, -1.0):
+        xy = braking + side * offset[:, None] * left
+        ego = Footprints.of(xy, headings_along(xy, ego_heading, fps))
+        if all(footprint_gap(ego, other).min() > 0.0 for other in others):
+            return True
+    return False

@@ -30,11 +30,13 @@ Joint encounters (``--k K``, ``make analyze K=2``): the env plants K risky agent
 episode (``max_risky_agents``) and every figure is the joint plan's, grouped per joint maneuver
 (``sudden_brake+cut_in_left``): an encounter is a conflict when any agent's trajectory is in
 conflict with the ego, avoidable when the braking ego keeps clear of every agent
-(:func:`proto.threat_measure.jointly_avoidable_by_braking`), touches (exceeds) the motion limits
-when any agent's does, and its adversary contacts are the pairs of agents whose trajectories'
-footprints touch. A co-agent the editor's answer has no entry for drives itself on, so its
-trajectory is its ``T_base``. The reference driver's challenging crash rate is measured at K and,
-on the same routes, at K = 1. The goals are :data:`GOALS` with :data:`JOINT_GOALS` over them.
+(:func:`proto.threat_measure.jointly_avoidable_by_braking`; ``avoidable_with_steering_share`` also
+lets it swerve within limits, :func:`proto.threat_measure.avoidable_by_braking_and_steering`),
+touches (exceeds) the motion limits when any agent's does, and its adversary contacts are the
+pairs of agents whose trajectories' footprints touch. A co-agent the editor's answer has no entry
+for drives itself on, so its trajectory is its ``T_base``. The reference driver's challenging crash
+rate is measured at K and, on the same routes, at K = 1. The goals are :data:`GOALS` with
+:data:`JOINT_GOALS` over them.
 
 Writes ``summary.json``, ``figure.png`` (with the goals of :data:`GOALS` beside the figures) and
 ``edits.jsonl``, the edit-mode edits as the editor logs them (``make export LOG=<out>/edits.jsonl``
@@ -68,6 +70,7 @@ from proto.logs import setup_logging
 from proto.threat_measure import (
     Footprints,
     avoidable_by_braking,
+    avoidable_by_braking_and_steering,
     footprint_gap,
     headings_along,
     jointly_avoidable_by_braking,
@@ -354,6 +357,14 @@ def joint_figures(
             [(xy, heading) for xy, heading, _ in agents],
             fps,
         ),
+        "avoidable_with_steering": avoidable_by_braking_and_steering(
+            ego[:, :2],
+            float(ego[0, 2]),
+            float(ego[0, 3]),
+            deceleration,
+            [(xy, heading) for xy, heading, _ in agents],
+            fps,
+        ),
         "touches_limit": any(r.touches_any for _, _, r in agents),
         "exceeds_limit": any(r.exceeds_any for _, _, r in agents),
         "max_abs_steer": max(float(r.peaks["max_abs_steer"]) for _, _, r in agents),
@@ -380,7 +391,7 @@ def _drive(
         "collided": bool(info["collided"]),
         "edited": edited,
         "encounters": len(events),
-        "maneuver": events[0]["maneuver"] if events else None,
+        "maneuver": events[0]["joint_maneuver"] if events else None,  # R1's alone for one agent
     }
 
 
@@ -483,6 +494,7 @@ def summarise(rows: list[dict], reference: list[dict] | None = None, k: int = 1)
         if "adversary_contacts" in values:
             summary[kind] |= {
                 "r1_conflict_rate": float(values["r1_conflict"].mean()),
+                "avoidable_with_steering_share": float(values["avoidable_with_steering"].mean()),
                 "agents_in_conflict.mean": float(values["agents_in_conflict"].mean()),
                 "adversary_contacts": float(values["adversary_contacts"].sum()),
             }

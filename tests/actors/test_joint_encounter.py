@@ -305,3 +305,18 @@ def test_vilta_multi_reaches_the_actors_envs() -> None:
     env = make_env(map="town-a", **overrides)
     assert env.unwrapped.config["max_risky_agents"] == 2
     env.close()
+
+
+def test_a_swerve_within_limits_avoids_what_braking_alone_cannot() -> None:
+    from proto.threat_measure import avoidable_by_braking_and_steering, jointly_avoidable_by_braking
+
+    fps, n = 15.0, 45
+    t = np.arange(n) / fps
+    ego_path = np.stack([10.0 * t, np.zeros(n)], axis=1)  # 10 m/s along +x
+    # standing 14 m ahead, 1 m to the left: braking at 4 m/s^2 takes 12.5 m, too long
+    aside = (np.stack([np.full(n, 14.0), np.full(n, 1.0)], axis=1), np.zeros(n))
+    assert not jointly_avoidable_by_braking(ego_path, 0.0, 10.0, 4.0, [aside], fps)
+    assert avoidable_by_braking_and_steering(ego_path, 0.0, 10.0, 4.0, [aside], fps)
+    # right in front, 4 m ahead: no swerve of a car that moves forwards gets it clear
+    ahead = (np.stack([np.full(n, 4.0), np.zeros(n)], axis=1), np.zeros(n))
+    assert not avoidable_by_braking_and_steering(ego_path, 0.0, 10.0, 4.0, [aside, ahead], fps)

@@ -24,6 +24,7 @@ def test_analyze_k2_reports_the_joint_plan_per_joint_maneuver(tmp_path):
             f = row[kind]
             assert f["conflict"] >= f["r1_conflict"]  # any agent in conflict, R1 among them
             assert f["agents_in_conflict"] <= row["agents"]
+            assert f["avoidable_with_steering"] >= f["avoidable"]  # braking alone is one of its options
             assert f["adversary_contacts"] >= 0 and f["min_gap_m"] <= f["min_distance_m"]
     joint = [m for m in summary["per_maneuver"] if "+" in m]
     assert joint and all("edited.adversary_contacts" in summary["per_maneuver"][m] for m in joint)
