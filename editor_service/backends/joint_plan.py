@@ -19,15 +19,16 @@ answer (the editor falls it back to its ``T_base`` alone), and the analysis says
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from editor_service.answer import AnswerError, CoAgentAnswer, VlmAnswer, validate_answer
 from editor_service.backends.registry import BackendError
 from editor_service.geometry import EGO_BRAKE_DECEL, ego_prediction, stable_hash
-from editor_service.joint import traffic_footprints
+from editor_service.joint import CONTACT_MARGIN_M, traffic_footprints
 from editor_service.pipeline import fallback_final
 from editor_service.postprocess import postprocess, steering_now
 from proto.edit import PRIMARY_AGENT_ID, EditRequest
@@ -80,10 +81,7 @@ def driven(view: EditRequest, answer: VlmAnswer) -> Footprints:
     try:
         return executed(view, validate_answer(answer, view))
     except ValueError:
-        t = fallback_final(view)
-        xy = t.xy()
-        heading = t.heading if t.heading is not None else headings_along(xy, view.risky.heading, view.fps)
-        return Footprints.of(xy, heading, view.risky.length, view.risky.width)
+        return driven_fallback(view)
 
 
 def others_of(request: EditRequest) -> list[AgentPath]:
@@ -158,65 +156,190 @@ def joint_answer(
     )
 
 
+class CoAgentPicker(Protocol):
+    """How a backend picks one co-agent's plan, clear of what is planned before it."""
+
+    agent_id: str
+    maneuver: str
+    fallback: Footprints
+    """Its path where it gets no plan: ``T_base`` as the editor's fallback drives it."""
+
+    def pick(self, planned: Sequence[AgentPath]) -> tuple[VlmAnswer, Footprints, str] | str:
+        """Its answer, driven path and a note on the pick, keeping :data:`JOINT_CLEARANCE_M` from
+        ``planned``; or why there is none."""
+        ...
+
+
+@dataclass
+class JointPlan:
+    """The co-agents' picks given R1's path, and the first co-agent left on a ``T_base`` that touches
+    R1's path (the editor's joint check would then fall R1 back too)."""
+
+    chosen: list[tuple[str, VlmAnswer]]
+    notes: list[str]
+    blocks_r1: str | None
+
+
+def assign(r1: Footprints, pickers: Sequence[CoAgentPicker], traffic: Sequence[AgentPath]) -> JointPlan:
+    """Each co-agent in order picks clear of traffic, R1 and the co-agents before it; one without a
+    pick stays on its fallback path, which the co-agents after it keep clear of in turn."""
+    planned = [*traffic, AgentPath(PRIMARY_AGENT_ID, r1)]
+    plan = JointPlan([], [], None)
+    for picker in pickers:
+        picked = picker.pick(planned)
+        if isinstance(picked, str):
+            plan.notes.append(
+                f"{picker.agent_id} ({picker.maneuver}): not edited, {picked}; it keeps T_base."
+            )
+            touches = float(footprint_gap(picker.fallback, r1).min()) <= CONTACT_MARGIN_M
+            if touches and plan.blocks_r1 is None:
+                plan.blocks_r1 = picker.agent_id
+            planned.append(AgentPath(picker.agent_id, picker.fallback))
+            continue
+        answer, path, note = picked
+        planned.append(AgentPath(picker.agent_id, path))
+        plan.chosen.append((picker.agent_id, answer))
+        plan.notes.append(f"{picker.agent_id}: {note}: {answer.analysis}")
+    return plan
+
+
+def plan_with_redraws(
+    request: EditRequest,
+    primary: VlmAnswer,
+    redraws: Iterable[tuple[VlmAnswer, str]],
+    pickers: Sequence[CoAgentPicker],
+) -> VlmAnswer:
+    """The joint answer: R1's ``primary`` (its plan as alone) and the co-agents' picks
+    (:func:`assign`). Where a co-agent left on its ``T_base`` would touch R1's plan, R1's
+    ``redraws`` (its other plans, each with a label, drawn lazily in order) are tried, and the
+    first whose joint plan leaves R1 untouched is kept; if none does, R1's plan as alone."""
+    first = request.agent_view(PRIMARY_AGENT_ID)
+    traffic = others_of(request)
+    plan = assign(driven(first, primary), pickers, traffic)
+    if plan.blocks_r1 is not None:
+        blocker = plan.blocks_r1
+        for answer, label in redraws:
+            other = assign(driven(first, answer), pickers, traffic)
+            if other.blocks_r1 is None:
+                why = (
+                    f"{label}: its first plan left {blocker} no clear plan and {blocker}'s T_base in its way"
+                )
+                primary = answer.model_copy(update={"analysis": f"({why}) {answer.analysis}"})
+                plan = other
+                break
+    return joint_answer(request, primary, plan.chosen, plan.notes)
+
+
 PlanAgent = Callable[[EditRequest, list[int]], VlmAnswer]
 """A single-agent planner: the answer for a request's risky car from an rng's entropy (raises
 :class:`BackendError` where its maneuver does not fit the scene)."""
 
 
-def plan_joint(
-    request: EditRequest, plan_agent: PlanAgent, candidates: int = SCRIPTED_CANDIDATES
-) -> VlmAnswer:
-    """The joint answer of a request with co-agents, each agent planned by ``plan_agent`` on its view.
+@dataclass(frozen=True)
+class _Draw:
+    """One candidate plan of a co-agent: its index, answer, driven path and :meth:`EgoCheck.score`."""
 
-    R1: ``plan_agent(agent_view('R1'), [seed, stable_hash(request_id)])``, the entropy the same
-    request without co-agents is planned with. Each co-agent: ``candidates`` plans, candidate ``c``
-    from ``[seed, stable_hash(request_id), stable_hash(agent_id), c]``; of those whose driven path
-    keeps :data:`JOINT_CLEARANCE_M` from the agents planned before it, the best by
-    :meth:`EgoCheck.score` (ties to the earlier candidate). R1's failure to fit raises
-    :class:`BackendError` (the encounter falls back); a co-agent's leaves it out.
-    """
-    entropy = [request.seed, stable_hash(request.request_id)]
-    first = request.agent_view(PRIMARY_AGENT_ID)
-    primary = plan_agent(first, entropy)
-    planned = [*others_of(request), AgentPath(PRIMARY_AGENT_ID, driven(first, primary))]
-    ego = EgoCheck.of(request)
-    chosen: list[tuple[str, VlmAnswer]] = []
-    notes: list[str] = []
-    for co in request.co_agents:
-        view = request.agent_view(co.agent_id)
-        best: tuple[tuple[bool, bool, float, int], VlmAnswer, Footprints, float, str | None] | None = None
+    index: int
+    answer: VlmAnswer
+    path: Footprints
+    score: tuple[bool, bool, float]
+
+
+@dataclass(frozen=True)
+class _ScriptedPicker:
+    """A co-agent's scripted candidate plans (those that fit) and why the others did not; it picks
+    the clear one with the best :meth:`EgoCheck.score`, ties to the earlier."""
+
+    agent_id: str
+    maneuver: str
+    fallback: Footprints
+    tried: int
+    draws: list[_Draw]
+    problems: list[str]
+
+    @classmethod
+    def draw(
+        cls,
+        request: EditRequest,
+        agent_id: str,
+        plan_agent: PlanAgent,
+        entropy: list[int],
+        count: int,
+        ego: EgoCheck,
+    ) -> _ScriptedPicker:
+        view = request.agent_view(agent_id)
+        draws: list[_Draw] = []
         problems: list[str] = []
-        closest: tuple[float, str | None] = (math.inf, None)
-        for c in range(candidates):
+        for c in range(count):
             try:
-                answer = plan_agent(view, [*entropy, stable_hash(co.agent_id), c])
+                answer = plan_agent(view, [*entropy, stable_hash(agent_id), c])
                 path = executed(view, validate_answer(answer, view))
             except (BackendError, AnswerError, ValueError) as err:
                 problems.append(str(err))
                 continue
-            gap, whose = clearance(path, planned)
-            closest = min(closest, (gap, whose), key=lambda pair: pair[0])
-            if gap < JOINT_CLEARANCE_M:
-                continue
-            key = (*ego.score(path), c)
-            if best is None or key < best[0]:
-                best = (key, answer, path, gap, whose)
-            if key[:3] == (False, False, 0.0):
-                break  # it escapes by braking from a plan that touches the ego's prediction: none beats it
-        if best is None:
-            why = (
-                f"its maneuver does not fit: {problems[0]}"
-                if len(problems) == candidates
-                else f"each of its {candidates} candidate plans came within {JOINT_CLEARANCE_M:g} m of an "
-                f"agent planned before it or of other traffic (closest {closest[0]:.1f} m, to {closest[1]})"
+            draws.append(_Draw(c, answer, path, ego.score(path)))
+        return cls(agent_id, view.maneuver, driven_fallback(view), count, draws, problems)
+
+    def pick(self, planned: Sequence[AgentPath]) -> tuple[VlmAnswer, Footprints, str] | str:
+        if not self.draws:
+            return f"its maneuver does not fit: {self.problems[0]}"
+        clear = [(d, *clearance(d.path, planned)) for d in self.draws]
+        fits = [(d, gap, whose) for d, gap, whose in clear if gap >= JOINT_CLEARANCE_M]
+        if not fits:
+            gap, whose = min(((g, w) for _, g, w in clear), key=lambda pair: pair[0])
+            return (
+                f"each of its {len(self.draws)} candidate plans came within {JOINT_CLEARANCE_M:g} m of an "
+                f"agent planned before it or of other traffic (closest {gap:.1f} m, to {whose})"
             )
-            notes.append(f"{co.agent_id} ({co.maneuver}): not edited, {why}; it keeps T_base.")
-            continue
-        key, answer, path, gap, whose = best
-        planned.append(AgentPath(co.agent_id, path))
-        chosen.append((co.agent_id, answer))
-        notes.append(
-            f"{co.agent_id}: candidate {key[-1] + 1} of {candidates}, at least {gap:.1f} m from {whose}: "
-            f"{answer.analysis}"
+        best, gap, whose = min(fits, key=lambda f: (*f[0].score, f[0].index))
+        return (
+            best.answer,
+            best.path,
+            f"candidate {best.index + 1} of {self.tried}, at least {gap:.1f} m from {whose}",
         )
-    return joint_answer(request, primary, chosen, notes)
+
+
+def driven_fallback(view: EditRequest) -> Footprints:
+    """The path of the agent of ``view`` as the editor's fallback drives it
+    (:func:`~editor_service.pipeline.fallback_final`: ``T_base`` through the LQR)."""
+    t = fallback_final(view)
+    xy = t.xy()
+    heading = t.heading if t.heading is not None else headings_along(xy, view.risky.heading, view.fps)
+    return Footprints.of(xy, heading, view.risky.length, view.risky.width)
+
+
+def plan_joint(
+    request: EditRequest, plan_agent: PlanAgent, candidates: int = SCRIPTED_CANDIDATES
+) -> VlmAnswer:
+    """The scripted joint answer of a request with co-agents, each agent planned by ``plan_agent``
+    on its view.
+
+    R1: ``plan_agent(agent_view('R1'), [seed, stable_hash(request_id)])``, the entropy the same
+    request without co-agents is planned with. Each co-agent: ``candidates`` plans, candidate ``c``
+    from ``[seed, stable_hash(request_id), stable_hash(agent_id), c]``; of those whose driven path
+    keeps :data:`JOINT_CLEARANCE_M` from the agents planned before it and from traffic, the best by
+    :meth:`EgoCheck.score` (ties to the earlier candidate). Where a co-agent without one would
+    touch R1 on its ``T_base``, R1's redraws are candidate ``c`` from ``[seed,
+    stable_hash(request_id), stable_hash('R1'), c]`` (:func:`plan_with_redraws`). R1's failure to
+    fit raises :class:`BackendError` (the encounter falls back).
+    """
+    entropy = [request.seed, stable_hash(request.request_id)]
+    first = request.agent_view(PRIMARY_AGENT_ID)
+    primary = plan_agent(first, entropy)
+    ego = EgoCheck.of(request)
+    pickers = [
+        _ScriptedPicker.draw(request, co.agent_id, plan_agent, entropy, candidates, ego)
+        for co in request.co_agents
+    ]
+
+    def redraws() -> Iterator[tuple[VlmAnswer, str]]:
+        for c in range(candidates):
+            try:
+                yield (
+                    plan_agent(first, [*entropy, stable_hash(PRIMARY_AGENT_ID), c]),
+                    f"candidate {c + 1} of {candidates}",
+                )
+            except BackendError:
+                continue
+
+    return plan_with_redraws(request, primary, redraws(), pickers)

@@ -36,6 +36,8 @@ cannot serve mode ``generate`` (the w/o-VLE ablation): ``can_generate`` is False
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,8 +48,8 @@ from editor_service.backends.joint_plan import (
     AgentPath,
     clearance,
     driven,
-    joint_answer,
-    others_of,
+    driven_fallback,
+    plan_with_redraws,
 )
 from editor_service.backends.registry import BackendError, register_backend
 from editor_service.geometry import (
@@ -60,6 +62,10 @@ from editor_service.geometry import (
 )
 from editor_service.postprocess import MOTION_LIMITS
 from proto.edit import PRIMARY_AGENT_ID, EditRequest
+from proto.threat_measure import Footprints
+
+R1_REDRAWS = 8
+"""How many further R1 candidates a joint encounter tries where a co-agent's ``T_base`` is in R1's way."""
 
 
 @dataclass(frozen=True)
@@ -203,43 +209,66 @@ class ResampleBackend:
         )
         return build_answer(request, found.xy[best], "collision_resample", analysis, float(closest[best]))
 
+    def likelihood_order(self, closest: np.ndarray) -> Iterator[int]:
+        """The candidates in the order :meth:`resample` prefers them: the most likely first, near ties
+        to the most plausible, then the most likely of the rest, and so on."""
+        left = np.ones(len(closest), dtype=bool)
+        while left.any():
+            best = self._most_likely(np.where(left, closest, np.inf))
+            left[best] = False
+            yield best
+
     def resample_joint(self, request: EditRequest) -> VlmAnswer:
         """Each agent resampled on its own view (:meth:`EditRequest.agent_view`), in order: R1 as
-        without co-agents, then each co-agent's most likely candidate (the same rule, near ties and
-        all) among those whose driven path (:func:`~editor_service.backends.joint_plan.driven`: the
-        request's post-processing, fusion included, so a candidate's own positions do not tell) keeps
+        without co-agents, then each co-agent's first candidate in :meth:`likelihood_order` whose driven
+        path (:func:`~editor_service.backends.joint_plan.driven`: the request's post-processing,
+        fusion included, so a candidate's own positions do not tell) keeps
         :data:`~editor_service.backends.joint_plan.JOINT_CLEARANCE_M` from the agents picked before it
-        and from other traffic. The candidates are driven most likely first until one keeps clear."""
+        and from other traffic. Where a co-agent without one would touch R1 on its ``T_base``, R1's
+        next :data:`R1_REDRAWS` candidates in its order are tried
+        (:func:`~editor_service.backends.joint_plan.plan_with_redraws`)."""
         first = request.agent_view(PRIMARY_AGENT_ID)
-        primary = self.resample(first)
-        planned = [*others_of(request), AgentPath(PRIMARY_AGENT_ID, driven(first, primary))]
-        chosen: list[tuple[str, VlmAnswer]] = []
-        notes: list[str] = []
-        for co in request.co_agents:
-            view = request.agent_view(co.agent_id)
-            found, closest, distance = self._ranked(view)
-            untried = np.ones(len(closest), dtype=bool)
-            picked: tuple[VlmAnswer, float, str | None] | None = None
-            while picked is None and untried.any():
-                best = self._most_likely(np.where(untried, closest, np.inf))
-                untried[best] = False
-                answer = self._answer(view, found, closest, distance, best)
-                path = driven(view, answer)
-                gap, whose = clearance(path, planned)
-                if gap >= JOINT_CLEARANCE_M:
-                    planned.append(AgentPath(co.agent_id, path))
-                    picked = (answer, gap, whose)
-            if picked is None:
-                notes.append(
-                    f"{co.agent_id}: not edited, none of its {len(closest)} candidates keeps "
-                    f"{JOINT_CLEARANCE_M:g} m from the agents picked before it and other traffic; "
-                    "it keeps T_base."
+        found, closest, distance = self._ranked(first)
+        order = self.likelihood_order(closest)
+        primary = self._answer(first, found, closest, distance, next(order))
+
+        def redraws() -> Iterator[tuple[VlmAnswer, str]]:
+            for k, index in enumerate(itertools.islice(order, R1_REDRAWS)):
+                yield (
+                    self._answer(first, found, closest, distance, index),
+                    f"its pick {k + 2} in likelihood order",
                 )
-                continue
-            answer, gap, whose = picked
-            chosen.append((co.agent_id, answer))
-            notes.append(
-                f"{co.agent_id}: the most likely of those at least {JOINT_CLEARANCE_M:g} m from the "
-                f"others ({gap:.1f} m from {whose}): {answer.analysis}"
-            )
-        return joint_answer(request, primary, chosen, notes)
+
+        pickers = [_ResamplePicker(self, request, co.agent_id) for co in request.co_agents]
+        return plan_with_redraws(request, primary, redraws(), pickers)
+
+
+class _ResamplePicker:
+    """One co-agent's resampling: its candidates walked in likelihood order, each driven once."""
+
+    def __init__(self, backend: ResampleBackend, request: EditRequest, agent_id: str) -> None:
+        view = request.agent_view(agent_id)
+        self.backend, self.view, self.agent_id = backend, view, agent_id
+        self.maneuver = view.maneuver
+        self.fallback = driven_fallback(view)
+        self.found, self.closest, self.distance = backend._ranked(view)
+        self.order = list(backend.likelihood_order(self.closest))
+        self.driven: dict[int, tuple[VlmAnswer, Footprints]] = {}
+
+    def pick(self, planned: Sequence[AgentPath]) -> tuple[VlmAnswer, Footprints, str] | str:
+        for rank, index in enumerate(self.order):
+            if index not in self.driven:
+                answer = self.backend._answer(self.view, self.found, self.closest, self.distance, index)
+                self.driven[index] = (answer, driven(self.view, answer))
+            answer, path = self.driven[index]
+            gap, whose = clearance(path, planned)
+            if gap >= JOINT_CLEARANCE_M:
+                return (
+                    answer,
+                    path,
+                    f"its pick {rank + 1} in likelihood order, at least {gap:.1f} m from {whose}",
+                )
+        return (
+            f"none of its {len(self.order)} candidates keeps {JOINT_CLEARANCE_M:g} m from the agents picked "
+            "before it and other traffic"
+        )

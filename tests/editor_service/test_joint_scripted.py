@@ -232,3 +232,19 @@ def test_the_recorded_town_scene_with_a_car_cutting_in_from_the_right() -> None:
         assert response.status == "edited" and response.co_agents[0].status == "edited", response.joint_reason
         assert response.risk_category == "u_turn+cut_in_right"
         assert smallest_adversary_gap(agent_finals(request, outcome)) > CONTACT_MARGIN_M
+
+
+def test_r1_is_redrawn_where_a_co_agent_left_on_t_base_would_be_in_its_way() -> None:
+    """An oncoming car encroaching while a car 14 m ahead drives on: every brake R2 draws touches R1's
+    encroachment, and so does R2's own T_base, so the editor would drop R1's edit for it; R1 takes
+    another of its draws instead, one that keeps clear of R2's T_base."""
+    r2 = make_request("same_ahead", dx=14.0)
+    request = make_request("opposite").model_copy(update={"co_agents": [co_agent_of(r2)]})
+    alone = scripted.plan(request.model_copy(update={"co_agents": []}))
+    answer = scripted.plan(request)
+    assert answer.co_agents == [] and answer.waypoints != alone.waypoints
+    assert "its first plan left R2 no clear plan and R2's T_base in its way" in answer.analysis
+    outcome = edit(request)
+    assert outcome.response.status == "edited" and outcome.response.co_agents[0].status == "fallback"
+    assert outcome.response.joint_reason is None
+    assert smallest_adversary_gap(agent_finals(request, outcome)) > CONTACT_MARGIN_M
