@@ -68,6 +68,10 @@ class UnusableRequest(ValueError):
 
 
 _NUMERIC_ERRORS = (ValueError, ArithmeticError)
+
+NO_PLAN = "the backend has no plan for it: "
+"""How a co-agent entry's ``problem`` starts where the backend itself leaves that agent without a plan
+(and says why after it): the agent falls back with that as its reason, not as an invalid answer."""
 """What numeric code raises on absurd (but schema-valid) numbers; pydantic's ``ValidationError`` of
 a non-finite trajectory and numpy's ``LinAlgError`` are ``ValueError``s."""
 
@@ -215,6 +219,9 @@ def _edit_co_agents(request: EditRequest, primary: EditOutcome) -> EditOutcome:
     else:
         results = validate_co_agents(answer, request)
         prefix = "invalid answer: "
+        for entry in answer.co_agents:
+            if entry.problem is not None and entry.problem.startswith(NO_PLAN) and entry.agent_id in views:
+                results[entry.agent_id] = AnswerError(f"{entry.agent_id}: {entry.problem}")
     edits: dict[str, CoAgentEdit] = {}
     co_stages: dict[str, PostprocessResult] = {}
     for co in request.co_agents:
@@ -222,7 +229,8 @@ def _edit_co_agents(request: EditRequest, primary: EditOutcome) -> EditOutcome:
         result = results[co.agent_id]
         reason: str | None = None
         if isinstance(result, AnswerError):
-            reason = f"{prefix}{result}"
+            unplanned = str(result).startswith(f"{co.agent_id}: {NO_PLAN}")
+            reason = str(result) if unplanned else f"{prefix}{result}"
         else:
             try:
                 base = view.t_base.xy() if request.mode == "edit" else None

@@ -20,16 +20,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
 from editor_service.answer import AnswerError, CoAgentAnswer, VlmAnswer, validate_answer
 from editor_service.backends.registry import BackendError
-from editor_service.geometry import EGO_BRAKE_DECEL, ego_prediction, stable_hash
+from editor_service.geometry import EGO_BRAKE_DECEL, Polyline, build_answer, ego_prediction, stable_hash
 from editor_service.joint import CONTACT_MARGIN_M, traffic_footprints
-from editor_service.pipeline import fallback_final
+from editor_service.pipeline import NO_PLAN, fallback_final
 from editor_service.postprocess import postprocess, steering_now
 from proto.edit import PRIMARY_AGENT_ID, EditRequest
 from proto.threat_measure import (
@@ -48,6 +48,16 @@ than not touching, so that a plan judged clear stays clear once its waypoints ar
 
 SCRIPTED_CANDIDATES = 8
 """How many candidate plans the scripted backend draws per co-agent."""
+
+YIELD_ACCELERATIONS = (2.5, -1.5, 4.0, -3.0)
+
+YIELD_MIN_SPEED = 1.5
+"""[m/s] The slowest a yielding co-agent gets: not a stop, which the fusion stage blends with a
+``T_base`` that drives on into a path that backs up (see the scripted ``sudden_brake``)."""
+"""[m/s^2] The plans a co-agent without a clear plan of its maneuver falls back on, in order: along
+its own ``T_base`` path, speeding away (a car ahead clearing the gap another agent cuts into) or
+holding back (a car beside or behind letting it in), at a constant acceleration from its speed (to
+its :attr:`~proto.edit.VehicleSpec.max_speed`, or down to :data:`YIELD_MIN_SPEED`)."""
 
 _RISK_ORDER = ("High", "Medium", "Low")
 
@@ -140,18 +150,29 @@ class EgoCheck:
 
 
 def joint_answer(
-    request: EditRequest, primary: VlmAnswer, chosen: Sequence[tuple[str, VlmAnswer]], notes: Sequence[str]
+    request: EditRequest,
+    primary: VlmAnswer,
+    chosen: Sequence[tuple[str, VlmAnswer]],
+    notes: Sequence[str],
+    left_out: Sequence[tuple[str, str]] = (),
 ) -> VlmAnswer:
     """R1's answer made the joint one: the co-agents' waypoints (``chosen``: id and that agent's own
     answer), the joint maneuver as the category, the highest of the agents' risk levels, and an
-    analysis that names the joint maneuver and says what each agent does (``notes``)."""
+    analysis that names the joint maneuver and says what each agent does (``notes``). A co-agent
+    without a plan (``left_out``: id and why) gets an entry without waypoints whose ``problem`` is
+    :data:`~editor_service.pipeline.NO_PLAN` and why, which the editor gives as its fallback reason."""
     levels = [primary.risk_level] + [answer.risk_level for _, answer in chosen]
+    entries = {agent_id: CoAgentAnswer(agent_id=agent_id, waypoints=a.waypoints) for agent_id, a in chosen}
+    entries |= {
+        agent_id: CoAgentAnswer(agent_id=agent_id, problem=f"{NO_PLAN}{why}") for agent_id, why in left_out
+    }
+    order = [co.agent_id for co in request.co_agents]
     return primary.model_copy(
         update={
             "risk_category": request.joint_maneuver,
             "risk_level": min(levels, key=_RISK_ORDER.index),
             "analysis": f"Joint maneuver {request.joint_maneuver}. R1: {primary.analysis} " + " ".join(notes),
-            "co_agents": [CoAgentAnswer(agent_id=agent_id, waypoints=a.waypoints) for agent_id, a in chosen],
+            "co_agents": [entries[agent_id] for agent_id in order if agent_id in entries],
         }
     )
 
@@ -178,6 +199,8 @@ class JointPlan:
     chosen: list[tuple[str, VlmAnswer]]
     notes: list[str]
     blocks_r1: str | None
+    left_out: list[tuple[str, str]] = field(default_factory=list)
+    """The co-agents without a plan, each with why."""
 
 
 def assign(r1: Footprints, pickers: Sequence[CoAgentPicker], traffic: Sequence[AgentPath]) -> JointPlan:
@@ -191,6 +214,7 @@ def assign(r1: Footprints, pickers: Sequence[CoAgentPicker], traffic: Sequence[A
             plan.notes.append(
                 f"{picker.agent_id} ({picker.maneuver}): not edited, {picked}; it keeps T_base."
             )
+            plan.left_out.append((picker.agent_id, picked))
             touches = float(footprint_gap(picker.fallback, r1).min()) <= CONTACT_MARGIN_M
             if touches and plan.blocks_r1 is None:
                 plan.blocks_r1 = picker.agent_id
@@ -227,7 +251,7 @@ def plan_with_redraws(
                 primary = answer.model_copy(update={"analysis": f"({why}) {answer.analysis}"})
                 plan = other
                 break
-    return joint_answer(request, primary, plan.chosen, plan.notes)
+    return joint_answer(request, primary, plan.chosen, plan.notes, plan.left_out)
 
 
 PlanAgent = Callable[[EditRequest, list[int]], VlmAnswer]
@@ -256,6 +280,8 @@ class _ScriptedPicker:
     tried: int
     draws: list[_Draw]
     problems: list[str]
+    yielding: Callable[[], list[_Draw]]
+    """Its :func:`yielding_plans`, drawn where none of ``draws`` is clear."""
 
     @classmethod
     def draw(
@@ -278,25 +304,78 @@ class _ScriptedPicker:
                 problems.append(str(err))
                 continue
             draws.append(_Draw(c, answer, path, ego.score(path)))
-        return cls(agent_id, view.maneuver, driven_fallback(view), count, draws, problems)
+        yielding = _memo(lambda: yielding_plans(view, ego))
+        return cls(agent_id, view.maneuver, driven_fallback(view), count, draws, problems, yielding)
 
     def pick(self, planned: Sequence[AgentPath]) -> tuple[VlmAnswer, Footprints, str] | str:
-        if not self.draws:
-            return f"its maneuver does not fit: {self.problems[0]}"
-        clear = [(d, *clearance(d.path, planned)) for d in self.draws]
-        fits = [(d, gap, whose) for d, gap, whose in clear if gap >= JOINT_CLEARANCE_M]
-        if not fits:
-            gap, whose = min(((g, w) for _, g, w in clear), key=lambda pair: pair[0])
-            return (
+        if self.draws:
+            fits, gap, whose = _clear_of(self.draws, planned)
+            if fits:
+                best, gap, whose = min(fits, key=lambda f: (*f[0].score, f[0].index))
+                return (
+                    best.answer,
+                    best.path,
+                    f"candidate {best.index + 1} of {self.tried}, at least {gap:.1f} m from {whose}",
+                )
+            why = (
                 f"each of its {len(self.draws)} candidate plans came within {JOINT_CLEARANCE_M:g} m of an "
                 f"agent planned before it or of other traffic (closest {gap:.1f} m, to {whose})"
             )
+        else:
+            why = f"its maneuver does not fit: {self.problems[0]}"
+        yielding = self.yielding()
+        fits, gap, whose = _clear_of(yielding, planned)
+        if not fits:
+            return f"{why}, and so did each of its {len(yielding)} plans yielding along its T_base"
         best, gap, whose = min(fits, key=lambda f: (*f[0].score, f[0].index))
-        return (
-            best.answer,
-            best.path,
-            f"candidate {best.index + 1} of {self.tried}, at least {gap:.1f} m from {whose}",
+        return best.answer, best.path, f"{why}; it yields instead, at least {gap:.1f} m from {whose}"
+
+
+def _clear_of(
+    draws: Sequence[_Draw], planned: Sequence[AgentPath]
+) -> tuple[list[tuple[_Draw, float, str | None]], float, str | None]:
+    """The draws whose path keeps :data:`JOINT_CLEARANCE_M` from ``planned`` (each with its gap and
+    to whom), and the closest any draw comes (inf with no draws) and to whom."""
+    clear = [(d, *clearance(d.path, planned)) for d in draws]
+    fits = [(d, gap, whose) for d, gap, whose in clear if gap >= JOINT_CLEARANCE_M]
+    gap, whose = min(((g, w) for _, g, w in clear), key=lambda pair: pair[0], default=(math.inf, None))
+    return fits, gap, whose
+
+
+def _memo(make: Callable[[], list[_Draw]]) -> Callable[[], list[_Draw]]:
+    """``make``, called once, on first use."""
+    cache: list[list[_Draw]] = []
+
+    def get() -> list[_Draw]:
+        if not cache:
+            cache.append(make())
+        return cache[0]
+
+    return get
+
+
+def yielding_plans(view: EditRequest, ego: EgoCheck) -> list[_Draw]:
+    """The co-agent's plans along its own ``T_base`` path at each of :data:`YIELD_ACCELERATIONS`
+    (those the editor accepts), driven as the editor drives them, scored against the ego."""
+    agent, spec = view.risky, view.risky_spec
+    path = Polyline(view.t_base.xy(), agent.heading)
+    t = np.arange(len(view.t_base.x)) / view.fps
+    plans: list[_Draw] = []
+    for index, accel in enumerate(YIELD_ACCELERATIONS):
+        speed = np.clip(
+            agent.speed + accel * t, min(YIELD_MIN_SPEED, agent.speed), max(spec.max_speed, agent.speed)
         )
+        s = np.r_[0.0, np.cumsum(0.5 * (speed[1:] + speed[:-1]) / view.fps)]
+        xy = path.at(s)
+        what = "sped away" if accel > 0 else "held back"
+        analysis = f"it {what} along its T_base at {accel:+.1f} m/s^2 to keep clear of the other agents"
+        answer = build_answer(view, xy, view.maneuver, analysis, float(np.hypot(*(xy - ego.xy).T).min()))
+        try:
+            driven_path = executed(view, validate_answer(answer, view))
+        except (AnswerError, ValueError):
+            continue
+        plans.append(_Draw(index, answer, driven_path, ego.score(driven_path)))
+    return plans
 
 
 def driven_fallback(view: EditRequest) -> Footprints:

@@ -201,21 +201,43 @@ def test_generate_mode_plans_every_agent_too() -> None:
     assert smallest_adversary_gap(agent_finals(request, outcome)) > CONTACT_MARGIN_M
 
 
-def test_a_co_agent_with_no_clear_plan_is_left_out_and_falls_back_alone() -> None:
+def test_a_co_agent_with_no_clear_plan_of_its_maneuver_yields_along_its_t_base() -> None:
     """A cut-in from the right and an oncoming encroachment both aim at the ego's lane just ahead of
-    it: every encroachment the scripted R2 draws touches R1's cut-in, so R2 keeps its T_base."""
+    it: every encroachment the scripted R2 draws touches R1's cut-in, so R2 holds back along its own
+    T_base instead, clear of R1."""
     request = joint_request("adjacent_right", "opposite", seed=0)
     answer = scripted.plan(request)
-    assert answer.co_agents == []
-    assert (
-        "R2 (lane_encroachment): not edited, each of its 8 candidate plans came within 0.5 m"
-        in answer.analysis
-    )
+    assert [c.agent_id for c in answer.co_agents] == ["R2"] and answer.co_agents[0].problem is None
+    assert "each of its 8 candidate plans came within 0.5 m" in answer.analysis
+    assert "it yields instead" in answer.analysis
     outcome = edit(request)
-    assert outcome.response.status == "edited"
+    assert outcome.response.status == "edited" and outcome.response.joint_reason is None
     r2 = outcome.response.co_agents[0]
-    assert r2.status == "fallback" and "no co_agents entry with agent_id 'R2'" in r2.reason
+    assert r2.status == "edited"
+    # it yields: along its T_base path (the oncoming lane, y = 2), nowhere nearer the ego than T_base
+    assert np.abs(r2.t_final.xy()[:, 1] - 2.0).max() < 0.5
     assert smallest_adversary_gap(agent_finals(request, outcome)) > CONTACT_MARGIN_M
+
+
+def test_a_co_agent_with_no_clear_plan_at_all_falls_back_alone_saying_why() -> None:
+    """R2 close behind R1 in the ego's lane (0.2 m between bumpers): every plan it has, its
+    maneuver's and its yielding ones, starts within 0.5 m of R1, so the answer leaves it without one
+    and the editor's reason for its fallback is the backend's."""
+    request = make_request("same_ahead")
+    r1 = request.risky
+    r2 = straight_co_agent(
+        "R2", r1.x - r1.length - 0.2, r1.y, 0.0, r1.speed, maneuver="sudden_brake", relative_mode="same_ahead"
+    )
+    request = request.model_copy(update={"co_agents": [r2]})
+    answer = scripted.plan(request)
+    (entry,) = answer.co_agents
+    assert entry.agent_id == "R2" and entry.waypoints == []
+    assert entry.problem.startswith("the backend has no plan for it: each of its 8 candidate plans")
+    assert "and so did each of its 4 plans yielding along its T_base" in entry.problem
+    outcome = edit(request)
+    co = outcome.response.co_agents[0]
+    assert co.status == "fallback"
+    assert co.reason == f"R2: {entry.problem}"
 
 
 def test_the_recorded_town_scene_with_a_car_cutting_in_from_the_right() -> None:
@@ -234,17 +256,20 @@ def test_the_recorded_town_scene_with_a_car_cutting_in_from_the_right() -> None:
         assert smallest_adversary_gap(agent_finals(request, outcome)) > CONTACT_MARGIN_M
 
 
-def test_r1_is_redrawn_where_a_co_agent_left_on_t_base_would_be_in_its_way() -> None:
+def test_a_car_ahead_speeds_away_out_of_r1s_way() -> None:
     """An oncoming car encroaching while a car 14 m ahead drives on: every brake R2 draws touches R1's
-    encroachment, and so does R2's own T_base, so the editor would drop R1's edit for it; R1 takes
-    another of its draws instead, one that keeps clear of R2's T_base."""
+    encroachment, and so would R2's own T_base (the editor would drop R1's edit for it); R2 speeds
+    away along its T_base instead, so R1 keeps its plan as alone."""
     r2 = make_request("same_ahead", dx=14.0)
     request = make_request("opposite").model_copy(update={"co_agents": [co_agent_of(r2)]})
     alone = scripted.plan(request.model_copy(update={"co_agents": []}))
     answer = scripted.plan(request)
-    assert answer.co_agents == [] and answer.waypoints != alone.waypoints
-    assert "its first plan left R2 no clear plan and R2's T_base in its way" in answer.analysis
+    assert answer.waypoints == alone.waypoints and [c.agent_id for c in answer.co_agents] == ["R2"]
+    assert "it yields instead" in answer.analysis and "sped away" in answer.analysis
     outcome = edit(request)
-    assert outcome.response.status == "edited" and outcome.response.co_agents[0].status == "fallback"
+    assert outcome.response.status == "edited" and outcome.response.co_agents[0].status == "edited"
     assert outcome.response.joint_reason is None
-    assert smallest_adversary_gap(agent_finals(request, outcome)) > CONTACT_MARGIN_M
+    finals = agent_finals(request, outcome)
+    assert smallest_adversary_gap(finals) > CONTACT_MARGIN_M
+    # speeding away: R2 ends its horizon farther along than on its T_base
+    assert finals["R2"].xy()[-1, 0] > r2.t_base.xy()[len(finals["R2"].x) - 1, 0]
