@@ -24,16 +24,16 @@ and footprints) and whether the ego crashed into it.
 Joint encounters (``max_risky_agents`` = k > 1; 1 is the single-agent adversary above, exactly): at
 reset k cars are planted in k distinct places (:func:`actors.adversary.risky.plan_co_placements`;
 learned threat selection's draw applies to R1, the first). The encounter triggers when the first of
-them triggers; every other one still in the traffic joins it then, its maneuver read off the table
-for where it stands. All their scenes go in one ``EditRequest`` (R1 as ``risky``, the others as
-``co_agents`` R2, R3, ...); each agent replays its own ``T_final`` (``EditResponse.co_agents``; an
-agent the answer has no entry for drives itself on, as for a late answer) and then drives itself
-again. The encounter ends when every agent has finished its script. Its event adds the agent count,
-the joint maneuver (``sudden_brake+cut_in_left``), per further agent its status, reason, maneuver,
-closest approach and crash (``co_agents``), whether the ego crashed into any of them, and whether two
-adversaries touched (footprints in contact) during the replay. With the closest-car rule (after
-``risky_wait_s``, or ``place_risky_agent`` off) the further agents are the next closest cars whose
-maneuvers fit.
+them triggers; every other one still in the traffic and inside the hazard circle joins it then, its
+maneuver read off the table for where it stands (one farther away drives on as traffic). All their
+scenes go in one ``EditRequest`` (R1 as ``risky``, the others as ``co_agents`` R2, R3, ...); each
+agent replays its own ``T_final`` (``EditResponse.co_agents``; an agent the answer has no entry for
+drives itself on, as for a late answer) and then drives itself again. The encounter ends when every
+agent has finished its script. Its event adds the agent count, the joint maneuver
+(``sudden_brake+cut_in_left``), per further agent its status, reason, maneuver, closest approach and
+crash (``co_agents``), whether the ego crashed into any of them, and whether two adversaries touched
+(footprints in contact) during the replay. With the closest-car rule (after ``risky_wait_s``, or
+``place_risky_agent`` off) the further agents are the next closest cars whose maneuvers fit.
 """
 
 from __future__ import annotations
@@ -433,6 +433,11 @@ class Adversary:
         k, choice = next(found, (None, None))  # the first agent that triggers (the rest not checked)
         if choice is None:
             return None
+        # A planted car outside the hazard circle does not join: too far to take part in the
+        # encounter within the edit horizon, it drives on as traffic.
+        trigger = group[k][0]
+        group = [(a, p) for i, (a, p) in enumerate(group) if i == k or self._within_hazard_circle(a)]
+        k = next(i for i, (a, _) in enumerate(group) if a is trigger)
         choices = [
             choice if i == k else self._join_choice(agent, placement)
             for i, (agent, placement) in enumerate(group)
@@ -440,6 +445,11 @@ class Adversary:
         co = [(c, p) for c, (_, p) in zip(choices[1:], group[1:], strict=True)]
         self.placement = group[0][1]  # R1's place (a co-agent's where the first planted car is gone)
         return choices[0], group[0][1].planned_mode, co
+
+    def _within_hazard_circle(self, agent) -> bool:
+        """Is ``agent`` inside the hazard circle around the ego now?"""
+        d = float(np.linalg.norm(agent.position - self.env.vehicle.position))
+        return d <= self.config["hazard_radius_m"]
 
     def _join_choice(self, agent, placement: Placement) -> RiskyChoice:
         """A planted agent joining an encounter another agent triggered: its maneuver is read off

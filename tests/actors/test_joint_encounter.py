@@ -239,6 +239,24 @@ def test_k2_plants_two_agents_triggers_them_together_and_replays_both_t_finals(l
     assert checked == 2, "fewer than two episodes of eight planted and triggered two agents"
 
 
+def test_only_planted_cars_inside_the_hazard_circle_join_the_encounter(local) -> None:
+    """At the trigger every co-agent of the request stands inside the hazard circle around the ego;
+    a planted car farther away drives on as traffic (over these episodes some do)."""
+    joined = left = 0
+    for seed in range(8):
+        source = JointAnswers(local)
+        world, info, _ = run_episode(source, seed, max_risky_agents=2)
+        radius = world.config["hazard_radius_m"]
+        for event in info["adversary_events"]:
+            request = source.requests[event["request_id"]]
+            ego = np.array([request.ego.x, request.ego.y])
+            for co in request.co_agents:
+                assert np.hypot(co.state.x - ego[0], co.state.y - ego[1]) <= radius
+            joined += len(request.co_agents)
+            left += event["agents"] == 1
+    assert joined > 0 and left > 0, (joined, left)
+
+
 def test_a_co_agent_without_an_answer_drives_itself_on(local) -> None:
     _, world, event, source, states = next(_joint_episodes(local, drop_co_agents=True))
     (co,) = event["co_agents"]
