@@ -227,21 +227,40 @@ def plan_co_placements(
 ) -> list[Placement]:
     """Places for ``count`` further risky agents of a joint encounter (``max_risky_agents`` > 1),
     around the same ego start as ``taken`` (R1's place): each in a place of :data:`PLACEMENTS` not
-    yet taken, drawn by the weights, with the maneuver read off the table at the trigger. Fewer
-    where the scene has fewer places (a place that does not exist gives way to the next draw).
+    yet taken, drawn by the weights among the places of R1's :data:`REACH` first, with the maneuver
+    read off the table at the trigger. Fewer where the scene has fewer places (a place that does not
+    exist gives way to the next draw).
 
     Distinct places are distinct slots around the ego: one ahead in its lane and one beside it (a
     sudden brake and a cut-in into the gap the ego would swerve into), oncoming and behind, a crossing
     car and an oncoming one."""
     out: list[Placement] = []
-    kinds = [k for k in PLACEMENTS if k != taken.kind]
-    while kinds and len(out) < count:
-        weights = np.array([PLACEMENTS[k] for k in kinds])
-        kind = kinds.pop(int(rng.choice(len(kinds), p=weights / weights.sum())))
-        placement = _place(kind, network, route, rng)
-        if placement is not None:
-            out.append(placement)
+    reach = REACH[taken.kind]
+    for group in (
+        [k for k in PLACEMENTS if k != taken.kind and REACH[k] == reach],
+        [k for k in PLACEMENTS if REACH[k] != reach],
+    ):
+        kinds = list(group)
+        while kinds and len(out) < count:
+            weights = np.array([PLACEMENTS[k] for k in kinds])
+            kind = kinds.pop(int(rng.choice(len(kinds), p=weights / weights.sum())))
+            placement = _place(kind, network, route, rng)
+            if placement is not None:
+                out.append(placement)
     return out
+
+
+REACH: dict[str, str] = {
+    "same_ahead": "near",
+    "same_behind": "near",
+    "adjacent": "near",
+    "opposite": "far",
+    "crossing": "far",
+}
+"""When a place's car meets the ego: ``near`` ones stand inside the hazard circle from the start and
+trigger as soon as the ego is under way, ``far`` ones (oncoming, crossing) enter it seconds later. A
+joint encounter triggers with its first agent and only cars inside the circle join it, so further
+agents are drawn from R1's reach first, and from the other only where those run out."""
 
 
 def _place(kind: str, network, route, rng: np.random.Generator) -> Placement | None:
