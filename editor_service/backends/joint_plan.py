@@ -12,8 +12,10 @@ every frame.
 The scripted backend draws several candidate plans per co-agent (its maneuver's planner under seeds
 derived from the request's) and keeps the clear one that leaves the ego an escape by braking and
 threatens it most (:func:`plan_joint`); the resample backend walks its candidates in its own order
-and keeps the first clear one (:mod:`.resample`). A co-agent with no clear plan gets no entry in the
-answer (the editor falls it back to its ``T_base`` alone), and the analysis says why.
+and keeps the first clear one (:mod:`.resample`). A scripted co-agent none of whose candidates is
+clear yields along its own ``T_base`` path instead (:func:`yielding_plans`: speeding away or holding
+back). A co-agent with no clear plan at all gets an entry without waypoints whose ``problem`` says why
+(:func:`joint_answer`); the editor falls it back to its ``T_base`` alone with that reason.
 """
 
 from __future__ import annotations
@@ -397,7 +399,8 @@ def plan_joint(
     request without co-agents is planned with. Each co-agent: ``candidates`` plans, candidate ``c``
     from ``[seed, stable_hash(request_id), stable_hash(agent_id), c]``; of those whose driven path
     keeps :data:`JOINT_CLEARANCE_M` from the agents planned before it and from traffic, the best by
-    :meth:`EgoCheck.score` (ties to the earlier candidate). Where a co-agent without one would
+    :meth:`EgoCheck.score` (ties to the earlier candidate); without one, the best clear one of its
+    :func:`yielding_plans`. Where a co-agent without any would
     touch R1 on its ``T_base``, R1's redraws are candidate ``c`` from ``[seed,
     stable_hash(request_id), stable_hash('R1'), c]`` (:func:`plan_with_redraws`). R1's failure to
     fit raises :class:`BackendError` (the encounter falls back).
