@@ -342,6 +342,9 @@ def joint_figures(
     contacts = sum(
         bool(footprint_gap(a, b).min() <= 0.0) for i, a in enumerate(boxes) for b in boxes[i + 1 :]
     )
+    # The ego of both avoidability judgements: its driven path, heading and speed at frame 0, its brake.
+    braking_ego = (ego[:, :2], float(ego[0, 2]), float(ego[0, 3]), deceleration)
+    poses = [(xy, heading) for xy, heading, _ in agents]
     return {
         "r1_conflict": threats[0].conflict,
         "conflict": any(m.conflict for m in threats),
@@ -349,22 +352,8 @@ def joint_figures(
         "min_gap_m": min(m.min_gap_m for m in threats),
         "min_ttc_s": min(ttcs) if ttcs else None,
         "min_distance_m": min(float(np.min(np.linalg.norm(xy - ego[:, :2], axis=1))) for xy, _, _ in agents),
-        "avoidable": jointly_avoidable_by_braking(
-            ego[:, :2],
-            float(ego[0, 2]),
-            float(ego[0, 3]),
-            deceleration,
-            [(xy, heading) for xy, heading, _ in agents],
-            fps,
-        ),
-        "avoidable_with_steering": avoidable_by_braking_and_steering(
-            ego[:, :2],
-            float(ego[0, 2]),
-            float(ego[0, 3]),
-            deceleration,
-            [(xy, heading) for xy, heading, _ in agents],
-            fps,
-        ),
+        "avoidable": jointly_avoidable_by_braking(*braking_ego, poses, fps),
+        "avoidable_with_steering": avoidable_by_braking_and_steering(*braking_ego, poses, fps),
         "touches_limit": any(r.touches_any for _, _, r in agents),
         "exceeds_limit": any(r.exceeds_any for _, _, r in agents),
         "max_abs_steer": max(float(r.peaks["max_abs_steer"]) for _, _, r in agents),
