@@ -327,6 +327,7 @@ def _joint_prompt(request: EditRequest) -> str:
             origin,
         ),
     ]
+    base_sections: list[str] = []  # each co-agent's T_base, quoted after the required behaviour
     for co in request.co_agents:
         own = (co.state.x, co.state.y)
         lines += [
@@ -335,6 +336,12 @@ def _joint_prompt(request: EditRequest) -> str:
             f"Relative to R1: {_state(co.state, origin)}; its own positions below are relative to its "
             f"current position, world ({own[0]:.3f}, {own[1]:.3f}) m.",
             *_agent(_state(co.state, own), co.past, co.spec, co.relative_mode, co.candidate_lanes, own),
+        ]
+        base_sections += [
+            "",
+            f"## Base trajectory T_base of {co.agent_id} (to edit)",
+            f"The rule-based prediction of {co.agent_id}'s next {n} frames, relative to ITS current "
+            f"position: {_pairs(co.t_base.xy(), own, n)}",
         ]
     traffic = [car for car in request.nearby if not is_risky_agent(car, request)]
     if traffic:
@@ -365,14 +372,7 @@ def _joint_prompt(request: EditRequest) -> str:
             f"The rule-based prediction of R1's next {n} frames, relative to its current position: "
             f"{_pairs(request.t_base.xy(), origin, n)}",
         ]
-        for co in request.co_agents:
-            own = (co.state.x, co.state.y)
-            lines += [
-                "",
-                f"## Base trajectory T_base of {co.agent_id} (to edit)",
-                f"The rule-based prediction of {co.agent_id}'s next {n} frames, relative to ITS current "
-                f"position: {_pairs(co.t_base.xy(), own, n)}",
-            ]
+        lines += base_sections
         lines.append(
             "Edit them: keep what is already plausible (each start, each road) and change the timing and "
             "the lateral offsets needed to perform the joint maneuver."
