@@ -95,7 +95,8 @@ def _stored(state: State, request_id: str):
     },
 )
 async def edit_picture(request_id: str, state: State, _: Authorized) -> Response:
-    """The overlay picture: T_base cyan, T_edit red, T_B green, T_curve yellow, T_final pink."""
+    """The overlay picture: T_base cyan, T_edit red, T_B green, T_curve yellow, T_final pink; for a
+    joint encounter, each agent's T_base and T_final in its own colour, with a legend."""
     stored = _stored(state, request_id)
     return Response(overlay_png(stored.request, stored.outcome), media_type="image/png")
 
