@@ -9,7 +9,7 @@ but 2 m apart body to body, and a car 3 m ahead is touching.
 >>> gap = footprint_gap(a, b)                            # (N,) metres, 0 where they overlap
 >>> ttc = time_to_collision(a, b, fps)                   # (N,) seconds, inf if never within TTC_HORIZON_S
 >>> measure = threat(ego_xy, ego_heading, agent_xy, agent_heading, fps)  # min gap, min TTC, conflict?
->>> jointly_avoidable_by_braking(ego_path, h0, v0, decel, [(r1_xy, r1_h), (r2_xy, r2_h)], fps)
+>>> jointly_avoidable(ego_path, h0, v0, decel, [(r1_xy, r1_h), (r2_xy, r2_h)], fps, swerve=False)
 >>> planned = route_aligned_threat(along, across, half_length, half_width, fps)  # the same, quicker
 
 Time-to-collision at frame k extrapolates both cars from frame k at their frame-k velocities (the
@@ -259,34 +259,8 @@ def route_aligned_threat(
     return Threat(float(gap.min()), float(ttc.min()))
 
 
-def jointly_avoidable_by_braking(
-    ego_path_xy: ArrayLike,
-    ego_heading: float,
-    ego_speed: float,
-    ego_deceleration: float,
-    agents: Sequence[tuple[ArrayLike, ArrayLike]],
-    fps: float,
-) -> bool:
-    """A joint encounter's avoidability: would the ego, braking as hard as it can from frame 0 along
-    the path it drove (as :func:`avoidable_by_braking`), have kept its footprint clear of every
-    agent's trajectory? ``agents`` holds each agent's (positions (N, 2), headings (N,)), all N long;
-    no agents is trivially avoidable."""
-    if not agents:
-        return True
-    n = len(np.asarray(agents[0][0], dtype=float).reshape(-1, 2))
-    braking = braking_path(ego_path_xy, ego_speed, ego_deceleration, n, fps)
-    ego = Footprints.of(braking, headings_along(braking, ego_heading, fps))
-    for k, (xy, heading) in enumerate(agents):
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        if len(xy) != n:
-            raise ValueError(f"agent {k} has {len(xy)} frames, agent 0 has {n}; all must be equally long")
-        if footprint_gap(ego, Footprints.of(xy, heading)).min() <= 0.0:
-            return False
-    return True
-
-
 SWERVE_LATERAL_ACCELERATION = 4.0
-"""[m/s^2] The sideways acceleration of the swerve in :func:`avoidable_by_braking_and_steering`
+"""[m/s^2] The sideways acceleration of the swerve in :func:`jointly_avoidable`
 (below the 6 m/s^2 lateral limit every ``T_final`` keeps)."""
 SWERVE_MAX_OFFSET_M = 3.5
 """[m] The swerve moves the ego at most one lane width aside."""
@@ -295,38 +269,51 @@ SWERVE_OFFSET_PER_METRE = 0.5
 about 27 degrees: a car does not move sideways without moving forwards)."""
 
 
-def avoidable_by_braking_and_steering(
+def jointly_avoidable(
     ego_path_xy: ArrayLike,
     ego_heading: float,
     ego_speed: float,
     ego_deceleration: float,
     agents: Sequence[tuple[ArrayLike, ArrayLike]],
     fps: float,
+    *,
+    swerve: bool = False,
 ) -> bool:
-    """A joint encounter's avoidability by braking, or by braking and swerving: the ego brakes as
-    :func:`jointly_avoidable_by_braking` and, failing that, brakes along the same path while moving
-    to its left or to its right by ``min(a t^2 / 2, SWERVE_MAX_OFFSET_M, SWERVE_OFFSET_PER_METRE s)``
-    (``a`` = :data:`SWERVE_LATERAL_ACCELERATION`, ``s`` the distance braked); avoidable when one of
-    the three keeps its footprint clear of every agent's trajectory."""
-    if jointly_avoidable_by_braking(ego_path_xy, ego_heading, ego_speed, ego_deceleration, agents, fps):
+    """A joint encounter's avoidability: would the ego, braking as hard as it can from frame 0 along
+    the path it drove (as :func:`avoidable_by_braking`), have kept its footprint clear of every
+    agent's trajectory? ``agents`` holds each agent's (positions (N, 2), headings (N,)), all N long;
+    no agents is trivially avoidable.
+
+    With ``swerve``, failing that, the ego also brakes along the same path while moving to its left
+    or to its right by ``min(a t^2 / 2, SWERVE_MAX_OFFSET_M, SWERVE_OFFSET_PER_METRE s)`` (``a`` =
+    :data:`SWERVE_LATERAL_ACCELERATION`, ``s`` the distance braked); avoidable when one of the three
+    keeps clear."""
+    if not agents:
         return True
     n = len(np.asarray(agents[0][0], dtype=float).reshape(-1, 2))
+    others = []
+    for k, (xy, heading) in enumerate(agents):
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if len(xy) != n:
+            raise ValueError(f"agent {k} has {len(xy)} frames, agent 0 has {n}; all must be equally long")
+        others.append(Footprints.of(xy, heading))
     braking = braking_path(ego_path_xy, ego_speed, ego_deceleration, n, fps)
     heading = headings_along(braking, ego_heading, fps)
-    t = np.arange(n) / fps
-    travelled = np.r_[0.0, np.cumsum(np.hypot(*np.diff(braking, axis=0).T))]
-    offset = np.minimum.reduce(
-        [
-            0.5 * SWERVE_LATERAL_ACCELERATION * t**2,
-            np.full(n, SWERVE_MAX_OFFSET_M),
-            SWERVE_OFFSET_PER_METRE * travelled,
-        ]
-    )
-    left = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-    others = [Footprints.of(xy, h) for xy, h in agents]
-    for side in (1.0, -1.0):
-        xy = braking + side * offset[:, None] * left
-        ego = Footprints.of(xy, headings_along(xy, ego_heading, fps))
+    paths = [braking]
+    if swerve:
+        t = np.arange(n) / fps
+        travelled = np.r_[0.0, np.cumsum(np.hypot(*np.diff(braking, axis=0).T))]
+        offset = np.minimum.reduce(
+            [
+                0.5 * SWERVE_LATERAL_ACCELERATION * t**2,
+                np.full(n, SWERVE_MAX_OFFSET_M),
+                SWERVE_OFFSET_PER_METRE * travelled,
+            ]
+        )
+        left = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+        paths += [braking + side * offset[:, None] * left for side in (1.0, -1.0)]
+    for i, xy in enumerate(paths):
+        ego = Footprints.of(xy, heading if i == 0 else headings_along(xy, ego_heading, fps))
         if all(footprint_gap(ego, other).min() > 0.0 for other in others):
             return True
     return False

@@ -30,8 +30,8 @@ Joint encounters (``--k K``, ``make analyze K=2``): the env plants K risky agent
 episode (``max_risky_agents``) and every figure is the joint plan's, grouped per joint maneuver
 (``sudden_brake+cut_in_left``): an encounter is a conflict when any agent's trajectory is in
 conflict with the ego, avoidable when the braking ego keeps clear of every agent
-(:func:`proto.threat_measure.jointly_avoidable_by_braking`; ``avoidable_with_steering_share`` also
-lets it swerve within limits, :func:`proto.threat_measure.avoidable_by_braking_and_steering`),
+(:func:`proto.threat_measure.jointly_avoidable`; ``avoidable_with_steering_share`` also
+lets it swerve within limits, its ``swerve=True``),
 touches (exceeds) the motion limits when any agent's does, and its adversary contacts are the
 pairs of agents whose trajectories' footprints touch. A co-agent the editor's answer has no entry
 for drives itself on, so its trajectory is its ``T_base``. The reference driver's challenging crash
@@ -64,18 +64,14 @@ from editor_service.backends import make_backend
 from editor_service.pipeline import run_edit
 from editor_service.postprocess import derive_kinematics, motion_limit_report
 from editor_service.store import EditStore
-from proto.edit import MAX_CO_AGENTS, CoAgent, EditRequest, EditResponse, Trajectory
+from proto.edit import MAX_CO_AGENTS, EditRequest, EditResponse, Trajectory
 from proto.episode import EpisodeSpec
 from proto.logs import setup_logging
 from proto.threat_measure import (
-    Footprints,
     avoidable_by_braking,
-    avoidable_by_braking_and_steering,
-    footprint_gap,
-    headings_along,
-    jointly_avoidable_by_braking,
     threat,
 )
+from services.analyze_joint import JOINT_GOALS, co_final, headings_of, joint_figures, reference_k1
 from services.serial import LocalEditSource
 from services.threat_bandit import ThreatBandit
 
@@ -97,17 +93,6 @@ GOALS: dict[str, tuple[str, float]] = {
     "maneuver.max_share": ("<=", 0.40),
 }
 """Issue 11's goals over 100 encounters on town-a with the scripted backend: figure -> (op, bound)."""
-
-JOINT_GOALS: dict[str, tuple[str, float]] = {
-    "edited.conflict_rate": (">=", 0.85),
-    "edited.avoidable_share": (">=", 0.80),
-    "edited.adversary_contacts": ("<=", 0.0),
-    "edited.limit_exceed_share": ("<=", 0.0),
-    "reference.crash_rate_over_k1": (">", 0.0),
-}
-"""The multi-agent issue's goals over 100 joint encounters (``--k 2``), over :data:`GOALS`: the joint
-plan's conflict rate and avoidable share, no two adversaries in contact, no T_final beyond the motion
-limits, and the reference driver crashing more often than at k = 1 (the difference of the rates)."""
 
 REFERENCE_DURATION_S = 20.0
 """[s] Each reference-driver episode lasts this long (the encounter comes in its first seconds)."""
@@ -146,26 +131,13 @@ class _BothModes(LocalEditSource):
             "co_agents": [
                 {
                     "original": co.t_base,
-                    "edited": _co_final(edited.response, co),
-                    "generated": _co_final(generated.response, co),
+                    "edited": co_final(edited.response, co),
+                    "generated": co_final(generated.response, co),
                 }
                 for co in request.co_agents
             ],
         }
         return edited.response
-
-
-def _co_final(response: EditResponse, co: CoAgent) -> Trajectory:
-    """A co-agent's ``T_final`` in ``response``; its ``T_base`` where the answer has no entry for it
-    (it drives itself on)."""
-    entry = next((e for e in response.co_agents if e.agent_id == co.agent_id), None)
-    return entry.t_final if entry is not None else co.t_base
-
-
-def _headings(t: Trajectory, initial: float) -> np.ndarray:
-    if t.heading is not None:
-        return np.asarray(t.heading, float)
-    return headings_along(t.xy(), initial, t.fps)
 
 
 def features(xy: np.ndarray, fps: float, heading: float) -> dict[str, float]:
@@ -283,7 +255,7 @@ def collect(
         for kind in KINDS:
             trajectory: Trajectory = scene[kind]
             xy = trajectory.xy()
-            heading = _headings(trajectory, request.risky.heading)
+            heading = headings_of(trajectory, request.risky.heading)
             f = features(xy, fps, request.risky.heading)
             f["min_distance_m"] = float(np.min(np.linalg.norm(xy - ego[:, :2], axis=1)))
             f |= threat(ego[:, :2], ego[:, 2], xy, heading, fps).as_dict()
@@ -317,48 +289,6 @@ def collect(
     source.close()
     env.close()
     return rows
-
-
-def joint_figures(
-    ego: np.ndarray,
-    deceleration: float,
-    fps: float,
-    request: EditRequest,
-    r1: tuple[np.ndarray, np.ndarray, object],
-    scene: dict,
-    kind: str,
-) -> dict:
-    """One joint encounter's figures for one kind (see the module docstring): ``r1`` is R1's
-    positions, headings and motion-limit report, the co-agents' trajectories come from ``scene``.
-    R1's own conflict is kept as ``r1_conflict``."""
-    agents = [r1]
-    for co, trajectories in zip(request.co_agents, scene["co_agents"], strict=True):
-        t: Trajectory = trajectories[kind]
-        report = motion_limit_report(t, initial_heading=co.state.heading, spec=co.spec)
-        agents.append((t.xy(), _headings(t, co.state.heading), report))
-    threats = [threat(ego[:, :2], ego[:, 2], xy, heading, fps) for xy, heading, _ in agents]
-    ttcs = [m.min_ttc_s for m in threats if math.isfinite(m.min_ttc_s)]
-    boxes = [Footprints.of(xy, heading) for xy, heading, _ in agents]
-    contacts = sum(
-        bool(footprint_gap(a, b).min() <= 0.0) for i, a in enumerate(boxes) for b in boxes[i + 1 :]
-    )
-    # The ego of both avoidability judgements: its driven path, heading and speed at frame 0, its brake.
-    braking_ego = (ego[:, :2], float(ego[0, 2]), float(ego[0, 3]), deceleration)
-    poses = [(xy, heading) for xy, heading, _ in agents]
-    return {
-        "r1_conflict": threats[0].conflict,
-        "conflict": any(m.conflict for m in threats),
-        "agents_in_conflict": sum(m.conflict for m in threats),
-        "min_gap_m": min(m.min_gap_m for m in threats),
-        "min_ttc_s": min(ttcs) if ttcs else None,
-        "min_distance_m": min(float(np.min(np.linalg.norm(xy - ego[:, :2], axis=1))) for xy, _, _ in agents),
-        "avoidable": jointly_avoidable_by_braking(*braking_ego, poses, fps),
-        "avoidable_with_steering": avoidable_by_braking_and_steering(*braking_ego, poses, fps),
-        "touches_limit": any(r.touches_any for _, _, r in agents),
-        "exceeds_limit": any(r.exceeds_any for _, _, r in agents),
-        "max_abs_steer": max(float(r.peaks["max_abs_steer"]) for _, _, r in agents),
-        "adversary_contacts": contacts,
-    }
 
 
 def _drive(
@@ -557,16 +487,7 @@ def summarise_reference(reference: list[dict]) -> dict:
         "engagement.edited_share.reference": _rate([r["challenging"]["edited"] for r in reference]),
         "engagement.edited_share.random": _rate([r["random"]["edited"] for r in reference]),
         "engagement.encounters_per_episode.max": max(r["challenging"]["encounters"] for r in reference),
-    } | _reference_k1(reference, rates["challenging"])
-
-
-def _reference_k1(reference: list[dict], rate: float) -> dict:
-    """The reference driver's challenging crash rate with one risky agent on the same routes, and
-    how much higher the joint one is (nothing where the runs had one agent anyway)."""
-    if "challenging_k1" not in reference[0]:
-        return {}
-    k1 = _rate([r["challenging_k1"]["collided"] for r in reference])
-    return {"reference.crash_rate.challenging_k1": k1, "reference.crash_rate_over_k1": rate - k1}
+    } | reference_k1(reference, rates["challenging"])
 
 
 def figure_of(summary: dict, key: str) -> float | None:
@@ -577,79 +498,11 @@ def figure_of(summary: dict, key: str) -> float | None:
     return summary.get(head, {}).get(rest) if isinstance(summary.get(head), dict) else None
 
 
-def embedding(rows: list[dict]) -> tuple[np.ndarray, list[str]]:
-    keys = ("length_m", "avg_speed_ms", "max_curvature", "end_forward_m", "end_left_m")
-    points, labels = [], []
-    for row in rows:
-        for kind in KINDS:
-            points.append([row[kind][k] for k in keys])
-            labels.append(kind)
-    x = np.array(points)
-    x = (x - x.mean(axis=0)) / np.maximum(x.std(axis=0), 1e-9)
-    _, _, vt = np.linalg.svd(x, full_matrices=False)
-    return x @ vt[:2].T, labels
-
-
 def goal_lines(summary: dict) -> list[str]:
     lines = []
     for key, g in summary["goals"].items():
         lines.append(f"{key:<36} {g['value']:8.3f}  goal {g['goal']:<7} {'ok' if g['met'] else 'MISSED'}")
     return lines
-
-
-def figure(rows: list[dict], summary: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 3, figsize=(16, 9))
-    colours = {"original": "tab:cyan", "edited": "tab:red", "generated": "tab:green"}
-    for ax, key, title in (
-        (axes[0, 0], "min_gap_m", "closest approach between footprints [m]"),
-        (axes[0, 1], "max_abs_acc", "max |acceleration| [m/s²]"),
-        (axes[1, 0], "max_abs_steer", "max |steering| from heading and speed [rad]"),
-    ):
-        ax.boxplot([[r[k][key] for r in rows] for k in KINDS], tick_labels=[k.title() for k in KINDS])
-        ax.set_title(title)
-    points, labels = embedding(rows)
-    for kind in KINDS:
-        mask = np.array(labels) == kind
-        axes[1, 1].scatter(points[mask, 0], points[mask, 1], s=12, c=colours[kind], label=kind.title())
-    axes[1, 1].set_title("2-D embedding (PCA of length, speed, curvature, endpoint)")
-    axes[1, 1].legend()
-    maneuvers = list(summary["per_maneuver"])
-    x = np.arange(len(maneuvers))
-    for i, kind in enumerate(KINDS):
-        axes[0, 2].bar(
-            x + (i - 1) * 0.27,
-            [summary["per_maneuver"][m][f"{kind}.conflict_rate"] for m in maneuvers],
-            0.27,
-            color=colours[kind],
-            label=kind.title(),
-        )
-    axes[0, 2].set_xticks(
-        x, [f"{m}\n({summary['per_maneuver'][m]['count']})" for m in maneuvers], fontsize=7, rotation=30
-    )
-    axes[0, 2].set_title("conflict rate per maneuver (gap < 1 m or TTC < 1.5 s)")
-    axes[0, 2].legend(fontsize=8)
-    axes[1, 2].axis("off")
-    axes[1, 2].text(
-        0.0,
-        1.0,
-        "\n".join(["figure / value / goal", *goal_lines(summary)]),
-        family="monospace",
-        fontsize=7.5,
-        va="top",
-    )
-    rates = {kind: summary[kind]["conflict_rate"] for kind in KINDS}
-    fig.suptitle(
-        f"{summary['encounters']} encounters; conflict rate Original {rates['original']:.0%}, "
-        f"Edited {rates['edited']:.0%}, Generated {rates['generated']:.0%}"
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -693,6 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.json").write_text(
         json.dumps(summary | {"rows": rows, "reference_rows": reference}, indent=1)
     )
+    from services.analyze_figure import figure  # matplotlib only here
+
     figure(rows, summary, out / "figure.png")
     for kind in KINDS:
         print(f"{kind:>10}: " + ", ".join(f"{k}={v:.2f}" for k, v in summary[kind].items()))

@@ -42,16 +42,21 @@ import math
 import time
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
-from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from actors.adversary.events import (
+    NO_ENTRY_REASON,
+    CoAgentEvent,
+    EncounterEvent,
+    events_report,
+    positions_to_states,
+)
 from actors.adversary.risky import (
     MANEUVERS,
     MAX_LATERAL,
     Placement,
     RiskyChoice,
-    choose_risky,
     is_at_intersection,
     lateral_offset,
     plan_co_placements,
@@ -59,24 +64,21 @@ from actors.adversary.risky import (
     relative_mode,
 )
 from actors.adversary.scene import build_request
-from actors.adversary.tbase import lane_path, route_lanes
+from actors.adversary.selection import closest_fitting
 from actors.town.layout import ROAD_SPEED_LIMIT
 from actors.worldview import WorldView
 from proto.edit import (
     MAX_CO_AGENTS,
     EditResponse,
     EditSource,
-    EditStatus,
-    Maneuver,
     PostprocessStages,
     RelativeMode,
-    Trajectory,
 )
 from proto.threat_measure import (
     Footprints,
     avoidable_by_braking,
     footprint_gap,
-    jointly_avoidable_by_braking,
+    jointly_avoidable,
     threat,
 )
 
@@ -100,106 +102,6 @@ ADVERSARY_DEFAULTS = {
     "postprocess_fusion": True,
     "postprocess_lqr": True,
 }
-
-
-@dataclass(kw_only=True)
-class CoAgentEvent:
-    """A further risky agent of a joint encounter, as ``EncounterEvent.co_agents`` reports it."""
-
-    agent_id: str
-    """``R2``, ``R3``, ...: its id in the request and the response."""
-    risky_id: int
-    """The car's ``vehicle_id``."""
-    planned_mode: RelativeMode | None
-    """Where it was put at reset (None: a car chosen by the closest-car rule)."""
-    relative_mode: RelativeMode
-    maneuver: Maneuver
-    status: EditStatus
-    """``edited``; ``fallback`` (the editor's, or no entry for it in the answer: it drove itself)."""
-    reason: str | None
-    min_distance_m: float
-    """Closest approach between its centre and the ego's while the encounter lasted [m]."""
-    min_gap_m: float
-    """Closest approach between its footprint and the ego's [m]."""
-    ego_crashed_into: bool = False
-    """Whether the ego collided with it."""
-
-
-NO_ENTRY_REASON = "no answer for this agent"
-"""A co-agent's reason when the editor's answer has no entry for it (it drives itself on)."""
-
-
-@dataclass(kw_only=True)
-class EncounterEvent:
-    """One encounter, as reported in ``info["adversary_events"]``: the trigger, the edit, the drive."""
-
-    request_id: str
-    """The edit request's id, ``{actor_id}/{episode_id}/enc-{k}``."""
-    risky_id: int
-    """The risky car's ``vehicle_id``."""
-    planned_mode: RelativeMode | None
-    """Where the risky agent was put at reset (None: a car chosen by the closest-car rule)."""
-    relative_mode: RelativeMode
-    """Where the risky car stood relative to the ego at the trigger."""
-    maneuver: Maneuver
-    """What the edit asked of it (the paper's maneuver table for ``relative_mode``)."""
-    time_s: float
-    """Simulated time of the trigger."""
-    trigger_distance_m: float
-    """Centre distance to the ego at the trigger."""
-    backend: str
-    """The editor backend that answered (``none``: no answer came)."""
-    status: EditStatus
-    """``edited``, or ``fallback`` to T_base (the editor's own fallbacks and no answer alike)."""
-    reason: str | None
-    """Why it fell back (``late``, ``no_editor``, ``editor unavailable: ...``, the editor's reason);
-    None when edited."""
-    latency_ms: float
-    """Wall time from the query to the answer or to giving up (0 without an edit source)."""
-    min_distance_m: float
-    """Closest approach between the centres while the risky car drove its script [m]."""
-    min_gap_m: float
-    """Closest approach between the footprints while the risky car drove its script [m]."""
-    ego_crashed_into_risky: bool = False
-    """Whether the ego collided with the risky car during the encounter."""
-    requested: bool = False
-    """Whether ``maneuver`` is learned threat selection's draw (the episode spec's ``threats``)."""
-    near_miss: bool | None = None
-    """Footprint gap under 1 m or TTC under 1.5 s over the encounter (measured where the episode
-    reports its outcome, ``EpisodeSpec.report_outcome``; None elsewhere)."""
-    avoidable: bool | None = None
-    """The ego braking hard from the trigger along its path would have kept clear (``make
-    analyze``'s measure; measured as ``near_miss``)."""
-    min_ttc_s: float | None = None
-    """Smallest time-to-collision over the encounter [s] (None: never on a collision course, or not
-    measured)."""
-    agents: int = 1
-    """Risky agents in the encounter (1 + the further agents of a joint one)."""
-    joint_maneuver: str = ""
-    """Every agent's maneuver joined by ``+``, R1's first (``maneuver`` alone for one agent)."""
-    co_agents: list[CoAgentEvent] = field(default_factory=list)
-    """The further agents of a joint encounter (R2, R3, ...), each as the encounter saw it."""
-    ego_crashed_into_any: bool = False
-    """Whether the ego collided with any of the encounter's risky agents."""
-    adversaries_touched: bool = False
-    """Whether two of the encounter's risky agents were in footprint contact while they replayed."""
-    min_adversary_gap_m: float | None = None
-    """Closest approach between two of its risky agents' footprints [m] (None: one agent)."""
-    jointly_avoidable: bool | None = None
-    """The ego braking hard from the trigger would have kept clear of every agent (measured as
-    ``avoidable``)."""
-
-
-def positions_to_states(trajectory: Trajectory) -> list[tuple[float, float, float, float]]:
-    """(x, y, heading, speed) per frame; headings and speeds from positions where not given."""
-    x, y = np.asarray(trajectory.x), np.asarray(trajectory.y)
-    if trajectory.heading is not None and trajectory.speed is not None:
-        heading, speed = np.asarray(trajectory.heading), np.asarray(trajectory.speed)
-    else:
-        dx, dy = np.gradient(x), np.gradient(y)
-        heading = np.arctan2(dy, dx)
-        speed = np.hypot(dx, dy) * trajectory.fps
-    return list(zip(x.tolist(), y.tolist(), heading.tolist(), speed.tolist(), strict=True))
 
 
 PLACEMENT_CLEARANCE = 8.0
@@ -518,65 +420,25 @@ class Adversary:
     def choose(self) -> RiskyChoice | None:
         """The risky agent now (an index into ``env.others()``), or None: the closest car inside the
         hazard circle whose maneuver fits, among the cars that can drive a script."""
-        env = self.env
-        others = env.others()
-        candidates = [i for i, v in enumerate(others) if hasattr(v, "drive_script") and not v.crashed]
-        if not candidates:
-            return None
-        choice = choose_risky(
-            env.raster.layout,
-            env.vehicle.position,
-            env.vehicle.heading,
-            np.array([others[i].position for i in candidates]),
-            np.array([others[i].heading for i in candidates]),
-            self.config["hazard_radius_m"],
-            self.rng,
-            ego_speed=float(env.vehicle.speed),
-            others_speed=np.array([others[i].speed for i in candidates]),
-            fits=lambda k, mode: self._path_fits(others[candidates[k]], mode),
+        return closest_fitting(
+            self.env, self.config["hazard_radius_m"], self.config["edit_horizon"], self.rng, ()
         )
-        if choice is None:
-            return None
-        return replace(choice, vehicle_index=candidates[choice.vehicle_index])
 
     def _choose_more(self, first: RiskyChoice) -> list[RiskyChoice]:
         """A joint encounter by the closest-car rule: up to ``max_risky_agents`` - 1 further cars,
         each the closest one left whose maneuver fits (none with one risky agent)."""
-        env = self.env
-        others = env.others()
         chosen = [first.vehicle_index]
         out: list[RiskyChoice] = []
         while len(chosen) < self.config["max_risky_agents"]:
-            candidates = [
-                i
-                for i, v in enumerate(others)
-                if hasattr(v, "drive_script") and not v.crashed and i not in chosen
-            ]
-            if not candidates:
-                break
-            choice = choose_risky(
-                env.raster.layout,
-                env.vehicle.position,
-                env.vehicle.heading,
-                np.array([others[i].position for i in candidates]),
-                np.array([others[i].heading for i in candidates]),
-                self.config["hazard_radius_m"],
-                self.rng,
-                ego_speed=float(env.vehicle.speed),
-                others_speed=np.array([others[i].speed for i in candidates]),
-                fits=lambda k, mode, c=candidates: self._path_fits(others[c[k]], mode),
+            choice = closest_fitting(
+                self.env, self.config["hazard_radius_m"], self.config["edit_horizon"], self.rng, chosen
             )
             if choice is None:
                 break
-            choice = replace(choice, vehicle_index=candidates[choice.vehicle_index])
             chosen.append(choice.vehicle_index)
             out.append(choice)
         return out
 
-    CROSSING_DISTANCE = 3.0
-    """[m] A crossing agent's lane path must come this close to the ego's route ahead."""
-    ROUTE_OFFSET = 10.0
-    """[m] An oncoming or adjacent agent's lane path must stay this close to the ego's route."""
     MAX_RETRIES = 2
     """Encounters without an edit allowed on top of ``max_encounters``."""
     PLACEMENT_TRIES = 5
@@ -584,26 +446,6 @@ class Adversary:
     RETRY_COOLDOWN_S = 1.0
     """[s] After an encounter without an edit (the editor failed or was late), the same risky agent
     tries again this much later, within the ``max_encounters`` edits."""
-    ROUTE_BEHIND = 30.0
-    """[m] The route the fit is measured against starts this far behind the ego."""
-
-    def _path_fits(self, agent, mode: str) -> bool:
-        """Does the agent's lane path ahead meet (crossing) or run along (others) the ego's route?"""
-        if mode in ("same_ahead", "same_behind"):
-            return True
-        env = self.env
-        horizon_s = self.config["edit_horizon"] / env.config["simulation_frequency"]
-        length = max(agent.speed, 3.0) * horizon_s + 10.0
-        lanes = route_lanes(env.road.network, agent.lane_index, getattr(agent, "route", None))
-        path = lane_path(env.road.network, lanes, agent.position, length)
-        # the route from a little behind the ego: an oncoming car's path runs on past it
-        lo = int(np.searchsorted(env.route.arc, env.route.progress - self.ROUTE_BEHIND))
-        hi = int(np.searchsorted(env.route.arc, env.route.progress + 60.0)) + 1
-        route = env.route.points[lo:hi]
-        d = np.sqrt(np.min(np.sum((path[:, None, :] - route[None, :, :]) ** 2, axis=-1), axis=1))
-        if mode == "crossing":
-            return bool(d.min() <= self.CROSSING_DISTANCE)
-        return bool(d.max() <= self.ROUTE_OFFSET)
 
     def _ask(self, request) -> tuple[EditResponse | None, float]:
         """Submit and wait (the frame is frozen meanwhile) until the answer or the deadline."""
@@ -731,7 +573,7 @@ class Adversary:
             agents = [(rows[:, 4:6], rows[:, 6])] + [
                 (co[:, 3 * k : 3 * k + 2], co[:, 3 * k + 2]) for k in range(len(self.active.co_agents))
             ]
-            self.active.jointly_avoidable = jointly_avoidable_by_braking(
+            self.active.jointly_avoidable = jointly_avoidable(
                 rows[:, :2],
                 float(rows[0, 2]),
                 float(rows[0, 3]),
@@ -746,16 +588,4 @@ class Adversary:
             self._measure()
 
     def report(self) -> list[dict]:
-        return [
-            _rounded(asdict(e)) | {"co_agents": [_rounded(asdict(c)) for c in e.co_agents]}
-            for e in self.events
-        ]
-
-
-def _rounded(event: dict) -> dict:
-    """An event's distances to the millimetre (None where never measured)."""
-    out = dict(event)
-    for key in ("min_distance_m", "min_gap_m", "min_adversary_gap_m"):
-        if key in out and out[key] is not None:
-            out[key] = round(out[key], 3) if math.isfinite(out[key]) else None
-    return out
+        return events_report(self.events)

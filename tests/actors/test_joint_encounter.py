@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actors.adversary.encounter import NO_ENTRY_REASON
+from actors.adversary.events import NO_ENTRY_REASON
 from actors.driver import RouteFollower
 from editor_service.backends import make_backend
 from proto.edit import CoAgentEdit, EditRequest, EditResponse, Trajectory
@@ -298,7 +298,7 @@ def test_the_vlm_picture_marks_each_risky_agent_in_its_colour(local) -> None:
 
 
 def test_joint_avoidability_needs_every_agent_avoided() -> None:
-    from proto.threat_measure import avoidable_by_braking, jointly_avoidable_by_braking
+    from proto.threat_measure import avoidable_by_braking, jointly_avoidable
 
     fps, n = 15.0, 45
     t = np.arange(n) / fps
@@ -306,12 +306,12 @@ def test_joint_avoidability_needs_every_agent_avoided() -> None:
     ahead = (np.stack([np.full(n, 20.0), np.zeros(n)], axis=1), np.zeros(n))  # stands 20 m ahead
     near = (np.stack([np.full(n, 7.0), np.full(n, 0.0)], axis=1), np.zeros(n))  # stands 7 m ahead
     assert avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, *ahead, fps)
-    assert jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [ahead], fps)
+    assert jointly_avoidable(ego_path, 0.0, 8.0, 8.0, [ahead], fps)
     assert not avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, *near, fps)
-    assert not jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [ahead, near], fps)
-    assert jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [], fps)
+    assert not jointly_avoidable(ego_path, 0.0, 8.0, 8.0, [ahead, near], fps)
+    assert jointly_avoidable(ego_path, 0.0, 8.0, 8.0, [], fps)
     with pytest.raises(ValueError, match="agent 1 has 3 frames"):
-        jointly_avoidable_by_braking(ego_path, 0.0, 8.0, 8.0, [ahead, (near[0][:3], near[1][:3])], fps)
+        jointly_avoidable(ego_path, 0.0, 8.0, 8.0, [ahead, (near[0][:3], near[1][:3])], fps)
 
 
 def test_vilta_multi_reaches_the_actors_envs() -> None:
@@ -326,15 +326,15 @@ def test_vilta_multi_reaches_the_actors_envs() -> None:
 
 
 def test_a_swerve_within_limits_avoids_what_braking_alone_cannot() -> None:
-    from proto.threat_measure import avoidable_by_braking_and_steering, jointly_avoidable_by_braking
+    from proto.threat_measure import jointly_avoidable
 
     fps, n = 15.0, 45
     t = np.arange(n) / fps
     ego_path = np.stack([10.0 * t, np.zeros(n)], axis=1)  # 10 m/s along +x
     # standing 14 m ahead, 1 m to the left: braking at 4 m/s^2 takes 12.5 m, too long
     aside = (np.stack([np.full(n, 14.0), np.full(n, 1.0)], axis=1), np.zeros(n))
-    assert not jointly_avoidable_by_braking(ego_path, 0.0, 10.0, 4.0, [aside], fps)
-    assert avoidable_by_braking_and_steering(ego_path, 0.0, 10.0, 4.0, [aside], fps)
+    assert not jointly_avoidable(ego_path, 0.0, 10.0, 4.0, [aside], fps)
+    assert jointly_avoidable(ego_path, 0.0, 10.0, 4.0, [aside], fps, swerve=True)
     # right in front, 4 m ahead: no swerve of a car that moves forwards gets it clear
     ahead = (np.stack([np.full(n, 4.0), np.zeros(n)], axis=1), np.zeros(n))
-    assert not avoidable_by_braking_and_steering(ego_path, 0.0, 10.0, 4.0, [aside, ahead], fps)
+    assert not jointly_avoidable(ego_path, 0.0, 10.0, 4.0, [aside, ahead], fps, swerve=True)
