@@ -220,6 +220,18 @@ def _agent(
     return lines
 
 
+def _risky_agent(request: EditRequest, origin: tuple[float, float]) -> list[str]:
+    """The request's own risky car (R1), as :func:`_agent` describes an agent."""
+    return _agent(
+        _state(request.risky, origin),
+        request.risky_past,
+        request.risky_spec,
+        request.relative_mode,
+        request.candidate_lanes,
+        origin,
+    )
+
+
 def _nearby(cars: list[VehicleState], origin: tuple[float, float]) -> list[str]:
     if not cars:
         return []
@@ -259,14 +271,7 @@ def build_prompt(request: EditRequest) -> str:
         *_ego(request, origin),
         "",
         "## Risky agent",
-        *_agent(
-            _state(request.risky, origin),
-            request.risky_past,
-            request.risky_spec,
-            request.relative_mode,
-            request.candidate_lanes,
-            origin,
-        ),
+        *_risky_agent(request, origin),
         *_nearby(request.nearby, origin),
         "",
         "## Required behaviour",
@@ -318,14 +323,7 @@ def _joint_prompt(request: EditRequest) -> str:
         *_ego(request, origin),
         "",
         f"## Risky agent {PRIMARY_AGENT_ID} ({_colour(PRIMARY_AGENT_ID)} in the picture)",
-        *_agent(
-            _state(request.risky, origin),
-            request.risky_past,
-            request.risky_spec,
-            request.relative_mode,
-            request.candidate_lanes,
-            origin,
-        ),
+        *_risky_agent(request, origin),
     ]
     base_sections: list[str] = []  # each co-agent's T_base, quoted after the required behaviour
     for co in request.co_agents:
