@@ -13,6 +13,7 @@ agent's bad trajectory costs only that agent its edit.
 from __future__ import annotations
 
 import copy
+import functools
 from typing import Any, Literal
 
 import numpy as np
@@ -108,6 +109,12 @@ ANSWER_FIELDS = ("risk_level", "risk_category", "is_intersection", "analysis", "
 """The fields every answer has (the paper's object); ``co_agents`` is added for joint encounters."""
 
 
+@functools.cache
+def _model_schema() -> dict[str, Any]:
+    """:class:`VlmAnswer`'s JSON schema, built once (callers copy it before changing it)."""
+    return VlmAnswer.model_json_schema()
+
+
 def answer_json_schema(n: int, co_agent_ids: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
     """The JSON schema a backend sends as the response schema: exactly ``n`` waypoint pairs, no extras.
 
@@ -122,7 +129,7 @@ def answer_json_schema(n: int, co_agent_ids: tuple[str, ...] | list[str] = ()) -
     ids = list(co_agent_ids)
     if len(set(ids)) != len(ids):
         raise ValueError(f"co-agent ids must be distinct, got {ids}")
-    schema = copy.deepcopy(VlmAnswer.model_json_schema())
+    schema = copy.deepcopy(_model_schema())
     schema.pop("$defs", None)
     co_agents = schema["properties"].pop("co_agents")
     waypoints = schema["properties"]["waypoints"]

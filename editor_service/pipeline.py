@@ -68,12 +68,12 @@ class UnusableRequest(ValueError):
 
 
 _NUMERIC_ERRORS = (ValueError, ArithmeticError)
+"""What numeric code raises on absurd (but schema-valid) numbers; pydantic's ``ValidationError`` of
+a non-finite trajectory and numpy's ``LinAlgError`` are ``ValueError``s."""
 
 NO_PLAN = "the backend has no plan for it: "
 """How a co-agent entry's ``problem`` starts where the backend itself leaves that agent without a plan
 (and says why after it): the agent falls back with that as its reason, not as an invalid answer."""
-"""What numeric code raises on absurd (but schema-valid) numbers; pydantic's ``ValidationError`` of
-a non-finite trajectory and numpy's ``LinAlgError`` are ``ValueError``s."""
 
 
 def _why(err: Exception) -> str:

@@ -32,7 +32,7 @@ import numpy as np
 
 from editor_service.joint import is_risky_agent
 from editor_service.postprocess import MOTION_LIMITS
-from proto.edit import PRIMARY_AGENT_ID, EditRequest, Trajectory, VehicleSpec, VehicleState
+from proto.edit import PRIMARY_AGENT_ID, EditRequest, VehicleState
 
 MAX_ROUTE_POINTS = 20
 """The ego's future route and the pasts are subsampled to at most this many points."""
@@ -194,15 +194,11 @@ def _ego(request: EditRequest, origin: tuple[float, float]) -> list[str]:
     ]
 
 
-def _agent(
-    now: str,
-    past: Trajectory,
-    spec: VehicleSpec,
-    relative_mode: str,
-    lanes: list,
-    origin: tuple[float, float],
-) -> list[str]:
-    """A risky agent's lines: ``now`` (its state), then its past and lanes relative to ``origin``."""
+def _agent(view: EditRequest, origin: tuple[float, float]) -> list[str]:
+    """The risky agent of a single-agent ``view`` (a request, or one agent's ``agent_view``): its
+    state, past and lanes relative to ``origin``, its limits and where it is relative to the ego."""
+    now, past, spec = _state(view.risky, origin), view.risky_past, view.risky_spec
+    relative_mode, lanes = view.relative_mode, view.candidate_lanes
     lines = [
         f"Now: {now}.",
         f"Past positions (oldest first, last = now): {_pairs(past.xy(), origin, MAX_ROUTE_POINTS)}",
@@ -218,18 +214,6 @@ def _agent(
         lines.append("Lane centre lines the agent can follow from where it is:")
         lines += [f"- {_pairs(lane, origin, MAX_LANE_POINTS)}" for lane in lanes[:MAX_LANES]]
     return lines
-
-
-def _risky_agent(request: EditRequest, origin: tuple[float, float]) -> list[str]:
-    """The request's own risky car (R1), as :func:`_agent` describes an agent."""
-    return _agent(
-        _state(request.risky, origin),
-        request.risky_past,
-        request.risky_spec,
-        request.relative_mode,
-        request.candidate_lanes,
-        origin,
-    )
 
 
 def _nearby(cars: list[VehicleState], origin: tuple[float, float]) -> list[str]:
@@ -271,7 +255,7 @@ def build_prompt(request: EditRequest) -> str:
         *_ego(request, origin),
         "",
         "## Risky agent",
-        *_risky_agent(request, origin),
+        *_agent(request, origin),
         *_nearby(request.nearby, origin),
         "",
         "## Required behaviour",
@@ -323,7 +307,7 @@ def _joint_prompt(request: EditRequest) -> str:
         *_ego(request, origin),
         "",
         f"## Risky agent {PRIMARY_AGENT_ID} ({_colour(PRIMARY_AGENT_ID)} in the picture)",
-        *_risky_agent(request, origin),
+        *_agent(request, origin),
     ]
     base_sections: list[str] = []  # each co-agent's T_base, quoted after the required behaviour
     for co in request.co_agents:
@@ -333,7 +317,7 @@ def _joint_prompt(request: EditRequest) -> str:
             f"## Risky agent {co.agent_id} ({_colour(co.agent_id)} in the picture)",
             f"Relative to R1: {_state(co.state, origin)}; its own positions below are relative to its "
             f"current position, world ({own[0]:.3f}, {own[1]:.3f}) m.",
-            *_agent(_state(co.state, own), co.past, co.spec, co.relative_mode, co.candidate_lanes, own),
+            *_agent(request.agent_view(co.agent_id), own),
         ]
         base_sections += [
             "",

@@ -214,13 +214,9 @@ def avoidable_by_braking(
     fps: float,
 ) -> bool:
     """Would the ego, braking as hard as it can from frame 0 along the path it drove, have kept its
-    footprint clear of the agent's over the whole trajectory?"""
-    agent_xy = np.asarray(agent_xy, dtype=float).reshape(-1, 2)
-    n = len(agent_xy)
-    braking = braking_path(ego_path_xy, ego_speed, ego_deceleration, n, fps)
-    headings = headings_along(braking, ego_heading, fps)
-    gap = footprint_gap(Footprints.of(braking, headings), Footprints.of(agent_xy, agent_heading))
-    return bool(gap.min() > 0.0)
+    footprint clear of the agent's over the whole trajectory? (:func:`jointly_avoidable` of one agent.)"""
+    agents = [(agent_xy, agent_heading)]
+    return jointly_avoidable(ego_path_xy, ego_heading, ego_speed, ego_deceleration, agents, fps)
 
 
 def _overlap_window(position: np.ndarray, velocity: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray]:

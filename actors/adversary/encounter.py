@@ -357,31 +357,29 @@ class Adversary:
         """A planted agent joining an encounter another agent triggered: its maneuver is read off
         the table for where it stands now (its place's requested maneuver where it stands as planned)."""
         env, ego = self.env, self.env.vehicle
-        others = env.others()
         at_intersection = is_at_intersection(
             env.raster.layout, float(ego.position[0]), float(ego.position[1])
         )
         mode = relative_mode(ego.position, ego.heading, agent.position, agent.heading, at_intersection)
         d = float(np.linalg.norm(agent.position - ego.position))
+        return self._table_choice(agent, placement, mode, at_intersection, d)
+
+    def _table_choice(
+        self, agent, placement: Placement, mode: RelativeMode, at_intersection: bool, d: float
+    ) -> RiskyChoice:
+        """``agent``'s choice where it stands in ``mode``: its place's requested maneuver where it
+        stands as planned, else one the table allows for ``mode`` (drawn where there are several)."""
+        index = self.env.others().index(agent)
         if placement.maneuver is not None and mode == placement.planned_mode:
-            return RiskyChoice(others.index(agent), mode, placement.maneuver, at_intersection, d, True)
+            return RiskyChoice(index, mode, placement.maneuver, at_intersection, d, True)
         options = MANEUVERS[mode]
         maneuver = options[int(self.rng.integers(len(options)))] if len(options) > 1 else options[0]
-        return RiskyChoice(others.index(agent), mode, maneuver, at_intersection, d)
+        return RiskyChoice(index, mode, maneuver, at_intersection, d)
 
-    def choose_designated(
-        self, now: float, agent=None, placement: Placement | None = None
-    ) -> RiskyChoice | None:
-        """A planted agent (by default the designated one, at its ``placement``), if it is time (see
-        the module docstring), else None."""
+    def choose_designated(self, now: float, agent, placement: Placement) -> RiskyChoice | None:
+        """A planted agent still in the game, at its ``placement``, if it is time (see the module
+        docstring), else None."""
         env = self.env
-        agent = agent if agent is not None else self.designated
-        placement = placement if placement is not None else self.placement
-        others = env.others()
-        if self._gone(agent):
-            if agent is self.designated:
-                self.designated = None
-            return None
         ego = env.vehicle
         d = float(np.linalg.norm(agent.position - ego.position))
         if d > self.config["hazard_radius_m"]:
@@ -398,11 +396,7 @@ class Adversary:
                 return None  # on another road: its maneuver would not fit yet
             if mode == "opposite" and self._passed(agent):
                 return None
-        if placement.maneuver is not None and mode == placement.planned_mode:
-            return RiskyChoice(others.index(agent), mode, placement.maneuver, at_intersection, d, True)
-        options = MANEUVERS[mode]
-        maneuver = options[int(self.rng.integers(len(options)))] if len(options) > 1 else options[0]
-        return RiskyChoice(others.index(agent), mode, maneuver, at_intersection, d)
+        return self._table_choice(agent, placement, mode, at_intersection, d)
 
     def _passed(self, agent) -> bool:
         """Is an oncoming car already behind the ego?"""

@@ -20,6 +20,7 @@ back). A co-agent with no clear plan at all gets an entry without waypoints whos
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -52,14 +53,14 @@ SCRIPTED_CANDIDATES = 8
 """How many candidate plans the scripted backend draws per co-agent."""
 
 YIELD_ACCELERATIONS = (2.5, -1.5, 4.0, -3.0)
-
-YIELD_MIN_SPEED = 1.5
-"""[m/s] The slowest a yielding co-agent gets: not a stop, which the fusion stage blends with a
-``T_base`` that drives on into a path that backs up (see the scripted ``sudden_brake``)."""
 """[m/s^2] The plans a co-agent without a clear plan of its maneuver falls back on, in order: along
 its own ``T_base`` path, speeding away (a car ahead clearing the gap another agent cuts into) or
 holding back (a car beside or behind letting it in), at a constant acceleration from its speed (to
 its :attr:`~proto.edit.VehicleSpec.max_speed`, or down to :data:`YIELD_MIN_SPEED`)."""
+
+YIELD_MIN_SPEED = 1.5
+"""[m/s] The slowest a yielding co-agent gets: not a stop, which the fusion stage blends with a
+``T_base`` that drives on into a path that backs up (see the scripted ``sudden_brake``)."""
 
 _RISK_ORDER = ("High", "Medium", "Low")
 
@@ -306,7 +307,7 @@ class _ScriptedPicker:
                 problems.append(str(err))
                 continue
             draws.append(_Draw(c, answer, path, ego.score(path)))
-        yielding = _memo(lambda: yielding_plans(view, ego))
+        yielding = functools.cache(lambda: yielding_plans(view, ego))
         return cls(agent_id, view.maneuver, driven_fallback(view), count, draws, problems, yielding)
 
     def pick(self, planned: Sequence[AgentPath]) -> tuple[VlmAnswer, Footprints, str] | str:
@@ -342,18 +343,6 @@ def _clear_of(
     fits = [(d, gap, whose) for d, gap, whose in clear if gap >= JOINT_CLEARANCE_M]
     gap, whose = min(((g, w) for _, g, w in clear), key=lambda pair: pair[0], default=(math.inf, None))
     return fits, gap, whose
-
-
-def _memo(make: Callable[[], list[_Draw]]) -> Callable[[], list[_Draw]]:
-    """``make``, called once, on first use."""
-    cache: list[list[_Draw]] = []
-
-    def get() -> list[_Draw]:
-        if not cache:
-            cache.append(make())
-        return cache[0]
-
-    return get
 
 
 def yielding_plans(view: EditRequest, ego: EgoCheck) -> list[_Draw]:

@@ -198,20 +198,41 @@ class JointAnswers:
         return future
 
 
-def _joint_episodes(local, drop_co_agents: bool = False, seeds=range(8)):
-    """Challenging town-a episodes with two risky agents; the ones whose encounter had both."""
-    for seed in seeds:
-        source = JointAnswers(local, drop_co_agents)
+JOINT_SEEDS = range(8)
+
+
+@pytest.fixture(scope="module")
+def joint_runs(local) -> list[tuple[int, object, dict, JointAnswers, dict]]:
+    """Challenging town-a episodes with ``max_risky_agents=2``, seeds :data:`JOINT_SEEDS`, run once
+    for the tests that read them: (seed, world, info, source, states)."""
+    runs = []
+    for seed in JOINT_SEEDS:
+        source = JointAnswers(local)
         world, info, states = run_episode(source, seed, max_risky_agents=2)
+        runs.append((seed, world, info, source, states))
+    return runs
+
+
+def _two_agent_encounters(runs):
+    """Each run's first encounter that had two agents: (seed, world, event, source, states)."""
+    for seed, world, info, source, states in runs:
         for event in info["adversary_events"]:
             if event["agents"] == 2:
                 yield seed, world, event, source, states
                 break
 
 
-def test_k2_plants_two_agents_triggers_them_together_and_replays_both_t_finals(local) -> None:
+def _joint_episodes(local, drop_co_agents: bool = False, seeds=JOINT_SEEDS):
+    """:func:`_two_agent_encounters` of episodes run now (for an editor other than the fixture's)."""
+    for seed in seeds:
+        source = JointAnswers(local, drop_co_agents)
+        world, info, states = run_episode(source, seed, max_risky_agents=2)
+        yield from _two_agent_encounters([(seed, world, info, source, states)])
+
+
+def test_k2_plants_two_agents_triggers_them_together_and_replays_both_t_finals(joint_runs) -> None:
     checked = 0
-    for _seed, world, event, source, states in _joint_episodes(local):
+    for _seed, world, event, source, states in _two_agent_encounters(joint_runs):
         request = source.requests[event["request_id"]]
         response = source.responses[event["request_id"]]
         (co,) = event["co_agents"]
@@ -239,13 +260,11 @@ def test_k2_plants_two_agents_triggers_them_together_and_replays_both_t_finals(l
     assert checked == 2, "fewer than two episodes of eight planted and triggered two agents"
 
 
-def test_only_planted_cars_inside_the_hazard_circle_join_the_encounter(local) -> None:
+def test_only_planted_cars_inside_the_hazard_circle_join_the_encounter(joint_runs) -> None:
     """At the trigger every co-agent of the request stands inside the hazard circle around the ego;
     a planted car farther away drives on as traffic (over these episodes some do)."""
     joined = left = 0
-    for seed in range(8):
-        source = JointAnswers(local)
-        world, info, _ = run_episode(source, seed, max_risky_agents=2)
+    for _seed, world, info, source, _states in joint_runs:
         radius = world.config["hazard_radius_m"]
         for event in info["adversary_events"]:
             request = source.requests[event["request_id"]]
@@ -287,10 +306,10 @@ def picture_colour_at(request: EditRequest, x: float, y: float) -> tuple[int, in
     return tuple(int(c) for c in image[row, col])
 
 
-def test_the_vlm_picture_marks_each_risky_agent_in_its_colour(local) -> None:
+def test_the_vlm_picture_marks_each_risky_agent_in_its_colour(joint_runs) -> None:
     from actors.bev import COLOR_CO_RISKY, COLOR_RISKY
 
-    _, _, event, source, _ = next(_joint_episodes(local))
+    _, _, event, source, _ = next(_two_agent_encounters(joint_runs))
     request = source.requests[event["request_id"]]
     assert picture_colour_at(request, request.risky.x, request.risky.y) == COLOR_RISKY
     (co,) = request.co_agents
