@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
 
+from learner.config import cpu_flags
 from learner.networks import LOG_SQRT_2PI, OBS_VECTOR, STAT_KEYS, TwinSAC
 from learner.parallel import Helper, InlineHelper, Task
 from proto.policy import LOG_STD_MAX, LOG_STD_MIN, PolicySpec, relu_
@@ -49,10 +50,18 @@ def relu_backward_(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     return grad
 
 
-ONEDNN_FP32 = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
-"""Whether torch has oneDNN's linear: the hidden layers' fp32 products on a CPU go through it. Torch's
-own fp32 ``mm`` calls MKL, which on an AMD EPYC took 2.2-2.6x oneDNN's time for each of the update's
-products (docs/learning.md, "Where the cores go"); bf16 products already run on oneDNN."""
+ONEDNN_FP32_FEATURE = "avx512f"
+"""The CPU flag under which oneDNN's fp32 linear beats MKL's sgemm on the update's products."""
+
+ONEDNN_FP32 = (
+    torch.backends.mkldnn.is_available()
+    and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    and ONEDNN_FP32_FEATURE in cpu_flags()
+)
+"""Whether the hidden layers' fp32 products on a CPU go through oneDNN's linear, not torch's own
+``mm`` (MKL). With AVX-512, oneDNN took 0.38-0.45 of MKL's time per product of the update; on an
+AVX2-only AMD EPYC it took 1.07-1.17 (1 thread, best of 5; docs/learning.md). bf16 products always
+run on oneDNN."""
 
 
 def matmul(
