@@ -91,21 +91,24 @@ _REPLAY = PostprocessStages(bspline=False, fusion=False, lqr=False)
 """With the LQR stage off (w/o PP), or when it fails: kinematics read off the positions."""
 
 
-def _post(
-    request: EditRequest, t_edit: np.ndarray, t_base: np.ndarray | None, stages: PostprocessStages
-) -> PostprocessResult:
-    """:func:`postprocess` for this request's risky car: from its state and its steering now, in the
-    vehicle's spec and :data:`~editor_service.postprocess.MOTION_LIMITS` (the same for an edit and for
-    a fallback)."""
-    return postprocess(
+def _execute(
+    request: EditRequest, t_edit: np.ndarray, stages: PostprocessStages, *, fuse_with_t_base: bool
+) -> tuple[PostprocessResult, Trajectory]:
+    """``t_edit`` post-processed for this request's risky car (from its state and its steering now,
+    in the vehicle's spec and :data:`~editor_service.postprocess.MOTION_LIMITS`, the same for an edit
+    and for a fallback): every stage's result and ``T_final`` in wire form. ``fuse_with_t_base``: the
+    fusion may lean on the request's ``T_base``. Raises one of :data:`_NUMERIC_ERRORS` when the
+    numbers give no finite trajectory."""
+    result = postprocess(
         t_edit,
-        t_base,
+        request.t_base.xy() if fuse_with_t_base else None,
         request.risky,
         request.risky_spec,
         request.fps,
         stages,
         initial_steering=steering_now(request.risky_past, request.risky_spec.wheelbase),
     )
+    return result, to_trajectory(result.t_final, request.fps)
 
 
 def fallback_final(request: EditRequest) -> Trajectory:
@@ -118,11 +121,11 @@ def fallback_final(request: EditRequest) -> Trajectory:
     base = request.t_base.xy()
     if request.postprocess.lqr:
         try:
-            return to_trajectory(_post(request, base, None, _DRIVE).t_final, request.fps)
+            return _execute(request, base, _DRIVE, fuse_with_t_base=False)[1]
         except _NUMERIC_ERRORS:
             pass  # replay it as it is, below
     try:
-        return to_trajectory(_post(request, base, None, _REPLAY).t_final, request.fps)
+        return _execute(request, base, _REPLAY, fuse_with_t_base=False)[1]
     except _NUMERIC_ERRORS as err:
         raise UnusableRequest(
             f"t_base cannot be executed at fps {request.fps:g} (no finite kinematics): {_why(err)}"
@@ -182,9 +185,9 @@ async def _edit_primary(request: EditRequest, backend: EditorBackend) -> EditOut
     post_start = time.perf_counter()
     try:
         # generate: never fused with T_base
-        base = request.t_base.xy() if request.mode == "edit" else None
-        stages = _post(request, t_edit, base, request.postprocess)
-        t_final = to_trajectory(stages.t_final, request.fps)
+        stages, t_final = _execute(
+            request, t_edit, request.postprocess, fuse_with_t_base=request.mode == "edit"
+        )
         t_edit_out = Trajectory(fps=request.fps, x=t_edit[:, 0].tolist(), y=t_edit[:, 1].tolist())
     except _NUMERIC_ERRORS as err:
         return fallback(f"post-processing failed: {_why(err)}", answer)
@@ -233,9 +236,9 @@ def _edit_co_agents(request: EditRequest, primary: EditOutcome) -> EditOutcome:
             reason = str(result) if unplanned else f"{prefix}{result}"
         else:
             try:
-                base = view.t_base.xy() if request.mode == "edit" else None
-                stages = _post(view, result, base, request.postprocess)
-                t_final = to_trajectory(stages.t_final, request.fps)
+                stages, t_final = _execute(
+                    view, result, request.postprocess, fuse_with_t_base=request.mode == "edit"
+                )
             except _NUMERIC_ERRORS as err:
                 reason = f"{co.agent_id}: post-processing failed: {_why(err)}"
             else:
