@@ -408,6 +408,15 @@ class EditResponse(_Model):
         check_schema_version(value)
         return value
 
+    def co_edit(self, agent_id: str) -> CoAgentEdit:
+        """The edit of co-agent ``agent_id`` (``R2``, ``R3``, ...); ``KeyError`` naming the id and the
+        ids present where this response has no entry for it."""
+        for entry in self.co_agents:
+            if entry.agent_id == agent_id:
+                return entry
+        present = [entry.agent_id for entry in self.co_agents]
+        raise KeyError(f"the response has no co-agent {agent_id!r}; its co-agents are {present}")
+
 
 @runtime_checkable
 class EditSource(Protocol):

@@ -34,8 +34,10 @@ limits, and the reference driver crashing more often than at k = 1 (the differen
 def co_final(response: EditResponse, co: CoAgent) -> Trajectory:
     """A co-agent's ``T_final`` in ``response``; its ``T_base`` where the answer has no entry for it
     (it drives itself on)."""
-    entry = next((e for e in response.co_agents if e.agent_id == co.agent_id), None)
-    return entry.t_final if entry is not None else co.t_base
+    try:
+        return response.co_edit(co.agent_id).t_final
+    except KeyError:
+        return co.t_base
 
 
 def headings_of(t: Trajectory, initial: float) -> np.ndarray:

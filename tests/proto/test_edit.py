@@ -49,3 +49,16 @@ def test_non_finite_trajectories_are_rejected(bad):
 def test_trajectory_fields_must_have_equal_lengths():
     with pytest.raises(pydantic.ValidationError, match="'y' has 1 frames"):
         edit.Trajectory(fps=15, x=[0.0, 1.0], y=[0.0])
+
+
+def test_co_edit_gives_the_co_agent_or_names_the_ids_present():
+    data = EditResponse.model_json_schema()["examples"][0]
+    r2 = {"agent_id": "R2", "status": "fallback", "reason": "invalid answer", "t_final": data["t_final"]}
+    r3 = r2 | {"agent_id": "R3", "status": "edited", "reason": None}
+    response = EditResponse.model_validate(data | {"co_agents": [r2, r3]})
+    assert response.co_edit("R3") is response.co_agents[1]
+    assert response.co_edit("R2").status == "fallback"
+    with pytest.raises(KeyError, match=r"no co-agent 'R4'; its co-agents are \['R2', 'R3'\]"):
+        response.co_edit("R4")
+    with pytest.raises(KeyError, match=r"no co-agent 'R2'; its co-agents are \[\]"):
+        EditResponse.model_validate(data).co_edit("R2")
