@@ -257,6 +257,7 @@ class Adversary:
             ),
             seed=int(self.rng.integers(1 << 31)),
             co_choices=[c for c, _ in co],
+            others=others,
         )
         response, latency_ms = self._ask(request)
         if response is not None:

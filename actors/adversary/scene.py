@@ -116,26 +116,27 @@ def build_request(
     postprocess: PostprocessStages | None = None,
     seed: int = 0,
     co_choices: Sequence[RiskyChoice] = (),
+    others: Sequence | None = None,
 ) -> tuple[EditRequest, np.ndarray]:
     """The request for an encounter, and R1's ``T_base`` as an (N, 2) array.
 
     ``co_choices``: a joint encounter's further risky agents, sent as co-agents ``R2``, ``R3``, ...
     in this order; the picture marks each in its colour (:data:`actors.bev.COLOR_CO_RISKY`) with its
-    past and, in mode ``edit``, its ``T_base``, and none of them is listed in ``nearby``."""
+    past and, in mode ``edit``, its ``T_base``, and none of them is listed in ``nearby``.
+    ``others``: ``env.others()`` now, where the caller has listed them already (the choices' indices
+    point into it); listed here otherwise."""
     fps = float(env.config["simulation_frequency"])
     ego = env.vehicle
-    agent = env.others()[choice.vehicle_index]
+    cars = env.others() if others is None else others
+    agent = cars[choice.vehicle_index]
     agent_past, base, reach = _agent_scene(env, agent, horizon, fps)
     route_ahead = env.route.points_ahead(80)
-    ego_box, others, risky_box = env.boxes(risky_vehicle=agent)
     paths = [(agent_past[:, :2], COLOR_PAST)] + ([(base, COLOR_T_BASE)] if mode == "edit" else [])
-    co_vehicles = [env.others()[c.vehicle_index] for c in co_choices]
+    co_vehicles = [cars[c.vehicle_index] for c in co_choices]
+    risky_cars = [agent, *co_vehicles]
+    traffic = [v for v in cars if not any(v is r for r in risky_cars)]
     co_agents: list[CoAgent] = []
     co_boxes: list[tuple[str, Box]] = []
-    if co_choices:
-        # env.boxes lists the cars but the risky one in env.others()'s order
-        cars = [v for v in env.others() if v is not agent]
-        others = [box for v, box in zip(cars, others, strict=True) if not any(v is c for c in co_vehicles)]
     for k, (co_choice, vehicle) in enumerate(zip(co_choices, co_vehicles, strict=True)):
         agent_id = f"R{k + 2}"
         past, co_base, co_reach = _agent_scene(env, vehicle, horizon, fps)
@@ -156,21 +157,16 @@ def build_request(
     raster = env.vlm_raster()
     png = vlm_view_png(
         raster,
-        ego_box,
-        others,
-        risky_box,
+        _box(ego),
+        [_box(v) for v in traffic],
+        _box(agent),
         route_ahead,
         paths=paths,
         half_extent_m=VLM_HALF_EXTENT,
         co_risky=co_boxes,
     )
     side = round(2 * VLM_HALF_EXTENT / raster.scale)
-    risky_cars = [agent, *co_vehicles]
-    nearby = [
-        _state(v)
-        for v in env.others()
-        if not any(v is r for r in risky_cars) and np.linalg.norm(v.position - ego.position) < NEARBY_RADIUS
-    ]
+    nearby = [_state(v) for v in traffic if np.linalg.norm(v.position - ego.position) < NEARBY_RADIUS]
     request = EditRequest(
         request_id=request_id,
         actor_id=actor_id,
