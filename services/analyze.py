@@ -258,7 +258,8 @@ def collect(
             heading = headings_of(trajectory, request.risky.heading)
             f = features(xy, fps, request.risky.heading)
             f["min_distance_m"] = float(np.min(np.linalg.norm(xy - ego[:, :2], axis=1)))
-            f |= threat(ego[:, :2], ego[:, 2], xy, heading, fps).as_dict()
+            r1_threat = threat(ego[:, :2], ego[:, 2], xy, heading, fps)
+            f |= r1_threat.as_dict()
             f["avoidable"] = avoidable_by_braking(
                 ego[:, :2],
                 float(ego[0, 2]),
@@ -277,7 +278,14 @@ def collect(
             f["exceeds_limit"] = bool(report.exceeds_any)
             if scenes.k > 1:
                 f |= joint_figures(
-                    ego, world.config["max_deceleration"], fps, request, (xy, heading, report), scene, kind
+                    ego,
+                    world.config["max_deceleration"],
+                    fps,
+                    request,
+                    (xy, heading, report),
+                    r1_threat,
+                    scene,
+                    kind,
                 )
             row[kind] = f
         if scenes.k > 1:

@@ -13,6 +13,7 @@ from editor_service.postprocess import motion_limit_report
 from proto.edit import CoAgent, EditRequest, EditResponse, Trajectory
 from proto.threat_measure import (
     Footprints,
+    Threat,
     footprint_gap,
     headings_along,
     jointly_avoidable,
@@ -53,18 +54,20 @@ def joint_figures(
     fps: float,
     request: EditRequest,
     r1: tuple[np.ndarray, np.ndarray, object],
+    r1_threat: Threat,
     scene: dict,
     kind: str,
 ) -> dict:
     """One joint encounter's figures for one kind (see the module docstring): ``r1`` is R1's
-    positions, headings and motion-limit report, the co-agents' trajectories come from ``scene``.
+    positions, headings and motion-limit report and ``r1_threat`` its threat to ``ego`` (the caller
+    has it already for R1's own figures), the co-agents' trajectories come from ``scene``.
     R1's own conflict is kept as ``r1_conflict``."""
     agents = [r1]
     for co, trajectories in zip(request.co_agents, scene["co_agents"], strict=True):
         t: Trajectory = trajectories[kind]
         report = motion_limit_report(t, initial_heading=co.state.heading, spec=co.spec)
         agents.append((t.xy(), headings_of(t, co.state.heading), report))
-    threats = [threat(ego[:, :2], ego[:, 2], xy, heading, fps) for xy, heading, _ in agents]
+    threats = [r1_threat] + [threat(ego[:, :2], ego[:, 2], xy, heading, fps) for xy, heading, _ in agents[1:]]
     ttcs = [m.min_ttc_s for m in threats if math.isfinite(m.min_ttc_s)]
     boxes = [Footprints.of(xy, heading) for xy, heading, _ in agents]
     contacts = sum(
