@@ -104,9 +104,10 @@ class LearnerSettings(BaseSettings):
     head's layers while the main thread runs the other's, the next replay batch sampled (and, on a
     GPU, copied through pinned memory) while an update runs. The updates are the single-threaded
     ones, bit for bit. ``auto`` = on for a CUDA learner (the CPU prepares the next batch while the
-    GPU computes), off for a CPU learner: on 2 cores the helper took the actors' core and the stack
-    trained slower with it than without (docs/learning.md, "Where the cores go"); ``on`` / ``off``
-    force it."""
+    GPU computes); on a CPU, whichever of the two trains this run faster, measured on its own
+    phases and again every few minutes (``learner.parallel.HelperProbe``): the helper pays where the
+    actors leave their core idle and costs where they need it (docs/learning.md, "The learner on the
+    second core"); ``on`` / ``off`` force it."""
     torch_threads: int = Field(0, ge=0, validation_alias=_alias("TORCH_THREADS"))
     """Torch intra-op threads of the learner; 0 = half the cores (the actors, one thread each, use
     the rest)."""
@@ -142,11 +143,12 @@ class LearnerSettings(BaseSettings):
             return torch.bfloat16 if fast_bf16(device) else torch.float32
         return torch.bfloat16 if self.precision == "bf16" else torch.float32
 
-    def parallel(self, device: torch.device) -> bool:
-        """Whether the update on ``device`` takes a second thread (:attr:`parallel_update`)."""
+    def parallel(self, device: torch.device) -> Literal["on", "off", "probe"]:
+        """Whether the update on ``device`` takes a second thread (:attr:`parallel_update`):
+        ``probe`` = measured on the run (``learner.parallel.HelperProbe``)."""
         if self.parallel_update == "auto":
-            return device.type == "cuda"
-        return self.parallel_update == "on"
+            return "on" if device.type == "cuda" else "probe"
+        return self.parallel_update
 
     def threads(self) -> int:
         return learner_threads(self.torch_threads)

@@ -42,7 +42,7 @@ from learner.accounting import Accounting, Counters, accounting_before_format_4
 from learner.config import LearnerSettings, emulated_bf16_warning
 from learner.manual_grad import VectorSACGradients
 from learner.networks import STAT_KEYS, make_loss
-from learner.parallel import Helper, InlineHelper, UpdateHelper
+from learner.parallel import Helper, HelperProbe, InlineHelper, UpdateHelper
 from learner.replay import FrameReplay
 from proto.chunks import TransitionChunk
 from proto.policy import PolicySpec, WeightsHeader, encode_weights
@@ -102,9 +102,12 @@ class Learner:
             self.loss.low_precision(self.dtype)  # bf16 copies of the hidden layers' weights
         # Hand-written gradients where they measured faster: vector updates, in both precisions
         # (bev's CNN dominates its update). docs/learning.md has the figures.
-        self.helper: Helper = UpdateHelper() if settings.parallel(self.device) else InlineHelper()
+        parallel = settings.parallel(self.device)
+        self.helper: Helper = InlineHelper() if parallel == "off" else UpdateHelper()
         """The update's second thread (``learner.parallel``): one Q head's layers, the next batch."""
         weakref.finalize(self, self.helper.close)
+        self.probe = HelperProbe(self.helper, InlineHelper()) if parallel == "probe" else None
+        """Where the run measures which is faster, with the helper or without (``PARALLEL_UPDATE``)."""
         by_hand = VectorSACGradients.applies(spec)
         self.manual = VectorSACGradients(self.loss, self.helper) if by_hand else None
         """The update's gradients by hand (``learner.manual_grad``); None: autograd."""
@@ -219,8 +222,16 @@ class Learner:
         self.counters.updates += 1
         return stats
 
+    def use_helper(self, helper: Helper) -> None:
+        """Run the next updates with ``helper`` (the same updates either way, bit for bit)."""
+        self.helper = helper
+        if self.manual is not None:
+            self.manual.helper = helper
+
     def train_phase(self) -> dict[str, float]:
         """``gradient_steps`` updates (fewer if the budget ends), then a new policy version."""
+        if self.probe is not None:
+            self.use_helper(self.probe.helper_for_phase(time.monotonic(), self.counters.env_steps))
         start = time.perf_counter()
         n = min(self.settings.gradient_steps, self.update_budget() - self.counters.updates)
         stats = self.updates(n)
@@ -255,8 +266,15 @@ class Learner:
         return next(g["lr"] for g in self.optimizer.param_groups if g["name"] == part)
 
     def metrics(self) -> dict[str, float | int]:
-        """One metrics row (``Accounting.metrics``) with the replay's size and the learning rate."""
-        return self.accounting.metrics({"replay_transitions": len(self.replay), "lr": self.lr("actor")})
+        """One metrics row (``Accounting.metrics``) with the replay's size, the learning rate and
+        ``update_helper`` (1 while the updates take the second thread, 0 while they run inline)."""
+        return self.accounting.metrics(
+            {
+                "replay_transitions": len(self.replay),
+                "lr": self.lr("actor"),
+                "update_helper": int(isinstance(self.helper, UpdateHelper)),
+            }
+        )
 
     # -- checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

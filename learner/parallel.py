@@ -5,9 +5,10 @@ The helper is one more thread of the learner process, free to run on the learner
 one task at a time: one Q head's layers while the main thread does the other's
 (``learner.manual_grad``), or the next replay batch while the current update runs
 (``Learner.updates``). It pays where a core would otherwise idle: beside a CUDA learner, whose CPU
-prepares the next batch while the GPU computes (``PARALLEL_UPDATE=auto``). On a 2-core CPU stack
-the actors need that core, and the stack trained slower with the helper than without
-(docs/learning.md, "Where the cores go"). The loop reads::
+prepares the next batch while the GPU computes, and on a CPU stack whose actors leave their core
+idle while they wait for the learner; where the actors need that core, the stack trains slower with
+the helper than without (docs/learning.md, "The learner on the second core"). So on a CPU
+``PARALLEL_UPDATE=auto`` measures both on the run itself (:class:`HelperProbe`). The loop reads::
 
     helper = UpdateHelper()
     task = helper.submit(lambda: head(1))   # the helper starts it when it wakes
@@ -26,14 +27,17 @@ two threads' kernels overlap.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import queue
+import statistics
 import threading
 from collections.abc import Callable
-from typing import Generic, TypeVar
+from typing import Generic, Literal, TypeVar
 
 import torch
 
+log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
@@ -140,3 +144,91 @@ class InlineHelper:
 
 
 Helper = UpdateHelper | InlineHelper
+
+
+HelperMode = Literal["inline", "helper"]
+
+
+class HelperProbe:
+    """``PARALLEL_UPDATE=auto`` on a CPU: the helper thread or not, whichever trains this run faster
+    on this machine, measured on the run's own phases. Both give the same updates bit for bit, so
+    the choice changes the speed only, and it may change at any phase. The loop reads::
+
+        probe = HelperProbe(UpdateHelper(), InlineHelper())
+        while training:
+            learner.use_helper(probe.helper_for_phase(time.monotonic(), learner.counters.env_steps))
+            learner.train_phase()
+
+    The first :data:`SETTLE_PHASES` phases run inline (the warm-up's backlog, when the actors wait
+    whatever the learner does). Then windows of :data:`WINDOW_PHASES` phases alternate inline and
+    helper, :data:`ROUNDS` of each. A window's rate is the env steps the actors delivered over the
+    wall time from its first phase to the next window's first: the stack's own rate, so a helper
+    that starves the actors of their core shows as a slower window at once. (Its updates would not:
+    at UTD 1 a window can spend the steps the actors had queued within their policy-lag allowance
+    during the window before.) The faster median wins where it beats the other
+    by :data:`MARGIN`; else inline. After :data:`REPROBE_PHASES` phases on the choice the windows run
+    again (the machine's load changes)."""
+
+    SETTLE_PHASES = 8
+    WINDOW_PHASES = 8
+    """512 updates at the default 64 a phase: about 15 s at 35 updates/s."""
+    ROUNDS = 3
+    MARGIN = 1.03
+    REPROBE_PHASES = 480
+    """About 15 minutes at 35 updates/s."""
+
+    def __init__(self, helper: Helper, inline: Helper) -> None:
+        self.helpers: dict[HelperMode, Helper] = {"inline": inline, "helper": helper}
+        self.chosen: HelperMode = "inline"
+        self.rates: dict[HelperMode, list[float]] = {"inline": [], "helper": []}
+        """The last probe's window rates (env steps per wall second), per mode."""
+        self.decisions = 0
+        self._phase = 0  # phases since this cycle began
+        self._settle = self.SETTLE_PHASES
+        self._window_start: tuple[float, int, HelperMode] | None = None
+
+    @property
+    def probing(self) -> bool:
+        return 0 <= self._phase - self._settle < self._probe_phases
+
+    @property
+    def _probe_phases(self) -> int:
+        return 2 * self.ROUNDS * self.WINDOW_PHASES
+
+    def helper_for_phase(self, now: float, env_steps: int) -> Helper:
+        """The helper the next phase runs with; ``now`` a monotonic clock, ``env_steps`` the env
+        steps ingested so far."""
+        at = self._phase - self._settle
+        if at >= 0 and at % self.WINDOW_PHASES == 0 and at <= self._probe_phases:
+            if at == 0:
+                self.rates = {"inline": [], "helper": []}
+            self._close_window(now, env_steps)
+            if at < self._probe_phases:
+                mode: HelperMode = "inline" if (at // self.WINDOW_PHASES) % 2 == 0 else "helper"
+                self._window_start = (now, env_steps, mode)
+            else:
+                self._decide()
+        mode = self._window_start[2] if self.probing and self._window_start else self.chosen
+        self._phase += 1
+        if self._phase - self._settle >= self._probe_phases + self.REPROBE_PHASES:
+            self._phase, self._settle = 0, 0  # the next cycle's windows follow the choice directly
+        return self.helpers[mode]
+
+    def _close_window(self, now: float, env_steps: int) -> None:
+        if self._window_start is None:
+            return
+        started, before, mode = self._window_start
+        if now > started:
+            self.rates[mode].append((env_steps - before) / (now - started))
+        self._window_start = None
+
+    def _decide(self) -> None:
+        inline, helper = (statistics.median(self.rates[m] or [0.0]) for m in ("inline", "helper"))
+        self.chosen = "helper" if helper > inline * self.MARGIN else "inline"
+        self.decisions += 1
+        log.info(
+            "learner: update helper thread %s (probe medians: %.1f env steps/s with it, %.1f without)",
+            "on" if self.chosen == "helper" else "off",
+            helper,
+            inline,
+        )

@@ -11,7 +11,7 @@ import torch
 
 import learner.config
 from learner.core import Learner
-from learner.parallel import InlineHelper, Task, UpdateHelper
+from learner.parallel import HelperProbe, InlineHelper, Task, UpdateHelper
 from proto.chunks import TransitionChunk
 from tests.learner.conftest import small_settings, spec_for
 
@@ -113,3 +113,66 @@ def test_bf16_on_a_cpu_without_native_bf16_warns_at_start_with_the_measured_cost
     assert "no AMX" in message and "avx512_bf16" in message
     cost = float(message.split("takes ")[1].split("x the fp32")[0])
     assert cost > 0
+
+
+def _probe_run(probe: HelperProbe, seconds_per_step: dict[str, float], phases: int) -> list[str]:
+    """``phases`` phases of 64 env steps on a simulated clock, each taking its mode's time; the
+    modes the probe chose, phase by phase."""
+    now, steps, modes = 0.0, 0, []
+    for _ in range(phases):
+        helper = probe.helper_for_phase(now, steps)
+        mode = "helper" if helper is probe.helpers["helper"] else "inline"
+        modes.append(mode)
+        now += 64 * seconds_per_step[mode]
+        steps += 64
+    return modes
+
+
+@pytest.mark.parametrize(("faster", "chosen"), [("helper", "helper"), ("inline", "inline"), (None, "inline")])
+def test_the_probe_keeps_whichever_trains_faster_and_measures_again_later(
+    faster: str | None, chosen: str
+) -> None:
+    probe = HelperProbe(InlineHelper(), InlineHelper())  # two distinct objects stand for the two modes
+    slow, fast = 1 / 30, 1 / 40
+    times = {"inline": slow, "helper": slow} | ({faster: fast} if faster else {})
+    settle, window, rounds = probe.SETTLE_PHASES, probe.WINDOW_PHASES, probe.ROUNDS
+    probed = settle + 2 * rounds * window
+    modes = _probe_run(probe, times, probed + probe.REPROBE_PHASES)
+    assert modes[:settle] == ["inline"] * settle  # the warm-up's backlog runs inline
+    windows = [modes[settle + w * window : settle + (w + 1) * window] for w in range(2 * rounds)]
+    assert windows == [[("inline", "helper")[w % 2]] * window for w in range(2 * rounds)]
+    assert probe.decisions == 1 and probe.chosen == chosen
+    assert len(probe.rates["inline"]) == len(probe.rates["helper"]) == rounds
+    assert probe.rates["inline"][0] == pytest.approx(1 / times["inline"])
+    assert set(modes[probed:]) == {chosen}
+    # the load changes: now the other mode is faster, and the next probe finds it
+    other = "inline" if chosen == "helper" else "helper"
+    modes = _probe_run(probe, {chosen: slow, other: fast}, 2 * rounds * window + 1)
+    assert probe.decisions == 2 and probe.chosen == other and modes[-1] == other
+
+
+def test_auto_on_a_cpu_probes_and_its_updates_are_the_single_threaded_ones(
+    vector_chunks: list[TransitionChunk], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(HelperProbe, "SETTLE_PHASES", 1)
+    monkeypatch.setattr(HelperProbe, "WINDOW_PHASES", 1)
+    monkeypatch.setattr(HelperProbe, "ROUNDS", 1)
+    common = {"learning_starts": 0, "seed": 3, "hidden": (500, 300), "batch_size": 256}
+    # One learner after the other: each seeds torch's global generator, whose noise the updates draw.
+    probed = Learner(small_settings(parallel_update="auto", **common), spec_for(small_settings()))
+    assert probed.probe is not None
+    used = []
+    for chunk in vector_chunks:
+        probed.ingest(chunk)
+    for _ in range(5):  # settle, an inline window, a helper window, the choice, the choice
+        probed.train_phase()
+        used.append(probed.metrics()["update_helper"])
+    assert used[:3] == [0, 0, 1] and probed.probe.decisions == 1
+    serial = Learner(small_settings(parallel_update="off", **common), spec_for(small_settings()))
+    assert serial.probe is None
+    for chunk in vector_chunks:
+        serial.ingest(chunk)
+    for _ in range(5):
+        serial.train_phase()
+    for key, value in serial.loss.state_dict().items():
+        assert torch.equal(value, probed.loss.state_dict()[key]), key
