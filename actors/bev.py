@@ -19,6 +19,7 @@ from highway_env.road.lane import StraightLane
 
 from actors.town.layout import HALF_BOX, LANE_WIDTH, TownLayout
 from proto.observation import BEV_CHANNELS
+from proto.palette import AGENT_COLOURS
 
 """Channels of the observation raster, in order."""
 
@@ -27,12 +28,13 @@ COLOR_BACKGROUND = (0, 0, 0)
 COLOR_DRIVABLE = (128, 128, 128)
 COLOR_MARKING = (255, 0, 255)
 COLOR_EGO = (255, 255, 255)
-COLOR_RISKY = (0, 255, 255)
+COLOR_RISKY = AGENT_COLOURS["R1"].bgr
 COLOR_OTHER = (255, 0, 0)
 COLOR_ROUTE = (80, 200, 80)
-COLOR_CO_RISKY = {"R2": (255, 0, 255), "R3": (0, 0, 255), "R4": (128, 0, 128)}
-"""A joint encounter's further risky agents (BGR): R2 magenta, R3 red, R4 purple; R1, the request's
-own risky car, is :data:`COLOR_RISKY` (yellow) as in a single-agent encounter."""
+COLOR_CO_RISKY = {agent_id: c.bgr for agent_id, c in AGENT_COLOURS.items() if agent_id != "R1"}
+"""A joint encounter's further risky agents (BGR), in :data:`proto.palette.AGENT_COLOURS`: R2 magenta,
+R3 red, R4 purple; R1, the request's own risky car, is :data:`COLOR_RISKY` (yellow) as in a
+single-agent encounter."""
 
 
 @dataclass

@@ -3,8 +3,9 @@ empirical analysis", drawn on the request's own BEV image.
 
 ``T_base`` cyan, ``T_edit`` red, ``T_B`` green, ``T_curve`` yellow, ``T_final`` pink.
 
-A joint encounter (a request with co-agents) is drawn per agent instead: each agent in its own colour
-(:data:`AGENT_COLOURS`: R1 pink, R2 red, R3 violet, R4 lime), its ``T_base`` thin and pale, its
+A joint encounter (a request with co-agents) is drawn per agent instead: each agent in the colour the
+picture fills its car with (:data:`proto.palette.AGENT_COLOURS`: R1 yellow, R2 magenta, R3 red, R4
+purple), its ``T_base`` thin and pale, its
 ``T_final`` thick, its id written at its current position, and a legend in the top-left corner that
 names the joint maneuver and each agent's maneuver and status.
 """
@@ -19,6 +20,7 @@ import numpy as np
 
 from editor_service.pipeline import EditOutcome
 from proto.edit import BevImage, EditRequest
+from proto.palette import AGENT_COLOURS
 
 COLOURS = {  # BGR
     "t_base": (255, 255, 0),
@@ -28,13 +30,7 @@ COLOURS = {  # BGR
     "t_final": (180, 105, 255),
 }
 
-
-AGENT_COLOURS = {  # BGR, one per agent of a joint encounter; none is a colour the BEV draws with
-    "R1": (180, 105, 255),
-    "R2": (0, 0, 255),
-    "R3": (255, 100, 170),
-    "R4": (0, 255, 170),
-}
+_WHITE = (255, 255, 255)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _FONT_SCALE = 0.35
 _LINE_PX = 12
@@ -102,7 +98,7 @@ def _joint_overlay(image: np.ndarray, request: EditRequest, outcome: EditOutcome
     edits = {co.agent_id: co for co in response.co_agents}
     rows: list[tuple[str, tuple[int, int, int]]] = []
     for k, agent_id in enumerate(request.agent_ids):
-        colour = AGENT_COLOURS.get(agent_id, (255, 255, 255))
+        colour = AGENT_COLOURS[agent_id].bgr if agent_id in AGENT_COLOURS else _WHITE
         if k == 0:
             state, t_base, t_final, status = request.risky, request.t_base, response.t_final, response.status
             maneuver = request.maneuver
@@ -117,8 +113,8 @@ def _joint_overlay(image: np.ndarray, request: EditRequest, outcome: EditOutcome
         col, row = (_to_px(request.bev, image, np.array([[state.x, state.y]]))[0] // 4).tolist()
         _text(image, agent_id, (col + 4, row - 4), colour)
         rows.append((f"{agent_id} {maneuver} ({status})", colour))
-    lines = [(f"joint: {request.joint_maneuver}", (255, 255, 255)), *rows]
-    lines.append(("thin pale: T_base, thick: T_final", (255, 255, 255)))
+    lines = [(f"joint: {request.joint_maneuver}", _WHITE), *rows]
+    lines.append(("thin pale: T_base, thick: T_final", _WHITE))
     width = max(cv2.getTextSize(text, _FONT, _FONT_SCALE, 1)[0][0] for text, _ in lines) + 8
     cv2.rectangle(image, (0, 0), (width, _LINE_PX * len(lines) + 4), (0, 0, 0), cv2.FILLED)
     for i, (text, colour) in enumerate(lines):

@@ -10,12 +10,13 @@ Where ``request.maneuver_requested`` (learned threat selection), a section heade
 :data:`REQUESTED_MANEUVER_HEADING` names the requested maneuver: this project's addition to the
 paper's prompt.
 
-A joint encounter (``request.co_agents``) gets the joint prompt: every agent by its id as marked in
-the picture (:data:`AGENT_COLOURS`), its state, limits, lanes and ``T_base``, the joint maneuver
-(``request.joint_maneuver``) with each agent's part, and the output contract with the ``co_agents``
-array. R1's and the ego's positions are relative to R1, as in the single-agent prompt; each
-co-agent's own past, lanes and ``T_base`` are relative to that agent's current position, the frame
-its waypoints use. A request without co-agents gets the single-agent prompt, unchanged.
+A joint encounter (``request.co_agents``) gets the joint prompt: every agent by its id and the name
+of the colour the picture fills it in (:data:`proto.palette.AGENT_COLOURS`), its state, limits,
+lanes and ``T_base``, the joint maneuver (``request.joint_maneuver``) with each agent's part, and the
+output contract with the ``co_agents`` array. R1's and the ego's positions are relative to R1, as in
+the single-agent prompt; each co-agent's own past, lanes and ``T_base`` are relative to that agent's
+current position, the frame its waypoints use. A request without co-agents gets the single-agent
+prompt, unchanged.
 
 The kinematic limits quoted are the ones the post-processing enforces (:data:`MOTION_LIMITS` and the
 request's vehicle spec), so a model that keeps to them is executed as written.
@@ -33,6 +34,7 @@ import numpy as np
 from editor_service.joint import is_risky_agent
 from editor_service.postprocess import MOTION_LIMITS
 from proto.edit import PRIMARY_AGENT_ID, EditRequest, VehicleState
+from proto.palette import AGENT_COLOURS
 
 MAX_ROUTE_POINTS = 20
 """The ego's future route and the pasts are subsampled to at most this many points."""
@@ -59,13 +61,10 @@ _RELATIVE_TEXT: dict[str, str] = {
 }
 
 
-AGENT_COLOURS: dict[str, str] = {"R1": "YELLOW", "R2": "MAGENTA", "R3": "RED", "R4": "PURPLE"}
-"""How the actor's BEV (``actors.bev``) draws each risky agent of a joint encounter; R1 is the
-single-agent encounter's risky colour."""
-
-
 def _colour(agent_id: str) -> str:
-    return AGENT_COLOURS.get(agent_id, "another colour")
+    """The name of the colour the picture draws ``agent_id`` in (:mod:`proto.palette`)."""
+    colour = AGENT_COLOURS.get(agent_id)
+    return colour.name if colour is not None else "another colour"
 
 
 def _subsample(points: np.ndarray, limit: int) -> np.ndarray:
@@ -248,7 +247,7 @@ def build_prompt(request: EditRequest) -> str:
     lines = [
         _intro(task, "it creates"),
         "",
-        *_picture(request, "risky agent YELLOW"),
+        *_picture(request, f"risky agent {_colour(PRIMARY_AGENT_ID)}"),
         "",
         *_frames(request, "risky agent's", origin),
         "",

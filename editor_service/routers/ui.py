@@ -27,6 +27,7 @@ from jinja2 import Environment, FileSystemLoader, select_autoescape
 from editor_service.deps import TOKEN_COOKIE, State, token_ok
 from editor_service.store import EditSummary
 from proto.edit import EditStatus
+from proto.palette import AGENT_COLOURS
 
 router = APIRouter(tags=["ui"], include_in_schema=False)
 
@@ -37,6 +38,11 @@ TEMPLATES = Environment(
 STATUSES: tuple[str, ...] = get_args(EditStatus)
 DEFAULT_LIMIT = 24
 DEFAULT_REFRESH_S = 5
+AGENT_LEGEND: list[tuple[str, str, str]] = [
+    (agent_id, colour.name.lower(), "#{:02x}{:02x}{:02x}".format(*colour.rgb))
+    for agent_id, colour in AGENT_COLOURS.items()
+]
+"""The legend's agents: id, colour name and CSS colour, as the overlay draws them (:mod:`proto.palette`)."""
 
 
 def _page(name: str, code: int = 200, **context: object) -> HTMLResponse:
@@ -95,6 +101,7 @@ async def ui(
         refresh_href=_href(status_filter, limit, DEFAULT_REFRESH_S),
         no_refresh_href=_href(status_filter, limit, 0),
         shown=[_card(s) for s in state.store.recent(limit, status_filter)],
+        agent_legend=AGENT_LEGEND,
     )
 
 

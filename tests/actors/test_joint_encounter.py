@@ -316,6 +316,27 @@ def test_the_vlm_picture_marks_each_risky_agent_in_its_colour(joint_runs) -> Non
     assert picture_colour_at(request, co.state.x, co.state.y) == COLOR_CO_RISKY["R2"]
 
 
+def test_the_prompt_names_the_colour_the_picture_fills_each_agent_in(joint_runs) -> None:
+    """The colour the joint prompt names for an agent, read as a CSS colour name, is the colour of
+    the pixels at that agent's position in the picture the prompt is sent with."""
+    import re
+
+    from matplotlib.colors import CSS4_COLORS, to_rgb
+
+    from editor_service.prompt import build_prompt
+
+    _, _, event, source, _ = next(_two_agent_encounters(joint_runs))
+    request = source.requests[event["request_id"]]
+    prompt = build_prompt(request)
+    (co,) = request.co_agents
+    for agent_id, state in (("R1", request.risky), ("R2", co.state)):
+        [name] = re.findall(rf"## Risky agent {agent_id} \((\w+) in the picture\)", prompt)
+        assert f"{agent_id} {name}" in prompt.split("## The picture")[1].split("##")[0], agent_id
+        named_rgb = tuple(round(255 * c) for c in to_rgb(CSS4_COLORS[name.lower()]))
+        blue, green, red = picture_colour_at(request, state.x, state.y)
+        assert (red, green, blue) == named_rgb, f"{agent_id}: the prompt says {name}"
+
+
 def test_joint_avoidability_needs_every_agent_avoided() -> None:
     from proto.threat_measure import avoidable_by_braking, jointly_avoidable
 

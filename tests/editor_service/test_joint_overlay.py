@@ -2,8 +2,9 @@
 on a real uvicorn server on loopback with the scripted backend.
 
 The scene is ``make vlm-check``'s recorded town-a scene (a real BEV) with a car cutting in from the
-ego's right as R2 (``test_joint_scripted``). Pixels are judged by colour: an agent's colour must be
-on its own ``T_final`` in the picture, and absent from the bare BEV.
+ego's right as R2 (``test_joint_scripted``; the recorded picture does not draw R2's car). Pixels are
+judged by colour: R1's colour (:data:`proto.palette.AGENT_COLOURS`) is its car's in the bare BEV,
+and what the overlay draws in an agent's colour lies on that agent's own ``T_final``.
 """
 
 from __future__ import annotations
@@ -17,9 +18,10 @@ import numpy as np
 import pytest
 
 from editor_service.app import create_app
-from editor_service.overlay import AGENT_COLOURS, decode_png, overlay_png
+from editor_service.overlay import decode_png, overlay_png
 from editor_service.settings import EditorSettings
 from proto.edit import EditRequest
+from proto.palette import AGENT_COLOURS
 from services.vlm_check import SCENE, load_scene
 from tests.editor_service.server import serve
 from tests.editor_service.test_joint_scripted import edit, straight_co_agent
@@ -35,10 +37,15 @@ def joint_scene(request_id: str = "actor-0/ep-000009/enc-0") -> EditRequest:
     return load_scene(SCENE).model_copy(update={"co_agents": [r2], "request_id": request_id})
 
 
-def coloured(image: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
-    """(row, col) of the pixels within :data:`TOLERANCE` of ``colour`` (BGR)."""
-    near = (np.abs(image.astype(int) - np.array(colour)) <= TOLERANCE).all(axis=2)
-    return np.argwhere(near)
+def near(image: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
+    """Per pixel, whether it is within :data:`TOLERANCE` of ``colour`` (BGR)."""
+    return (np.abs(image.astype(int) - np.array(colour)) <= TOLERANCE).all(axis=2)
+
+
+def drawn(image: np.ndarray, bare: np.ndarray, colour: tuple[int, int, int]) -> np.ndarray:
+    """(row, col) of the pixels the overlay drew in ``colour``: that colour in ``image``, not in the
+    bare BEV ``bare`` (where the agent's own car already is)."""
+    return np.argwhere(near(image, colour) & ~near(bare, colour))
 
 
 def pixels_of(request: EditRequest, xy: np.ndarray, image: np.ndarray) -> np.ndarray:
@@ -58,30 +65,36 @@ def test_the_overlay_draws_each_agent_in_its_colour_on_its_own_path() -> None:
     image = cv2.imdecode(np.frombuffer(overlay_png(request, outcome), np.uint8), cv2.IMREAD_COLOR)
     finals = {"R1": outcome.response.t_final, "R2": outcome.response.co_agents[0].t_final}
     for agent_id, t_final in finals.items():
-        colour = AGENT_COLOURS[agent_id]
-        assert len(coloured(bare, colour)) == 0, f"the bare BEV already has {agent_id}'s colour"
-        found = coloured(image, colour)
+        colour = AGENT_COLOURS[agent_id].bgr
         path = pixels_of(request, t_final.xy(), image)
+        if agent_id == "R1":  # the recorded scene's picture has R1's car (R2 is added to its request)
+            row0, col0 = np.round(path[0]).astype(int)
+            assert near(bare, colour)[row0, col0], "the BEV fills R1's car in another colour"
+        found = drawn(image, bare, colour)
         row0, col0 = path[0]
         label = (found[:, 0] <= row0) & (found[:, 0] >= row0 - 14) & (found[:, 1] >= col0 + 2)
         label &= found[:, 1] <= col0 + 22  # the agent's id, written up right of where it is
         below_legend = found[(found[:, 0] > 60) & ~label]  # the legend's text is in its colour too
         assert len(below_legend) >= 30, agent_id
         # every such pixel lies on (within 3 px of) the agent's T_final, and the path is covered
+        # where the bare BEV is not already in the agent's colour (its own car)
         distance = np.linalg.norm(below_legend[:, None, :] - path[None, :, :], axis=2)
         assert distance.min(axis=1).max() <= 3.0, agent_id
-        assert distance.min(axis=0).max() <= 3.0, agent_id
+        rows, cols = np.round(path).astype(int).T
+        visible = ~near(bare, colour)[rows, cols]
+        assert visible.sum() >= 10, agent_id
+        assert distance.min(axis=0)[visible].max() <= 3.0, agent_id
     # the legend (top left, black behind text) names each agent in its colour
     legend = image[:60, :120]
     for agent_id in finals:
-        assert len(coloured(legend, AGENT_COLOURS[agent_id])) > 5, agent_id
+        assert len(drawn(legend, bare[:60, :120], AGENT_COLOURS[agent_id].bgr)) > 5, agent_id
 
 
 def test_a_single_agent_overlay_has_no_joint_legend_or_agent_colours() -> None:
     request = joint_scene().model_copy(update={"co_agents": []})
     outcome = edit(request)
     image = cv2.imdecode(np.frombuffer(overlay_png(request, outcome), np.uint8), cv2.IMREAD_COLOR)
-    assert len(coloured(image, AGENT_COLOURS["R2"])) == 0
+    assert len(drawn(image, decode_png(request.bev), AGENT_COLOURS["R2"].bgr)) == 0
     assert np.array_equal(image[:60, :120], decode_png(request.bev)[:60, :120])
 
 
@@ -100,8 +113,9 @@ def test_the_served_overlay_and_ui_show_the_joint_encounter(client: httpx.Client
     picture = client.get(f"/edits/{request.request_id}.png")
     assert picture.headers["content-type"] == "image/png"
     image = cv2.imdecode(np.frombuffer(picture.content, np.uint8), cv2.IMREAD_COLOR)
+    bare = decode_png(request.bev)
     for agent_id in ("R1", "R2"):
-        assert len(coloured(image[60:], AGENT_COLOURS[agent_id])) >= 30, agent_id
+        assert len(drawn(image[60:], bare[60:], AGENT_COLOURS[agent_id].bgr)) >= 30, agent_id
     single = request.model_copy(update={"co_agents": [], "request_id": "actor-0/ep-000011/enc-0"})
     assert client.post("/edit", json=single.model_dump(mode="json")).status_code == 200
     page = client.get("/ui", params={"refresh": 0}).text
