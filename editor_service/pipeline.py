@@ -76,6 +76,12 @@ NO_PLAN = "the backend has no plan for it: "
 (and says why after it): the agent falls back with that as its reason, not as an invalid answer."""
 
 
+class _NoEdit(AnswerError):
+    """A co-agent left without an edit through no fault of the answer's: the backend gave no answer
+    at all, or its answer says it has no plan for that agent (:data:`NO_PLAN`). The message is the
+    agent's fallback reason as it is, not an "invalid answer"."""
+
+
 def _why(err: Exception) -> str:
     """One line for a reason: the first field of a validation error, else the first line."""
     if isinstance(err, ValidationError) and err.errors():
@@ -216,15 +222,13 @@ def _edit_co_agents(request: EditRequest, primary: EditOutcome) -> EditOutcome:
     views = {co.agent_id: request.agent_view(co.agent_id) for co in request.co_agents}
     if answer is None:  # no answer at all (the backend failed): nobody has an edit
         results: dict[str, np.ndarray | AnswerError] = {
-            agent_id: AnswerError(primary.response.reason or "no answer") for agent_id in views
+            agent_id: _NoEdit(primary.response.reason or "no answer") for agent_id in views
         }
-        prefix = ""
     else:
         results = validate_co_agents(answer, request)
-        prefix = "invalid answer: "
         for entry in answer.co_agents:
             if entry.problem is not None and entry.problem.startswith(NO_PLAN) and entry.agent_id in views:
-                results[entry.agent_id] = AnswerError(f"{entry.agent_id}: {entry.problem}")
+                results[entry.agent_id] = _NoEdit(f"{entry.agent_id}: {entry.problem}")
     edits: dict[str, CoAgentEdit] = {}
     co_stages: dict[str, PostprocessResult] = {}
     for co in request.co_agents:
@@ -232,8 +236,7 @@ def _edit_co_agents(request: EditRequest, primary: EditOutcome) -> EditOutcome:
         result = results[co.agent_id]
         reason: str | None = None
         if isinstance(result, AnswerError):
-            unplanned = str(result).startswith(f"{co.agent_id}: {NO_PLAN}")
-            reason = str(result) if unplanned else f"{prefix}{result}"
+            reason = str(result) if isinstance(result, _NoEdit) else f"invalid answer: {result}"
         else:
             try:
                 stages, t_final = _execute(
