@@ -38,6 +38,12 @@ along the path the error drives the speed, not the steering, and a car left behi
 or by a reference that jumps ahead) should catch up as fast as its acceleration allows."""
 
 
+_COURSE_EDGE_MARGIN = 1e-9
+"""[rad] How near the target steering must come to a bound of the course window's edge (``b`` or
+``2 b`` for the slip angle ``b``: ``atan(2 tan(b))`` lies between them) before :func:`lqr_track`
+computes the edge itself; far above the few ulps of rounding in either."""
+
+
 _UPPER = np.triu_indices(5)
 """Row and column indices of a 5x5 matrix's upper triangle, row by row (00, 01, .. 04, 11, .. 44)."""
 
@@ -277,10 +283,11 @@ def lqr_track(
         accel = min(max(accel, lo), hi)
         rows.append((x, y, heading, speed, delta, accel))
         beta = atan(0.5 * tan(delta))  # bicycle_step
+        turn = speed * sin(beta) / half  # [rad/s] the heading's rate this step
         x, y, heading, next_speed = (
             x + speed * cos(heading + beta) * dt,
             y + speed * sin(heading + beta) * dt,
-            heading + speed * sin(beta) / half * dt,
+            heading + turn * dt,
             speed + accel * dt,
         )
         if speed <= v_max:  # only rounding can take it out of range
@@ -289,10 +296,15 @@ def lqr_track(
         step = min(max(step, -rate_step), rate_step)
         target = delta + step
         if speed > 0.0:  # envelope.course_window(speed, delta, dt), with this step's beta and turn
-            turn, slack = speed * sin(beta) / half, slack_per_speed / speed
+            slack = slack_per_speed / speed
             lo_beta = min(max(beta + (-slack - turn) * dt, -beta_max), beta_max)
             hi_beta = min(max(beta + (slack - turn) * dt, -beta_max), beta_max)
-            target = min(max(target, atan(2.0 * tan(lo_beta))), atan(2.0 * tan(hi_beta)))
+            # atan(2 tan(b)) lies between b and 2 b, so an edge is converted to a steering only where
+            # the target may pass it (the margin is far above their rounding): the clip is the same.
+            if target <= (lo_beta + lo_beta if lo_beta > 0.0 else lo_beta) + _COURSE_EDGE_MARGIN:
+                target = max(target, atan(2.0 * tan(lo_beta)))
+            if target >= (hi_beta if hi_beta > 0.0 else hi_beta + hi_beta) - _COURSE_EDGE_MARGIN:
+                target = min(target, atan(2.0 * tan(hi_beta)))
         speed = max(next_speed, 0.0)
         v2 = speed * speed  # envelope.steering_at(speed)
         bound = steer_max if v2 <= lateral else min(steer_max, atan(2.0 * tan(math.asin(lateral / v2))))
