@@ -20,7 +20,11 @@ thread settings (``TRAIN_BENCH_TORCH_THREADS``, default: the learner's own defau
     checkpoint count). At UTD 1 the learner's updates track the env steps within that allowance
     (4 phases x 64 steps), so over the window this is also the stack's training rate;
     ``train_updates_per_s`` (the same window, gradient updates) is reported beside it, and the two
-    differ by at most 256 steps over the window.
+    differ by at most 256 steps over the window. Where the learner measures whether its update
+    helper thread pays (``PARALLEL_UPDATE=auto`` on a CPU: ``learner.parallel.HelperProbe``), the
+    window starts after its first choice, which full mode's run is long enough to reach (quick
+    mode's window holds the probe's own windows); ``train_update_helper`` is the choice (1: the
+    helper thread, 0: inline).
 ``train_vs_learner_limit``
     ``train_env_steps_per_s / learner_limit_updates_per_s.vector`` (target >= 0.85).
 ``train_env_steps_per_s.unpinned`` / ``train_vs_learner_limit.unpinned`` / ``train_pinned_vs_unpinned``
@@ -110,9 +114,15 @@ learning starts, fill the ``MAX_POLICY_LAG`` allowance before the UTD rule paces
 
 
 def learning_window(rows: list[dict], steps: int) -> tuple[dict, dict] | None:
-    """The steady part of the learning phase: rows after the first gradient update and before the
-    step budget, less the first ``STEADY_SKIP`` of that time (see the module docstring)."""
+    """The steady part of the learning phase: rows after the first gradient update (or, where the
+    learner probes its update helper, after its first choice) and before the step budget, less the
+    first ``STEADY_SKIP`` of that time (see the module docstring)."""
     learning = [r for r in rows if r.get("updates", 0) > 0 and r["env_steps"] < steps]
+    # A learner that measures whether its update helper pays (PARALLEL_UPDATE=auto on a CPU) trains
+    # on its choice once it has made it: the steady part after that, where the run lasts so long.
+    decided = [r for r in learning if r.get("update_helper_probes", 0) >= 1]
+    if len(decided) >= 3:
+        learning = decided
     if len(learning) < 3:
         return None
     t0 = learning[0]["time"] + STEADY_SKIP * (learning[-1]["time"] - learning[0]["time"])
@@ -208,6 +218,7 @@ def run_stack(
             "train_wall_s": wall,
             "train_lost_chunks": float(summary.get("lost_chunks", -1)),
             "train_policy_lag_mean": float(summary.get("policy_lag_mean", 0.0)),
+            "train_update_helper": float(b.get("update_helper", 0)),
         }
         # The learner's time inside training phases (summary's train_seconds) and the actors' time
         # paused by the UTD rule, over the whole learning phase (both happen only inside it).
@@ -363,7 +374,8 @@ def run(quick: bool = False) -> dict[str, float]:
         # The limit is measured just before and just after the stack and averaged: on a shared
         # machine one short measurement drifts by +-10%, more than the effect we look for.
         before = updates_per_s("vector", 60 if quick else LIMIT_UPDATES)
-        steps, starts = (2_000, 500) if quick else (5_000, 1_000)
+        # Full mode runs long enough for the learner's helper probe (about 3,600 updates) to choose.
+        steps, starts = (2_000, 500) if quick else (8_000, 1_000)
         figures.update(run_stack(steps, starts, threads))
         # make train's default pins the learner to cores of its own where it can (PIN_CPUS=auto);
         # the same run unpinned, right after, shows what that is worth here (full mode only).

@@ -266,15 +266,17 @@ class Learner:
         return next(g["lr"] for g in self.optimizer.param_groups if g["name"] == part)
 
     def metrics(self) -> dict[str, float | int]:
-        """One metrics row (``Accounting.metrics``) with the replay's size, the learning rate and
-        ``update_helper`` (1 while the updates take the second thread, 0 while they run inline)."""
-        return self.accounting.metrics(
-            {
-                "replay_transitions": len(self.replay),
-                "lr": self.lr("actor"),
-                "update_helper": int(isinstance(self.helper, UpdateHelper)),
-            }
-        )
+        """One metrics row (``Accounting.metrics``) with the replay's size, the learning rate,
+        ``update_helper`` (1 while the updates take the second thread, 0 while they run inline) and,
+        where the run measures which is faster, ``update_helper_probes`` (the choices made so far)."""
+        learner: dict[str, float | int] = {
+            "replay_transitions": len(self.replay),
+            "lr": self.lr("actor"),
+            "update_helper": int(isinstance(self.helper, UpdateHelper)),
+        }
+        if self.probe is not None:
+            learner["update_helper_probes"] = self.probe.decisions
+        return self.accounting.metrics(learner)
 
     # -- checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -24,6 +24,20 @@ def test_the_learning_window_is_the_steady_part_before_the_budget() -> None:
     assert learning_window(rows[:3], steps=1000) is None
 
 
+def test_the_learning_window_starts_after_the_helper_probes_first_choice_where_it_made_one() -> None:
+    rows = _rows([(0, 0, 0), (1, 500, 0), (2, 600, 40), (3, 700, 140), (4, 800, 240), (5, 900, 340),
+                  (6, 1000, 440), (7, 1100, 540), (8, 1200, 640), (9, 1200, 700)])  # fmt: skip
+    for row, probes in zip(rows, [0, 0, 0, 0, 0, 1, 1, 1, 1, 1], strict=True):
+        row["update_helper_probes"] = probes
+    a, b = learning_window(rows, steps=1200)
+    assert (a["time"], b["time"]) == (6, 7)  # from the choice (t 5), less 20% of its span; budget out
+    plain = [{k: v for k, v in row.items() if k != "update_helper_probes"} for row in rows]
+    for row in rows[7:]:
+        row["update_helper_probes"] = 0  # a choice with too few rows after it: the whole phase
+    times = [tuple(row["time"] for row in learning_window(r, steps=1200) or ()) for r in (rows, plain)]
+    assert times[0] == times[1] == (3, 7)
+
+
 def test_the_training_window_spans_the_phases_when_rows_come_one_per_phase() -> None:
     rows = _rows([(0, 0, 0), (1, 300, 0), (80, 400, 64), (160, 560, 128), (240, 560, 192),
                   (320, 560, 256), (321, 560, 256)])  # fmt: skip
