@@ -103,10 +103,13 @@ class Learner:
         # Hand-written gradients where they measured faster: vector updates, in both precisions
         # (bev's CNN dominates its update). docs/learning.md has the figures.
         parallel = settings.parallel(self.device)
-        self.helper: Helper = InlineHelper() if parallel == "off" else UpdateHelper()
-        """The update's second thread (``learner.parallel``): one Q head's layers, the next batch."""
-        weakref.finalize(self, self.helper.close)
-        self.probe = HelperProbe(self.helper, InlineHelper()) if parallel == "probe" else None
+        thread = UpdateHelper() if parallel != "off" else None
+        if thread is not None:
+            weakref.finalize(self, thread.close)
+        self.helper: Helper = thread if thread is not None and parallel == "on" else InlineHelper()
+        """The update's second thread (``learner.parallel``): one Q head's layers, the next batch;
+        inline until a probing run has chosen the thread."""
+        self.probe = HelperProbe(thread, self.helper) if thread is not None and parallel == "probe" else None
         """Where the run measures which is faster, with the helper or without (``PARALLEL_UPDATE``)."""
         by_hand = VectorSACGradients.applies(spec)
         self.manual = VectorSACGradients(self.loss, self.helper) if by_hand else None

@@ -161,6 +161,8 @@ def test_auto_on_a_cpu_probes_and_its_updates_are_the_single_threaded_ones(
     # One learner after the other: each seeds torch's global generator, whose noise the updates draw.
     probed = Learner(small_settings(parallel_update="auto", **common), spec_for(small_settings()))
     assert probed.probe is not None
+    # inline until the probe chooses: a standalone learner (the benchmarks') runs as with PARALLEL_UPDATE=off
+    assert isinstance(probed.helper, InlineHelper) and probed.metrics()["update_helper"] == 0
     used = []
     for chunk in vector_chunks:
         probed.ingest(chunk)
