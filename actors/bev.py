@@ -32,7 +32,7 @@ COLOR_RISKY = AGENT_COLOURS["R1"].bgr
 COLOR_OTHER = (255, 0, 0)
 COLOR_ROUTE = (80, 200, 80)
 COLOR_CO_RISKY = {agent_id: c.bgr for agent_id, c in AGENT_COLOURS.items() if agent_id != "R1"}
-"""A joint encounter's further risky agents (BGR), in :data:`proto.palette.AGENT_COLOURS`: R2 magenta,
+"""A joint encounter's further risky agents (BGR), in :data:`proto.palette.AGENT_COLOURS`: R2 orange,
 R3 red, R4 purple; R1, the request's own risky car, is :data:`COLOR_RISKY` (yellow) as in a
 single-agent encounter."""
 

@@ -4,7 +4,7 @@ empirical analysis", drawn on the request's own BEV image.
 ``T_base`` cyan, ``T_edit`` red, ``T_B`` green, ``T_curve`` yellow, ``T_final`` pink.
 
 A joint encounter (a request with co-agents) is drawn per agent instead: each agent in the colour the
-picture fills its car with (:data:`proto.palette.AGENT_COLOURS`: R1 yellow, R2 magenta, R3 red, R4
+picture fills its car with (:data:`proto.palette.AGENT_COLOURS`: R1 yellow, R2 orange, R3 red, R4
 purple), its ``T_base`` thin and pale, its
 ``T_final`` thick, its id written at its current position, and a legend in the top-left corner that
 names the joint maneuver and each agent's maneuver and status.

@@ -4,10 +4,11 @@ The VLM's picture (``actors.bev``) fills each risky agent's car in its colour, t
 (``editor_service.prompt``) names the agent by that colour's name, and the editor's overlay
 (``editor_service.overlay``, drawn on that same picture) draws the agent's paths in it, so an agent
 has one colour wherever it is shown. R1, the request's own risky car, is the paper's risky yellow,
-as in a single-agent encounter.
+as in a single-agent encounter. No agent takes a colour the picture draws anything else in (the
+lane markings are magenta, the other cars blue, the route green).
 
 >>> AGENT_COLOURS["R2"].name, AGENT_COLOURS["R2"].rgb, AGENT_COLOURS["R2"].bgr
-('MAGENTA', (255, 0, 255), (255, 0, 255))
+('ORANGE', (255, 165, 0), (0, 165, 255))
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ class AgentColour:
 
 AGENT_COLOURS: dict[str, AgentColour] = {
     "R1": AgentColour("YELLOW", (255, 255, 0)),
-    "R2": AgentColour("MAGENTA", (255, 0, 255)),
+    "R2": AgentColour("ORANGE", (255, 165, 0)),
     "R3": AgentColour("RED", (255, 0, 0)),
     "R4": AgentColour("PURPLE", (128, 0, 128)),
 }

@@ -8,7 +8,7 @@ on the VLM's view of the scene (ego white, risky car yellow, others blue). The e
 scripted route follower; the editor runs in this process (serial wiring).
 
 With ``--k 2`` (``make inspect K=2``) the episodes have joint encounters: each further risky agent
-(R2 magenta, R3 red; :data:`actors.bev.COLOR_CO_RISKY`) is drawn with its original path (``T_base``,
+(R2 orange, R3 red; :data:`actors.bev.COLOR_CO_RISKY`) is drawn with its original path (``T_base``,
 cyan) and its edited one (``T_final``, pink; its ``T_base`` where the answer has no entry for it),
 and the caption names the joint maneuver and each agent's status.
 """

@@ -66,3 +66,25 @@ def test_render_cli_writes_picture_and_video(tmp_path):
     while capture.read()[0]:
         frames += 1
     assert frames >= 10
+
+
+def test_every_risky_agent_has_a_colour_of_its_own_in_the_vlm_picture() -> None:
+    """An agent's colour is the only thing in the picture drawn in it (the prompt names agents by it)."""
+    import actors.bev as bev
+    from proto.palette import AGENT_COLOURS
+
+    scene = {
+        name: getattr(bev, name)
+        for name in (
+            "COLOR_BACKGROUND",
+            "COLOR_DRIVABLE",
+            "COLOR_MARKING",
+            "COLOR_EGO",
+            "COLOR_OTHER",
+            "COLOR_ROUTE",
+        )
+    }
+    agents = [colour.bgr for colour in AGENT_COLOURS.values()]
+    assert len(set(agents)) == len(agents)
+    for agent_id, colour in AGENT_COLOURS.items():
+        assert colour.bgr not in scene.values(), (agent_id, colour.name, scene)

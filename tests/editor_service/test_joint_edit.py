@@ -536,9 +536,9 @@ def test_the_joint_prompt_names_every_agent_its_state_base_and_maneuver() -> Non
     request = request.model_copy(update={"nearby": [standing, r3.state]})  # R3 listed as nearby too
     prompt = build_prompt(request)
     assert "EDIT the given base trajectories of the 3 risky agents (R1, R2, R3) together" in prompt
-    assert "the risky agents R1 YELLOW, R2 MAGENTA, R3 RED" in prompt
+    assert "the risky agents R1 YELLOW, R2 ORANGE, R3 RED" in prompt
     assert "## Risky agent R1 (YELLOW in the picture)" in prompt
-    assert "## Risky agent R2 (MAGENTA in the picture)" in prompt
+    assert "## Risky agent R2 (ORANGE in the picture)" in prompt
     assert "## Risky agent R3 (RED in the picture)" in prompt
     # R3's state relative to R1 (R1 is at (20, -2)) and its own frame
     assert "Relative to R1: position [-32.000, 0.000] m, heading 0.000 rad" in prompt
