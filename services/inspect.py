@@ -9,7 +9,8 @@ scripted route follower; the editor runs in this process (serial wiring).
 
 With ``--k 2`` (``make inspect K=2``) the episodes have joint encounters: each further risky agent
 (R2 orange, R3 red; :data:`actors.bev.COLOR_CO_RISKY`) is drawn with its original path (``T_base``,
-cyan) and its edited one (``T_final``, pink; its ``T_base`` where the answer has no entry for it),
+cyan) and its edited one (``T_final``, in the agent's own colour, :data:`proto.palette.AGENT_COLOURS`;
+its ``T_base`` where the answer has no entry for it),
 and the caption names the joint maneuver and each agent's status.
 """
 
@@ -36,6 +37,7 @@ from editor_service.overlay import COLOURS
 from editor_service.pipeline import EditOutcome
 from proto.edit import MAX_CO_AGENTS, EditRequest, Trajectory
 from proto.logs import setup_logging
+from proto.palette import AGENT_COLOURS
 from services.serial import LocalEditSource
 
 
@@ -67,7 +69,8 @@ def overlay(raster: TownRaster, request: EditRequest, outcome: EditOutcome) -> n
             (co.agent_id, Box(co.state.x, co.state.y, co.state.heading, co.state.length, co.state.width))
         )
         paths.append((_xy(co.t_base), COLOURS["t_base"]))
-        paths.append((_xy(entry.t_final if entry is not None else co.t_base), COLOURS["t_final"]))
+        edited = _xy(entry.t_final if entry is not None else co.t_base)
+        paths.append((edited, AGENT_COLOURS[co.agent_id].bgr))  # the colour its car is filled with
         statuses.append(entry.status if entry is not None else "no answer")
     image = vlm_view(
         raster, ego, others, risky, np.array(request.ego_route), paths, half_extent_m=40.0, co_risky=co_risky

@@ -74,4 +74,13 @@ def test_inspect_k2_draws_each_agents_original_and_edited_paths(tmp_path):
     rows = np.round(-(ys - request["ego"]["y"]) / scale + side / 2).astype(int)
     inside = (cols >= 0) & (cols < side) & (rows >= 0) & (rows < side)
     colours = {tuple(picture[r, c]) for r, c in zip(rows[inside], cols[inside], strict=True)}
-    assert colours & {tuple(COLOURS["t_base"]), tuple(COLOURS["t_final"])}, colours
+    assert colours & {tuple(COLOURS["t_base"]), COLOR_CO_RISKY["R2"]}, colours
+    # R2's T_final is drawn in R2's own colour (the one its car is filled with), not R1's pink
+    response = json.loads((tmp_path / f"{joint[0]['file']}.response.json").read_text())
+    (edit,) = [e for e in response["co_agents"] if e["agent_id"] == "R2"]
+    xs, ys = np.array(edit["t_final"]["x"][5:]), np.array(edit["t_final"]["y"][5:])
+    cols = np.round((xs - request["ego"]["x"]) / scale + side / 2).astype(int)
+    rows = np.round(-(ys - request["ego"]["y"]) / scale + side / 2).astype(int)
+    inside = (cols >= 0) & (cols < side) & (rows >= 0) & (rows < side)
+    drawn = [tuple(picture[r, c]) for r, c in zip(rows[inside], cols[inside], strict=True)]
+    assert drawn.count(COLOR_CO_RISKY["R2"]) > drawn.count(tuple(COLOURS["t_final"])), drawn
