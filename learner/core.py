@@ -102,15 +102,18 @@ class Learner:
             self.loss.low_precision(self.dtype)  # bf16 copies of the hidden layers' weights
         # Hand-written gradients where they measured faster: vector updates, in both precisions
         # (bev's CNN dominates its update). docs/learning.md has the figures.
-        parallel = settings.parallel(self.device)
-        thread = UpdateHelper() if parallel != "off" else None
-        if thread is not None:
-            weakref.finalize(self, thread.close)
-        self.helper: Helper = thread if thread is not None and parallel == "on" else InlineHelper()
+        self.helper: Helper = InlineHelper()
         """The update's second thread (``learner.parallel``): one Q head's layers, the next batch;
         inline until a probing run has chosen the thread."""
-        self.probe = HelperProbe(thread, self.helper) if thread is not None and parallel == "probe" else None
+        self.probe: HelperProbe | None = None
         """Where the run measures which is faster, with the helper or without (``PARALLEL_UPDATE``)."""
+        if (parallel := settings.parallel(self.device)) != "off":
+            thread = UpdateHelper()
+            weakref.finalize(self, thread.close)
+            if parallel == "on":
+                self.helper = thread
+            else:
+                self.probe = HelperProbe(thread, self.helper)
         by_hand = VectorSACGradients.applies(spec)
         self.manual = VectorSACGradients(self.loss, self.helper) if by_hand else None
         """The update's gradients by hand (``learner.manual_grad``); None: autograd."""

@@ -188,10 +188,6 @@ class HelperProbe:
         self._window_start: tuple[float, int, HelperMode] | None = None
 
     @property
-    def probing(self) -> bool:
-        return 0 <= self._phase - self._settle < self._probe_phases
-
-    @property
     def _probe_phases(self) -> int:
         return 2 * self.ROUNDS * self.WINDOW_PHASES
 
@@ -208,7 +204,7 @@ class HelperProbe:
                 self._window_start = (now, env_steps, mode)
             else:
                 self._decide()
-        mode = self._window_start[2] if self.probing and self._window_start else self.chosen
+        mode = self._window_start[2] if self._window_start is not None else self.chosen  # open window
         self._phase += 1
         if self._phase - self._settle >= self._probe_phases + self.REPROBE_PHASES:
             self._phase, self._settle = 0, 0  # the next cycle's windows follow the choice directly
