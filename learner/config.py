@@ -103,11 +103,13 @@ class LearnerSettings(BaseSettings):
     """A second learner thread for each update's independent parts (``learner.parallel``): one Q
     head's layers while the main thread runs the other's, the next replay batch sampled (and, on a
     GPU, copied through pinned memory) while an update runs. The updates are the single-threaded
-    ones, bit for bit. ``auto`` = on for a CUDA learner (the CPU prepares the next batch while the
-    GPU computes); on a CPU, whichever of the two trains this run faster, measured on its own
-    phases and again every few minutes (``learner.parallel.HelperProbe``): the helper pays where the
-    actors leave their core idle and costs where they need it (docs/learning.md, "The learner on the
-    second core"); ``on`` / ``off`` force it."""
+    per-head ones, bit for bit; inline, the vector update runs both heads in one batched product
+    (``VectorSACGradients.fused``: the same to fp32 rounding, bit for bit on MKL). ``auto`` = on
+    for a CUDA learner (the CPU prepares the next batch while the GPU computes); on a CPU,
+    whichever of the two trains this run faster, measured on its own phases and again every few
+    minutes (``learner.parallel.HelperProbe``): the helper pays where the actors leave their core
+    idle and costs where they need it (docs/learning.md, "The learner on the second core");
+    ``on`` / ``off`` force it."""
     torch_threads: int = Field(0, ge=0, validation_alias=_alias("TORCH_THREADS"))
     """Torch intra-op threads of the learner; 0 = half the cores (the actors, one thread each, use
     the rest)."""

@@ -229,7 +229,8 @@ class Learner:
         return stats
 
     def use_helper(self, helper: Helper) -> None:
-        """Run the next updates with ``helper`` (the same updates either way, bit for bit)."""
+        """Run the next updates with ``helper`` (the same updates either way, to fp32 rounding:
+        inline runs both Q heads in one product, ``VectorSACGradients.fused``)."""
         self.helper = helper
         if self.manual is not None:
             self.manual.helper = helper

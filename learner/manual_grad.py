@@ -25,7 +25,6 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -38,7 +37,8 @@ from proto.policy import LOG_STD_MAX, LOG_STD_MIN, PolicySpec, relu_
 
 LOG_STD_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
 """``d log_std / d tanh(raw)`` of :class:`~proto.policy.PolicyNet`'s log-std squashing."""
-T = TypeVar("T")
+BOTH = slice(None)
+"""The part of an update that is both Q heads (or both halves of the actor's rows) at once."""
 
 
 def relu_backward_(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -67,14 +67,19 @@ run on oneDNN."""
 def matmul(
     a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, *, out: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """``a @ b (+ bias)`` (2-D; ``bias`` broadcast over the rows), into ``out`` where given. fp32 on a
-    CPU through oneDNN (:data:`ONEDNN_FP32`), anything else through ``torch.addmm`` / ``mm``. The
-    same products to fp32 rounding either way; oneDNN's own output is copied into ``out`` (at
-    these sizes a copy costs a tenth of the product it replaces)."""
-    if ONEDNN_FP32 and a.dtype == torch.float32 and a.device.type == "cpu":
+    """``a @ b (+ bias)`` (2-D, or 3-D for both Q heads at once; ``bias`` broadcast over the rows),
+    into ``out`` where given. 2-D fp32 on a CPU through oneDNN (:data:`ONEDNN_FP32`), anything else
+    through torch's ``addmm`` / ``mm`` / ``baddbmm`` / ``bmm``. The same products to fp32 rounding
+    either way; oneDNN's own output is copied into ``out`` (at these sizes a copy costs a tenth of
+    the product it replaces)."""
+    if ONEDNN_FP32 and a.dim() == 2 and a.dtype == torch.float32 and a.device.type == "cpu":
         flat_bias = None if bias is None else bias.reshape(-1)
         product = torch.ops.mkldnn._linear_pointwise(a, b.t(), flat_bias, "none", [], "")
         return product if out is None else out.copy_(product)
+    if a.dim() == 3:  # both heads at once: (2, N, in) @ (2, in, out)
+        if bias is None:
+            return torch.bmm(a, b) if out is None else torch.bmm(a, b, out=out)
+        return torch.baddbmm(bias, a, b) if out is None else torch.baddbmm(bias, a, b, out=out)
     if bias is None:
         return torch.mm(a, b) if out is None else torch.mm(a, b, out=out)
     return torch.addmm(bias, a, b) if out is None else torch.addmm(bias, a, b, out=out)
@@ -104,6 +109,9 @@ class VectorSACGradients:
         self.sac = sac
         self.helper: Helper = helper or InlineHelper()
         """Where the second Q head's layers run (``learner.parallel``); inline = one thread."""
+        self.fuse_heads: bool | None = None
+        """Both heads in one batched product per layer (True), one product per head (False), or
+        :meth:`fused`'s rule (None). The same update to fp32 rounding either way."""
         actor_masters = [t for pair in sac.actor.hidden_params() for t in pair]
         critic_masters = [t for pair in sac.critic.hidden_params() for t in pair]
         if sac.shadows is None:  # fp32: the weights themselves, their gradients into fp32 buffers
@@ -169,11 +177,25 @@ class VectorSACGradients:
         matmul(grad_pre.t(), layer_in, out=gw)
         torch.sum(grad_pre, 0, out=gb)
 
-    def _in_parallel(self, part: Callable[[int], T]) -> tuple[T, T]:
-        """``part(0)`` here and ``part(1)`` on the helper thread, at once; both results."""
+    def fused(self) -> bool:
+        """Whether the next update runs each layer of both Q heads (and both halves of the actor's
+        rows) as one batched product: where no helper thread takes half. Two intra-op threads share
+        one bigger product better than two smaller ones in a row (1.5x the update on the AVX2 EPYC;
+        the same speed on one thread). Not where 2-D fp32 products go through oneDNN
+        (:data:`ONEDNN_FP32`), which has no batched form here."""
+        if self.fuse_heads is not None:
+            return self.fuse_heads
+        return isinstance(self.helper, InlineHelper) and not ONEDNN_FP32
+
+    def _in_parallel(self, part: Callable[[int | slice], None]) -> None:
+        """``part(0)`` here and ``part(1)`` on the helper thread, at once; or ``part(BOTH)`` alone
+        where the update is :meth:`fused`."""
+        if self.fused():
+            part(BOTH)
+            return
         other = self.helper.submit(functools.partial(part, 1))
-        mine = part(0)
-        return mine, other.result()
+        part(0)
+        other.result()
 
     @torch.no_grad()
     def grads(self, batch: TensorDictBase) -> torch.Tensor:
@@ -196,10 +218,11 @@ class VectorSACGradients:
         # Its hidden layers by halves of the rows, one per thread (a GEMM's rows are independent).
         h = [buf("actor_in", 2 * n, dim)]
         h += [buf(f"actor_h{i}", 2 * n, w.shape[0]) for i, (w, _) in enumerate(self.actor_hidden)]
+        h[0][:n].copy_(next_obs)
+        h[0][n:].copy_(obs)
 
-        def actor_rows(half: int) -> None:
-            rows = slice(half * n, (half + 1) * n)
-            h[0][rows].copy_(next_obs if half == 0 else obs)
+        def actor_rows(half: int | slice) -> None:
+            rows = slice(0, 2 * n) if half == BOTH else slice(half * n, (half + 1) * n)
             for i, (w, b) in enumerate(self.actor_hidden):
                 relu_(matmul(h[i][rows], w.t(), b, out=h[i + 1][rows]))
 
@@ -232,18 +255,19 @@ class VectorSACGradients:
         top_q = self._fp32_buffer("critic_top", c[-1])
         a_next, a_pi = act[:n], act[n:]
 
-        def forward_head(k: int) -> None:
+        # Indexed from the end, so that one code serves a head (k = 0, 1: 2-D) and both (BOTH: 3-D).
+        def forward_head(k: int | slice) -> None:
             g = target_in[k]
-            g[:, :dim].copy_(next_obs)
-            g[:, dim:].copy_(a_next)
+            g[..., :dim].copy_(next_obs)
+            g[..., dim:].copy_(a_next)
             for i, (w, b) in enumerate(self.target_hidden):
                 g = relu_(matmul(g, w[k], b[k], out=target_h[i][k]))
             if target_top is not target_h[-1]:  # bf16: the output layer's fp32 input
                 target_top[k].copy_(g)
             x = critic_in[k]
-            x[:, :dim].view(2, n, dim).copy_(obs.expand(2, -1, -1))
-            x[:n, dim:].copy_(action)
-            x[n:, dim:].copy_(a_pi)
+            x[..., :dim].unflatten(-2, (2, n)).copy_(obs)
+            x[..., :n, dim:].copy_(action)
+            x[..., n:, dim:].copy_(a_pi)
             for i, (w, b) in enumerate(self.critic_hidden):
                 x = relu_(matmul(x, w[k], b[k], out=c[i + 1][k]))
             if top_q is not c[-1]:
@@ -279,20 +303,22 @@ class VectorSACGradients:
             if i
         }
 
-        def backward_head(k: int) -> torch.Tensor:
+        grad_act_heads = buf("critic_grad_action", 2, n, adim, dtype=torch.float32)
+
+        def backward_head(k: int | slice) -> None:
             """Head ``k``'s hidden layers backward; the input gradient of its action columns, rows n:."""
             gh = grad_h[k]
             for i in reversed(range(len(self.critic_hidden))):
                 grad_pre = relu_backward_(gh, c[i + 1][k])
                 (w, _), (gw, gb) = self.critic_hidden[i], self.critic_hidden_grads[i]
-                matmul(c[i][k, :n].t(), grad_pre[:n], out=gw[k])
-                torch.sum(grad_pre[:n], 0, keepdim=True, out=gb[k])
+                matmul(c[i][k][..., :n, :].transpose(-1, -2), grad_pre[..., :n, :], out=gw[k])
+                torch.sum(grad_pre[..., :n, :], -2, keepdim=True, out=gb[k])
                 if i > 0:
-                    gh = matmul(grad_pre, w[k].t(), out=critic_grad_hidden[i][k])
-            return matmul(grad_pre[n:], w[k, dim:].t()).float()
+                    gh = matmul(grad_pre, w[k].transpose(-1, -2), out=critic_grad_hidden[i][k])
+            grad_act_heads[k] = matmul(grad_pre[..., n:, :], w[k][..., dim:, :].transpose(-1, -2))
 
-        grad_act_0, grad_act_1 = self._in_parallel(backward_head)
-        grad_act = grad_act_0 + grad_act_1  # both heads' a~ gradients, summed
+        self._in_parallel(backward_head)
+        grad_act = grad_act_heads.sum(0)  # both heads' a~ gradients, summed
 
         # The actor's backward through a~ = safe_tanh(loc + eps * scale) and log pi (rows n:).
         grad_log_prob = alpha / n  # the actor loss's alpha * mean(log pi)

@@ -21,7 +21,9 @@ update is then the single-threaded one, at its speed. Either thread runs the sam
 same tensors in the same order within a task (under the submitter's grad mode, which torch keeps
 per thread), and the tasks write disjoint tensors, so the result is the single-threaded update's,
 bit for bit (``tests/learner/test_parallel.py``). Torch releases the GIL inside every op, so the
-two threads' kernels overlap.
+two threads' kernels overlap. Where no helper thread runs (:class:`InlineHelper`), the vector update
+lays both heads out as one batched product per layer instead (``VectorSACGradients.fused``), which
+torch's intra-op threads share better: the same update to fp32 rounding.
 """
 
 from __future__ import annotations
@@ -151,8 +153,9 @@ HelperMode = Literal["inline", "helper"]
 
 class HelperProbe:
     """``PARALLEL_UPDATE=auto`` on a CPU: the helper thread or not, whichever trains this run faster
-    on this machine, measured on the run's own phases. Both give the same updates bit for bit, so
-    the choice changes the speed only, and it may change at any phase. The loop reads::
+    on this machine, measured on the run's own phases. Both give the same updates to fp32 rounding
+    (bit for bit where batched and per-head products agree, as MKL's do), so the choice changes the
+    speed only, and it may change at any phase. The loop reads::
 
         probe = HelperProbe(UpdateHelper(), InlineHelper())
         while training:

@@ -1,5 +1,6 @@
 """The update on two threads (``PARALLEL_UPDATE=on``) is the single-threaded update, bit for bit;
-a CPU without native bf16 is named at start when PRECISION=bf16."""
+both Q heads in one batched product give the per-head update to fp32 rounding; a CPU without native
+bf16 is named at start when PRECISION=bf16."""
 
 from __future__ import annotations
 
@@ -11,18 +12,28 @@ import torch
 
 import learner.config
 from learner.core import Learner
+from learner.manual_grad import ONEDNN_FP32
 from learner.parallel import HelperProbe, InlineHelper, Task, UpdateHelper
 from proto.chunks import TransitionChunk
 from tests.learner.conftest import small_settings, spec_for
 
 
+def _learner(chunks: list[TransitionChunk], fuse_heads: bool = False, **overrides: object) -> Learner:
+    """A learner over ``chunks``; ``fuse_heads``: its hand-written update's layout (per head by default,
+    the layout the helper thread shares)."""
+    settings = small_settings(**({"learning_starts": 0, "seed": 3} | overrides))
+    learner = Learner(settings, spec_for(settings), device=torch.device("cpu"))
+    if learner.manual is not None:
+        learner.manual.fuse_heads = fuse_heads
+    for chunk in chunks:
+        learner.ingest(chunk)
+    return learner
+
+
 def _trained(
     chunks: list[TransitionChunk], updates: int, **overrides: object
 ) -> tuple[Learner, torch.Tensor]:
-    settings = small_settings(**({"learning_starts": 0, "seed": 3} | overrides))
-    learner = Learner(settings, spec_for(settings), device=torch.device("cpu"))
-    for chunk in chunks:
-        learner.ingest(chunk)
+    learner = _learner(chunks, **overrides)
     return learner, torch.stack(learner.updates(updates))
 
 
@@ -61,6 +72,30 @@ def test_the_parallel_update_equals_the_single_threaded_one(
     # and the serial code path is not trivially the parallel one: a different seed differs
     _, other_stats = _trained(chunks, 2, parallel_update="on", **(common | {"seed": 4}))
     assert not torch.equal(other_stats, parallel_stats[:2])
+
+
+@pytest.mark.parametrize(("precision", "rtol"), [("fp32", 1e-5), ("bf16", 2e-2)])
+def test_both_heads_in_one_product_give_the_per_head_update_to_rounding(
+    vector_chunks: list[TransitionChunk], precision: str, rtol: float
+) -> None:
+    sizes = {"precision": precision, "hidden": (500, 300), "batch_size": 256}
+    inline = Learner(small_settings(parallel_update="off", **sizes), spec_for(small_settings()))
+    assert inline.manual is not None and inline.manual.fused() == (not ONEDNN_FP32 or precision == "bf16")
+    threaded = Learner(small_settings(parallel_update="on", **sizes), spec_for(small_settings()))
+    assert threaded.manual is not None and not threaded.manual.fused()  # the helper takes one head
+    threaded.helper.close()
+    stats, grads = {}, {}
+    for fuse_heads in (True, False):
+        learner = _learner(vector_chunks, fuse_heads=fuse_heads, parallel_update="off", **sizes)
+        assert learner.manual is not None
+        torch.manual_seed(7)  # the update's noise, from torch's global generator
+        stats[fuse_heads] = learner.manual.grads(learner.replay.sample(256))
+        grads[fuse_heads] = [p.grad.clone() for p in learner.loss.parameters() if p.grad is not None]
+    torch.testing.assert_close(stats[True], stats[False], rtol=rtol, atol=1e-6)
+    assert len(grads[True]) == len(grads[False]) > 10  # every trainable tensor
+    for fused, per_head in zip(grads[True], grads[False], strict=True):
+        scale = per_head.abs().max().item()
+        torch.testing.assert_close(fused, per_head, rtol=rtol, atol=rtol * scale)
 
 
 def test_a_task_runs_once_on_whichever_thread_claims_it_and_passes_its_error_on() -> None:
@@ -160,7 +195,8 @@ def test_auto_on_a_cpu_probes_and_its_updates_are_the_single_threaded_ones(
     common = {"learning_starts": 0, "seed": 3, "hidden": (500, 300), "batch_size": 256}
     # One learner after the other: each seeds torch's global generator, whose noise the updates draw.
     probed = Learner(small_settings(parallel_update="auto", **common), spec_for(small_settings()))
-    assert probed.probe is not None
+    assert probed.probe is not None and probed.manual is not None
+    probed.manual.fuse_heads = False  # inline per head, the helper's layout, so that bit for bit holds
     # inline until the probe chooses: a standalone learner (the benchmarks') runs as with PARALLEL_UPDATE=off
     assert isinstance(probed.helper, InlineHelper) and probed.metrics()["update_helper"] == 0
     used = []
@@ -171,7 +207,8 @@ def test_auto_on_a_cpu_probes_and_its_updates_are_the_single_threaded_ones(
         used.append(probed.metrics()["update_helper"])
     assert used[:3] == [0, 0, 1] and probed.probe.decisions == 1
     serial = Learner(small_settings(parallel_update="off", **common), spec_for(small_settings()))
-    assert serial.probe is None
+    assert serial.probe is None and serial.manual is not None
+    serial.manual.fuse_heads = False
     for chunk in vector_chunks:
         serial.ingest(chunk)
     for _ in range(5):
