@@ -182,10 +182,12 @@ def transport(obs: str, chunks: int) -> dict[str, float]:
 def sac_single_process(obs: str = "vector", steps: int = 1_000, learning_starts: int = 200) -> float:
     """The baseline: one process steps the town and trains the same networks and loss at UTD 1 (one
     gradient step per env step after ``learning_starts``), acting through torchrl's actor module.
-    Returns env steps/s over the training part."""
+    Returns env steps/s over the training part. One thread of control, so no update helper: the
+    helper's probe measures a stack's env rate, and here its windows would be 8 env steps long and
+    its second thread's products would compete with this one's (0.87-0.92x of ``off`` measured)."""
     settings = LearnerSettings(
         obs=obs, device="cpu", learning_starts=learning_starts, train_every=1, gradient_steps=1,
-        buffer_size=max(steps, 1_000), progress=False,
+        buffer_size=max(steps, 1_000), progress=False, parallel_update="off",
     )  # fmt: skip
     learner = Learner(settings, policy_spec(settings), device=torch.device("cpu"))
     actor = make_actor(learner.spec, learner.policy)  # torchrl's actor module over the trained net
