@@ -1,6 +1,7 @@
 """The adversary an experiment trained against: ``make analyze``'s summary, made at its commit.
 
 >>> analyze_once(report_dir / name / "analyze", n=100)   # runs services.analyze unless it is there
+>>> analyze_once(report_dir / name / "analyze", n=100, k=2)   # joint encounters (``make analyze K=2``)
 >>> print(threat_markdown(report_dir / name / "analyze"))  # the report's section
 
 A campaign's numbers belong to the adversary of its commit (the scripted planner changes between
@@ -20,16 +21,16 @@ SUMMARY = "summary.json"
 PROVENANCE = "provenance.json"
 
 
-def analyze_once(out: Path, n: int, backend: str = "scripted") -> bool:
-    """``make analyze N=n`` into ``out`` where no summary is there yet; whether it ran."""
+def analyze_once(out: Path, n: int, backend: str = "scripted", k: int = 1) -> bool:
+    """``make analyze N=n K=k`` into ``out`` where no summary is there yet; whether it ran."""
     if (out / SUMMARY).is_file():
         return False
     from services import analyze  # heavy (the env, the editor): only when it runs
 
-    code = analyze.main(["--n", str(n), "--backend", backend, "--out", str(out)])
+    code = analyze.main(["--n", str(n), "--backend", backend, "--k", str(k), "--out", str(out)])
     if code != 0:
-        raise RuntimeError(f"make analyze N={n} failed (exit {code}); see its output above")
-    provenance = {"commit": source_commit(), "n": n, "backend": backend}
+        raise RuntimeError(f"make analyze N={n} K={k} failed (exit {code}); see its output above")
+    provenance = {"commit": source_commit(), "n": n, "backend": backend, "k": k}
     (out / PROVENANCE).write_text(json.dumps(provenance, indent=2) + "\n")
     return True
 
@@ -51,8 +52,10 @@ def threat_markdown(out: Path) -> str:
     original, edited = summary.get("original", {}), summary.get("edited", {})
     mix = summary.get("maneuvers", {})
     total = sum(mix.values()) or 1
+    k = int(provenance.get("k", summary.get("k", 1)))
+    joint = f" K={k}" if k > 1 else ""
     lines = [
-        f"`make analyze N={provenance.get('n', summary.get('encounters'))}` at commit "
+        f"`make analyze N={provenance.get('n', summary.get('encounters'))}{joint}` at commit "
         f"{provenance.get('commit', 'unknown')} ({summary.get('encounters')} encounters, "
         f"`{provenance.get('backend', 'scripted')}` backend):",
         "",
@@ -68,5 +71,17 @@ def threat_markdown(out: Path) -> str:
             f"{_pct(summary['reference.crash_rate.challenging'])} in challenging traffic, "
             f"{_pct(summary.get('reference.crash_rate.normal'))} in normal traffic, "
             f"{_pct(summary.get('reference.crash_rate.control_t_base'))} with the risky car on T_base."
+        )
+    if k > 1:  # joint encounters: the conflict and avoidable shares above are the joint plan's
+        agents = summary.get("agents_per_encounter", {})
+        counts = ", ".join(f"{count} with {size}" for size, count in sorted(agents.items()))
+        contacts = edited.get("adversary_contacts")
+        lines.append(
+            f"- Joint encounters, up to {k} risky cars (the shares above are the joint plan's): "
+            f"{counts or 'no count'} agent(s); R1 alone in conflict {_pct(edited.get('r1_conflict_rate'))}; "
+            f"{'—' if contacts is None else int(contacts)} T_finals with two adversaries in contact; "
+            f"the reference driver's challenging crash rate "
+            f"{_pct(summary.get('reference.crash_rate.challenging'))} against "
+            f"{_pct(summary.get('reference.crash_rate.challenging_k1'))} at k = 1."
         )
     return "\n".join(lines) + "\n"

@@ -52,6 +52,12 @@ def main(argv: list[str] | None = None) -> int:
         help="first, `make analyze N=<this>` at this commit into <name>/analyze/ (0: none)",
     )
     parser.add_argument(
+        "--analyze-k",
+        type=int,
+        default=1,
+        help="that analysis's risky cars per encounter (`make analyze K=`)",
+    )
+    parser.add_argument(
         "--checkpoint-episodes", type=int, default=20, help="checkpoint evaluation routes (training map)"
     )
     # Environment defaults, so that `make experiment` (which passes neither flag) can be pointed
@@ -77,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     failed = 0
     train_map = args.train_maps.split(",")[0]
     if args.analyze and not args.report_only:
-        analyze_once(report_dir / name / "analyze", args.analyze)
+        analyze_once(report_dir / name / "analyze", args.analyze, k=args.analyze_k)
     for run in planned:
         work, art = runs_dir / run.name, report_dir / name / "runs" / run.name
         changed = False
