@@ -74,11 +74,12 @@ def threat_markdown(out: Path) -> str:
         )
     if k > 1:  # joint encounters: the conflict and avoidable shares above are the joint plan's
         agents = summary.get("agents_per_encounter", {})
-        counts = ", ".join(f"{count} with {size}" for size, count in sorted(agents.items()))
+        counts = ", ".join(f"{size} in {count}" for size, count in sorted(agents.items()))
         contacts = edited.get("adversary_contacts")
         lines.append(
             f"- Joint encounters, up to {k} risky cars (the shares above are the joint plan's): "
-            f"{counts or 'no count'} agent(s); R1 alone in conflict {_pct(edited.get('r1_conflict_rate'))}; "
+            f"agents per encounter {counts or '—'}; "
+            f"R1 alone in conflict {_pct(edited.get('r1_conflict_rate'))}; "
             f"{'—' if contacts is None else int(contacts)} T_finals with two adversaries in contact; "
             f"the reference driver's challenging crash rate "
             f"{_pct(summary.get('reference.crash_rate.challenging'))} against "

@@ -37,6 +37,6 @@ def test_a_joint_analysis_names_its_k_and_the_joint_figures(tmp_path: Path) -> N
     assert "`make analyze N=2 K=2`" in text
     assert "Joint encounters, up to 2 risky cars" in text
     for size, count in summary["agents_per_encounter"].items():
-        assert f"{count} with {size}" in text
+        assert f"{size} in {count}" in text
     contacts = int(summary["edited"]["adversary_contacts"])
     assert f"{contacts} T_finals with two adversaries in contact" in text
