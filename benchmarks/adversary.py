@@ -14,6 +14,11 @@ over 24 routes one missed episode moved it by 4 points (0.875 read as a miss), o
 ``threat.engagement.episodes`` says that N. The encounters are 100, as the goals are stated; the
 reference driver's routes are fewer than ``make analyze``'s, so that the suite fits in a few
 minutes on 2 cores.
+
+Joint threat (the multi-agent issue; ``make analyze N=100 K=2`` measures the same): the same
+encounters and routes with two risky cars planted together (``threat_k2.*``): the joint plan's
+conflict rate and avoidable share, adversaries in contact, T_finals beyond the motion limits, and
+how much more often the reference driver crashes than at k = 1 on the same routes.
 """
 
 from __future__ import annotations
@@ -25,10 +30,13 @@ import numpy as np
 from editor_service.postprocess import postprocess
 from proto.edit import PostprocessStages, VehicleSpec, VehicleState
 from services.analyze import GOALS, Scenes, collect, engagement_runs, figure_of, reference_runs, summarise
+from services.analyze_joint import JOINT_GOALS
 
-TARGETS = {"postprocess_ms.p50": ("<=", 2.0), "resample_ms.p50": ("<=", 10.0)} | {
-    f"threat.{key}": goal for key, goal in GOALS.items()
-}
+TARGETS = (
+    {"postprocess_ms.p50": ("<=", 2.0), "resample_ms.p50": ("<=", 10.0)}
+    | {f"threat.{key}": goal for key, goal in GOALS.items()}
+    | {f"threat_k2.{key}": goal for key, goal in JOINT_GOALS.items()}
+)
 
 HORIZON = 40
 FPS = 15.0
@@ -116,5 +124,16 @@ def _threat_rows(quick: bool) -> dict[str, float]:
     return out
 
 
+def _joint_threat_rows(quick: bool) -> dict[str, float]:
+    scenes = Scenes("town-a", 0, "scripted", k=2)
+    rows = collect(ENCOUNTERS[quick], scenes, progress=False)
+    summary = summarise(rows, reference_runs(ROUTES[quick], scenes, progress=False), k=2)
+    out = {f"threat_k2.{key}": float(figure_of(summary, key)) for key in JOINT_GOALS}
+    out["threat_k2.reference.crash_rate.challenging"] = summary["reference.crash_rate.challenging"]
+    out["threat_k2.two_agent_share"] = summary["agents_per_encounter"].get("2", 0) / summary["encounters"]
+    out["threat_k2.encounters"] = float(summary["encounters"])
+    return out
+
+
 def run(quick: bool = False) -> dict[str, float]:
-    return _postprocess_rows(quick) | _resample_rows(quick) | _threat_rows(quick)
+    return _postprocess_rows(quick) | _resample_rows(quick) | _threat_rows(quick) | _joint_threat_rows(quick)
