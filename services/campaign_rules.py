@@ -1,6 +1,7 @@
 """The campaign's decision rules, in code, as docs/experiments.md writes them down before the runs.
 
->>> campaign_budget(points, spread)                # the budget B from the budget study's checkpoints
+>>> campaign_budget(points, SAC_100K_SPREAD)       # the budget B from the budget study's checkpoints
+>>> budget_markdown(points)                        # the same, as the budget report's section
 >>> more_seeds_needed(vilta_x2_totals, cat_x2_totals)   # the sequential rule after 3 seeds
 
 Neither reads a result to pick its own thresholds: the thresholds are constants here, committed
@@ -22,6 +23,10 @@ BUDGET_CEILING = 300_000
 FLAT_MEASURES = ("RC", "arrived", "AS")
 """`sac`'s town-a normal-traffic measures that must stop improving: route completion, the share of
 routes completed (arrivals), mean speed [km/h]."""
+SAC_100K_SPREAD = {"RC": 0.022, "arrived": 0.062, "AS": 0.46}
+"""The spread each of :data:`FLAT_MEASURES` must not be exceeded by: the 100k campaign's `sac` seeds
+0-2 on town-a in normal traffic, std over seeds (ddof 0), from its 20-episode evaluations; computed
+before the budget study's first checkpoint (docs/experiments.md, "The budget B")."""
 SEQUENTIAL_SPREADS = 2.0
 """Under this many spreads apart on Total challenging CR after 3 seeds, a pair gets seeds 3 and 4."""
 SEQUENTIAL_FIRST_SEEDS = 3
@@ -59,6 +64,49 @@ def campaign_budget(points: Sequence[Checkpoint], spread: Mapping[str, float]) -
                 f"seed spread ({gained})"
             )
     return BUDGET_CEILING, f"nothing flattened before {BUDGET_CEILING:,} env steps: B = {BUDGET_CEILING:,}"
+
+
+def budget_markdown(points: Sequence[Checkpoint], spread: Mapping[str, float] = SAC_100K_SPREAD) -> str:
+    """The budget study's section: `sac`'s checkpoints (env steps, the three measures, each one's
+    best later gain) and B, once the curve reaches :data:`BUDGET_CEILING`; before that, what is left."""
+    ordered = sorted(points, key=lambda p: p.env_steps)
+    lines = [
+        "| env steps | "
+        + " | ".join(FLAT_MEASURES)
+        + " | "
+        + " | ".join(f"later gain {m}" for m in FLAT_MEASURES)
+        + " |",
+        "|---" * (1 + 2 * len(FLAT_MEASURES)) + "|",
+    ]
+    for i, at in enumerate(ordered):
+        later = ordered[i + 1 :]
+        gains = [
+            f"{max(p.figures[m] for p in later) - at.figures[m]:+.2f}" if later else "—"
+            for m in FLAT_MEASURES
+        ]
+        lines.append(
+            f"| {at.env_steps:,} | "
+            + " | ".join(f"{at.figures[m]:.2f}" for m in FLAT_MEASURES)
+            + " | "
+            + " | ".join(gains)
+            + " |"
+        )
+    allowed = ", ".join(f"{m} {spread[m]:g}" for m in FLAT_MEASURES)
+    lines += [
+        "",
+        f"The spread a later gain must stay within (the 100k campaign's `sac` seed sd): {allowed}.",
+        "",
+    ]
+    reached = ordered[-1].env_steps if ordered else 0
+    if reached < BUDGET_CEILING:
+        lines.append(
+            f"**B is not decided yet**: the curve reaches {reached:,} of {BUDGET_CEILING:,} env steps, and "
+            "a later checkpoint could still improve on any earlier one."
+        )
+    else:
+        budget, why = campaign_budget(ordered, spread)
+        lines.append(f"**B = {budget:,} env steps**: {why}.")
+    return "\n".join(lines) + "\n"
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from services.checkpoints import checkpoint_curves, read_metrics
+from services.campaign_rules import FLAT_MEASURES, Checkpoint, budget_markdown
+from services.checkpoints import checkpoint_curves, point_figures, read_metrics
 from services.evalnoise import noise_markdown, noise_rows
 from services.evaluate import read_results, write_results
 from services.experiment.artefacts import (
@@ -356,6 +357,12 @@ def build_report(
                 f"![checkpoint curves]({name}/{ckpt.name})",
                 "",
             ]
+            if len(by_config.get("sac", [])) == 1 and "sac" in points:
+                lines += [
+                    "## The budget B (the rule on `sac`'s checkpoints, town-a, normal traffic)",
+                    "",
+                    budget_markdown(budget_points(by_config["sac"][0])),
+                ]
         lines += training_end({c: p for c, p in by_config.items() if p})
         reference_runs = [r for r in done if r.config == ABLATION_REFERENCE]
         yardstick = (
@@ -375,6 +382,28 @@ def build_report(
     report.parent.mkdir(parents=True, exist_ok=True)
     report.write_text("\n".join(lines).rstrip() + "\n")
     return report
+
+
+def budget_points(art: Path) -> list[Checkpoint]:
+    """A run's evaluated checkpoints in normal traffic and, where it was evaluated on the same routes
+    with as many episodes, its final policy at the run's last env step: the budget rule's curve."""
+    data = json.loads((art / "checkpoints.json").read_text())
+    points = [Checkpoint(p["env_steps"], {m: p[m] for m in FLAT_MEASURES}) for p in data["points"]]
+    results, summary = art / "eval" / "results.json", art / "summary.json"
+    if not (results.is_file() and summary.is_file() and data.get("eval")):
+        return points
+    episodes, meta = read_results(results)
+    same = {k: data["eval"].get(k) for k in ("duration_s", "eval_seed", "env", "editor_backend")}
+    final = [r for r in episodes if r.map == data["eval"]["maps"][0] and r.traffic == "normal"]
+    steps = int(json.loads(summary.read_text()).get("env_steps", 0))
+    if (
+        {k: meta.get("eval", {}).get(k) for k in same} == same
+        and len(final) == data["eval"]["episodes"]
+        and steps > max((p.env_steps for p in points), default=0)
+    ):
+        figures = point_figures(final)
+        points.append(Checkpoint(steps, {m: figures[m] for m in FLAT_MEASURES}))
+    return points
 
 
 def runs_section(done: list[PlannedRun], out: Path) -> list[str]:

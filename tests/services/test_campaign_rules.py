@@ -70,3 +70,18 @@ def test_the_sequential_rule_applies_once_and_needs_three_seeds() -> None:
     assert not after.more_seeds and "final" in after.reason
     with pytest.raises(ValueError, match="3 seeds"):
         more_seeds_needed([1.0, 1.1], [1.0, 1.2])
+
+
+def test_the_budget_section_waits_for_the_whole_curve_then_names_b() -> None:
+    from services.campaign_rules import SAC_100K_SPREAD, budget_markdown
+
+    rising = _curve((0.4, 0.2, 6), (0.6, 0.4, 10), (0.8, 0.6, 14), (0.85, 0.7, 15), (0.86, 0.72, 15.2))
+    waiting = budget_markdown(rising)
+    assert "**B is not decided yet**: the curve reaches 250,000 of 300,000 env steps" in waiting
+    assert "| 200,000 | 0.85 | 0.70 | 15.00 | +0.01 | +0.02 | +0.20 |" in waiting
+    assert "| 250,000 | 0.86 | 0.72 | 15.20 | — | — | — |" in waiting
+    assert f"RC {SAC_100K_SPREAD['RC']:g}, arrived {SAC_100K_SPREAD['arrived']:g}" in waiting
+    whole = budget_markdown([*rising, Checkpoint(300_000, {"RC": 0.87, "arrived": 0.72, "AS": 15.3})])
+    assert "**B = 200,000 env steps**: flat from 200,000 env steps" in whole
+    still_rising = budget_markdown([*rising, Checkpoint(300_000, {"RC": 0.95, "arrived": 0.72, "AS": 15.3})])
+    assert f"**B = {BUDGET_CEILING:,} env steps**: nothing flattened" in still_rising

@@ -1,6 +1,6 @@
 """``make experiment`` end to end (issue 6, "Proving the commands"), at a test-sized budget.
 
-``make experiment CONFIGS=sac,vilta SEEDS=2 STEPS=2000 LEARNING_STARTS=500`` trains four runs through
+``make experiment CONFIGS=sac,vilta SEEDS=2 STEPS=1000 LEARNING_STARTS=250`` trains four runs through
 the real launcher (``services.train`` -> ``services.up`` on ``docker-compose.yml``), keeps each run's
 small artefacts under ``<REPORTS_DIR>/sac-vilta/runs/``, evaluates them on the same fixed routes and
 writes the report. A second call retrains and re-evaluates nothing and writes the same report; so does
@@ -36,14 +36,14 @@ def _make_experiment(
     env: dict[str, str], timeout_s: float, *extra: str, seeds: int = 2
 ) -> subprocess.CompletedProcess[str]:
     command = ["make", "--no-print-directory", "experiment"]
-    command += ["CONFIGS=sac,vilta", f"SEEDS={seeds}", "STEPS=2000", "LEARNING_STARTS=500", *extra]
+    command += ["CONFIGS=sac,vilta", f"SEEDS={seeds}", "STEPS=1000", "LEARNING_STARTS=250", *extra]
     return subprocess.run(
         command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s, check=False
     )
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(3600)  # four ~80 s trainings on 2 cores; 5-6 min each when the machine is shared
+@pytest.mark.timeout(3600)  # four ~45 s trainings on 2 cores; minutes each when the machine is shared
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def test_make_experiment_trains_evaluates_reports_and_resumes(tmp_path: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k not in {"CONFIG", "RUN_ID", "RESUME", "RATIO", "NAME"}}

@@ -288,3 +288,33 @@ def test_the_report_shows_the_evaluation_noise_and_the_checkpoint_curves(tmp_pat
     assert "](study/checkpoint_curves.png)" in report
     png = tmp_path / "study" / "checkpoint_curves.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_single_sac_run_with_checkpoints_gets_the_budget_rule_with_its_final_policy(tmp_path: Path) -> None:
+    """The budget study's report: `sac`'s checkpoints and its final evaluation (same routes, as many
+    episodes) make the rule's curve, and the section names B once that curve reaches 300k."""
+    from services.evaluate import eval_settings
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import build_report
+
+    settings = eval_settings(["town-a"], 4, None)
+    planned = [PlannedRun("sac", 0, "exp-budget-sac-s0")]
+    art = tmp_path / "budget" / "runs" / planned[0].name
+    _collected_run(art, "sac", 300_000, 1, settings)  # final: 4 normal episodes, RC 1, AS 20 km/h
+    (art / "summary.json").write_text(json.dumps({"env_steps": 300_112, "stop_reason": "finished"}))
+    curve = ((60_000, 0.5, 10.0), (110_000, 0.8, 16.0), (210_000, 0.99, 19.9), (260_000, 0.98, 19.8))
+    points = [
+        {"updates": s - 10_000, "env_steps": s, "RC": rc, "CR": 0.1, "AS": speed, "arrived": 0.0}
+        for s, rc, speed in curve
+    ]
+    checkpoint_eval = settings | {"traffic": ["normal", "challenging"]}
+    (art / "checkpoints.json").write_text(json.dumps({"eval": checkpoint_eval, "points": points}))
+    report = build_report("budget", planned, tmp_path, settings).read_text()
+    assert "## The budget B (the rule on `sac`'s checkpoints, town-a, normal traffic)" in report
+    assert "| 300,112 | 1.00 | 0.00 | 20.00 | — | — | — |" in report  # the final policy's point
+    assert "**B = 210,000 env steps**: flat from 210,000 env steps" in report
+    # a final evaluation with other episodes is not on the curve: it ends at 260k, B waits
+    checkpoint_eval["episodes"] = 8
+    (art / "checkpoints.json").write_text(json.dumps({"eval": checkpoint_eval, "points": points}))
+    report = build_report("budget", planned, tmp_path, settings).read_text()
+    assert "**B is not decided yet**: the curve reaches 260,000 of 300,000 env steps" in report
