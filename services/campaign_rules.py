@@ -58,7 +58,7 @@ def campaign_budget(points: Sequence[Checkpoint], spread: Mapping[str, float]) -
             break
         gains = {m: max(p.figures[m] for p in later) - at.figures[m] for m in FLAT_MEASURES}
         if all(gains[m] <= spread[m] for m in FLAT_MEASURES):
-            gained = ", ".join(f"{m} +{max(0.0, g):.2f} <= {spread[m]:.2f}" for m, g in gains.items())
+            gained = ", ".join(f"{m} {g:+.3f} <= {spread[m]:g}" for m, g in gains.items())
             return at.env_steps, (
                 f"flat from {at.env_steps:,} env steps: no later checkpoint improved beyond the "
                 f"seed spread ({gained})"
