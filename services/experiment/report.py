@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from services.campaign_rules import FLAT_MEASURES, Checkpoint, budget_markdown
+from services.campaign_rules import BUDGET_CEILING, FLAT_MEASURES, Checkpoint, budget_markdown
 from services.checkpoints import checkpoint_curves, point_figures, read_metrics
 from services.evalnoise import noise_markdown, noise_rows
 from services.evaluate import read_results, write_results
@@ -357,7 +357,11 @@ def build_report(
                 f"![checkpoint curves]({name}/{ckpt.name})",
                 "",
             ]
-            if len(by_config.get("sac", [])) == 1 and "sac" in points:
+            # The budget study's section: one `sac` run trained to the rule's ceiling (a campaign's
+            # `sac` at B has no curve past B to read the rule from).
+            sac_runs = by_config.get("sac", [])
+            to_ceiling = len(sac_runs) == 1 and (trained_steps_of(sac_runs[0]) or 0) >= BUDGET_CEILING
+            if to_ceiling and "sac" in points:
                 lines += [
                     "## The budget B (the rule on `sac`'s checkpoints, town-a, normal traffic)",
                     "",

@@ -318,3 +318,11 @@ def test_a_single_sac_run_with_checkpoints_gets_the_budget_rule_with_its_final_p
     (art / "checkpoints.json").write_text(json.dumps({"eval": checkpoint_eval, "points": points}))
     report = build_report("budget", planned, tmp_path, settings).read_text()
     assert "**B is not decided yet**: the curve reaches 260,000 of 300,000 env steps" in report
+    # a campaign's `sac`, trained to B, has no curve past B: no budget section
+    campaign = [PlannedRun("sac", 0, "exp-campaign-sac-s0")]
+    art = tmp_path / "campaign" / "runs" / campaign[0].name
+    _collected_run(art, "sac", 210_000, 1, settings)
+    (art / "checkpoints.json").write_text(json.dumps({"eval": checkpoint_eval, "points": points}))
+    report = build_report("campaign", campaign, tmp_path, settings).read_text()
+    assert "](campaign/checkpoint_curves.png)" in report
+    assert "## The budget B" not in report
