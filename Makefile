@@ -95,7 +95,8 @@ experiment: setup
 		$(if $(STEPS),--steps $(STEPS)) $(if $(LEARNING_STARTS),--learning-starts $(LEARNING_STARTS)) \
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(MAPS),--maps $(MAPS)) $(if $(NAME),--name $(NAME)) \
 		$(if $(CHECKPOINT_EVERY),--checkpoint-every $(CHECKPOINT_EVERY)) $(if $(ANALYZE),--analyze $(ANALYZE)) \
-		$(if $(ANALYZE_K),--analyze-k $(ANALYZE_K)) $(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only)
+		$(if $(ANALYZE_K),--analyze-k $(ANALYZE_K)) $(if $(filter 1 yes true,$(REPORT_ONLY)),--report-only) \
+		$(if $(filter 1 yes true,$(SEQUENTIAL)),--sequential)
 
 # The project's committed experiments, in the order they are worth having (docs/experiments.md): one
 # seed of the comparison, one of the precision check, the precision check's other seeds (its `sac`

@@ -3,6 +3,9 @@
 >>> campaign_budget(points, SAC_100K_SPREAD)       # the budget B from the budget study's checkpoints
 >>> budget_markdown(points)                        # the same, as the budget report's section
 >>> more_seeds_needed(vilta_x2_totals, cat_x2_totals)   # the sequential rule after 3 seeds
+>>> sequential_decisions(totals)                   # that rule over the campaign's pairs
+>>> seeds_wanted(decisions)                        # which configurations get seeds 3 and 4
+>>> sequential_markdown(decisions, totals)         # the campaign report's section
 
 Neither reads a result to pick its own thresholds: the thresholds are constants here, committed
 before the runs they decide.
@@ -31,6 +34,9 @@ SEQUENTIAL_SPREADS = 2.0
 """Under this many spreads apart on Total challenging CR after 3 seeds, a pair gets seeds 3 and 4."""
 SEQUENTIAL_FIRST_SEEDS = 3
 SEQUENTIAL_MORE_SEEDS = 2
+SEQUENTIAL_PAIRS = (("vilta-x2", "cat-x2"), ("vilta-auto", "vilta-x2"), ("vilta-auto", "cat-x2"))
+"""The pairs the rule reads: VILTA against CAT at one ratio, and the adaptive adversary against
+either (docs/experiments.md, "The sequential rule")."""
 
 
 @dataclass(frozen=True)
@@ -145,3 +151,56 @@ def more_seeds_needed(a: Sequence[float], b: Sequence[float]) -> SequentialDecis
             delta, spread, True, f"{ratio:.2f} < {SEQUENTIAL_SPREADS:g} spreads: train seeds 3 and 4 of both"
         )
     return SequentialDecision(delta, spread, False, f"{ratio:.2f} >= {SEQUENTIAL_SPREADS:g} spreads: decided")
+
+
+def sequential_decisions(
+    totals: Mapping[str, Sequence[float]], pairs: Sequence[tuple[str, str]] = SEQUENTIAL_PAIRS
+) -> dict[tuple[str, str], SequentialDecision]:
+    """The rule for every pair of ``pairs`` whose two configurations both have their first
+    :data:`SEQUENTIAL_FIRST_SEEDS` seeds in ``totals`` (configuration -> per-seed Total challenging
+    CR, seed 0 first). It reads those first seeds only, so that the runs it adds do not change
+    which runs it adds."""
+    first = {c: list(v)[:SEQUENTIAL_FIRST_SEEDS] for c, v in totals.items()}
+    return {
+        (a, b): more_seeds_needed(first[a], first[b])
+        for a, b in pairs
+        if len(first.get(a, [])) == SEQUENTIAL_FIRST_SEEDS and len(first.get(b, [])) == SEQUENTIAL_FIRST_SEEDS
+    }
+
+
+def seeds_wanted(decisions: Mapping[tuple[str, str], SequentialDecision]) -> list[str]:
+    """The configurations that get seeds 3 and 4: both of every pair the rule sends on, each once."""
+    return list(dict.fromkeys(c for pair, d in decisions.items() if d.more_seeds for c in pair))
+
+
+def sequential_markdown(
+    decisions: Mapping[tuple[str, str], SequentialDecision], totals: Mapping[str, Sequence[float]]
+) -> str:
+    """The campaign report's section: each pair after its first seeds, what the rule decided, and,
+    where it added seeds, the reading at all of them (read once, final)."""
+    lines = [
+        f"| pair | Δ Total challenging CR ({SEQUENTIAL_FIRST_SEEDS} seeds) | spread | abs(Δ) / spread "
+        f"| rule | at {SEQUENTIAL_FIRST_SEEDS + SEQUENTIAL_MORE_SEEDS} seeds |",
+        "|---|---|---|---|---|---|",
+    ]
+    wanted = SEQUENTIAL_FIRST_SEEDS + SEQUENTIAL_MORE_SEEDS
+    for (a, b), d in decisions.items():
+        final = "—"
+        if d.more_seeds:
+            have = min(len(totals[a]), len(totals[b]))
+            if have >= wanted:
+                at = more_seeds_needed(list(totals[a])[:wanted], list(totals[b])[:wanted])
+                final = f"Δ {at.delta:+.3f}, spread {at.spread:.3f}, {at.ratio:.2f} spreads"
+            else:
+                final = f"{have} of {wanted} seeds so far"
+        lines.append(
+            f"| {a} against {b} | {d.delta:+.3f} | {d.spread:.3f} | {d.ratio:.2f} | {d.reason} | {final} |"
+        )
+    lines += [
+        "",
+        f"The rule, written before the runs: a pair under {SEQUENTIAL_SPREADS:g} spreads apart after "
+        f"{SEQUENTIAL_FIRST_SEEDS} seeds (spread = sqrt(std_a² + std_b²) over seeds, ddof 0) gets seeds "
+        f"{SEQUENTIAL_FIRST_SEEDS} and {wanted - 1} of both, and is read once more at {wanted} seeds.",
+        "",
+    ]
+    return "\n".join(lines)

@@ -204,21 +204,28 @@ def table(results: Iterable[EpisodeResult]) -> list[TableRow]:
     for traffic in ("challenging", "normal"):
         for model in models:
             cell = [r for r in results if (r.model, r.traffic) == (model, traffic)]
-            if not cell:
-                continue
-            per_run = []
-            for run, episodes in _by_run(cell).items():
-                per_map: dict[str, list[EpisodeResult]] = {}
-                for e in episodes:
-                    per_map.setdefault(e.map, []).append(e)
-                if sorted(per_map) != maps:
-                    raise ValueError(
-                        f"run {run} ({model}, {traffic}) was evaluated on {sorted(per_map)}, the table "
-                        f"has {maps}: a Total sums the maps, so every run needs all of them"
-                    )
-                per_run.append(total_metrics(per_map))
-            rows.append(_row(TOTAL, traffic, model, per_run, cell))
+            if cell:
+                per_run = list(run_totals(cell, maps).values())
+                rows.append(_row(TOTAL, traffic, model, per_run, cell))
     return rows
+
+
+def run_totals(cell: Sequence[EpisodeResult], maps: Sequence[str]) -> dict[str, dict[str, float]]:
+    """Each training run's Total (``total_metrics``) over one model's episodes of one traffic kind,
+    by run name in sorted order; every run must cover ``maps``."""
+    totals = {}
+    for run, episodes in _by_run(cell).items():
+        per_map: dict[str, list[EpisodeResult]] = {}
+        for e in episodes:
+            per_map.setdefault(e.map, []).append(e)
+        if sorted(per_map) != sorted(maps):
+            raise ValueError(
+                f"run {run} ({episodes[0].model}, {episodes[0].traffic}) was evaluated on "
+                f"{sorted(per_map)}, the table has {sorted(maps)}: a Total sums the maps, so every run "
+                "needs all of them"
+            )
+        totals[run] = total_metrics(per_map)
+    return totals
 
 
 DIGITS = {

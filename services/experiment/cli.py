@@ -14,8 +14,17 @@ from proto.runconfig import available_configs, load_run_config
 from services.checkpoints import evaluate_checkpoints
 from services.evaluate import eval_settings
 from services.experiment.artefacts import collect, evaluate_run, evaluated
-from services.experiment.plan import TRAIN_MAP, collected, plan, reached_budget, reusable, train_one
+from services.experiment.plan import (
+    TRAIN_MAP,
+    PlannedRun,
+    collected,
+    plan,
+    reached_budget,
+    reusable,
+    train_one,
+)
 from services.experiment.report import build_report
+from services.experiment.stats import sequential_runs
 from services.threat_summary import analyze_once
 
 
@@ -60,6 +69,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--checkpoint-episodes", type=int, default=20, help="checkpoint evaluation routes (training map)"
     )
+    parser.add_argument(
+        "--sequential",
+        action="store_true",
+        help="after the planned seeds, the campaign's sequential rule: seeds 3 and 4 of both configurations "
+        "of every pair it sends on (services.campaign_rules)",
+    )
     # Environment defaults, so that `make experiment` (which passes neither flag) can be pointed
     # elsewhere too: RUNS_DIR as for `make train`, REPORTS_DIR for the report.
     parser.add_argument("--runs-dir", default=os.environ.get("RUNS_DIR") or "runs")
@@ -77,14 +92,37 @@ def main(argv: list[str] | None = None) -> int:
         print(f"make experiment: SEEDS must be >= 1 (known configs: {', '.join(available_configs())})")
         return 2
     name = args.name or "-".join(configs)
-    runs_dir, report_dir = Path(args.runs_dir), Path(args.reports_dir)
+    report_dir = Path(args.reports_dir)
     planned = plan(name, configs, args.seeds)
     settings = eval_settings(args.maps_list, args.episodes, args.eval_duration)
-    failed = 0
     train_map = args.train_maps.split(",")[0]
     if args.analyze and not args.report_only:
         analyze_once(report_dir / name / "analyze", args.analyze, k=args.analyze_k)
-    for run in planned:
+    failed = carry_out(planned, planned, name, args, settings)
+    if args.sequential and not failed:
+        # the rule reads the first 3 seeds' results, so it adds the same runs on every rerun
+        added = sequential_runs(name, planned, report_dir, settings)
+        if added:
+            print(
+                f"experiment {name}: the sequential rule adds {', '.join(r.name for r in added)}", flush=True
+            )
+            planned = planned + added
+            failed = carry_out(added, planned, name, args, settings)
+    report = build_report(name, planned, report_dir, settings, train_map)
+    print(f"experiment {name}: report {report}")
+    return failed
+
+
+def carry_out(
+    runs: list[PlannedRun], planned: list[PlannedRun], name: str, args: argparse.Namespace, settings: dict
+) -> int:
+    """Train (or reuse), collect, checkpoint-evaluate and evaluate each of ``runs`` that is not done,
+    rebuilding the report over ``planned`` after each; the exit code of the first run that fails
+    to train (and nothing after it), else 0."""
+    runs_dir, report_dir = Path(args.runs_dir), Path(args.reports_dir)
+    train_map = args.train_maps.split(",")[0]
+    failed = 0
+    for run in runs:
         work, art = runs_dir / run.name, report_dir / name / "runs" / run.name
         changed = False
         donor = None if collected(art) or args.report_only else reusable(report_dir, run, args.steps)
@@ -137,8 +175,6 @@ def main(argv: list[str] | None = None) -> int:
             changed = True
         if changed:  # a report after every new run: an interrupted session still leaves one
             build_report(name, planned, report_dir, settings, train_map)
-    report = build_report(name, planned, report_dir, settings, train_map)
-    print(f"experiment {name}: report {report}")
     return failed
 
 

@@ -9,7 +9,15 @@ from typing import Any
 
 import numpy as np
 
-from services.campaign_rules import BUDGET_CEILING, FLAT_MEASURES, Checkpoint, budget_markdown
+from services.campaign_rules import (
+    BUDGET_CEILING,
+    FLAT_MEASURES,
+    SEQUENTIAL_PAIRS,
+    Checkpoint,
+    budget_markdown,
+    sequential_decisions,
+    sequential_markdown,
+)
 from services.checkpoints import checkpoint_curves, point_figures, read_metrics
 from services.evalnoise import noise_markdown, noise_rows
 from services.evaluate import read_results, write_results
@@ -24,7 +32,7 @@ from services.experiment.artefacts import (
     training_wall,
 )
 from services.experiment.plan import TRAIN_MAP, PlannedRun, collected, trained_steps_of
-from services.experiment.stats import ABLATION_REFERENCE, differences, seed_yardstick
+from services.experiment.stats import ABLATION_REFERENCE, differences, seed_yardstick, totals_by_seed
 from services.metrics_table import (
     ABLATION_METRICS,
     TOTAL,
@@ -213,10 +221,13 @@ def statement_skeleton(
         lines += [f"- ⚠ Challenging cells without any encounter: {', '.join(unengaged)}.", ""]
     # Each trained variant against the baselines: the VILTA configurations, and the precision
     # check's `sac-bf16` against `sac`.
-    candidates = [c for c in configs if c not in ("sac", "cat")]
-    for baseline in ("sac", "cat"):
+    # Against `sac`: every trained variant but the x8 CAT (as the 100k comparison read it); against
+    # a CAT (x8 `cat`, x2 `cat-x2`): the VILTA configurations.
+    for baseline in ("sac", "cat", "cat-x2"):
         if baseline not in configs:
             continue
+        against_sac = [c for c in configs if c not in ("sac", "cat")]
+        candidates = against_sac if baseline == "sac" else [c for c in configs if c.startswith("vilta")]
         for candidate in candidates:
             diffs = differences(rows, candidate, baseline, TOTAL, ("RC", "CR", "CPM", "CS"))
             if diffs:
@@ -340,6 +351,18 @@ def build_report(
             "",
             noise_markdown(noise_rows(results)),
         ]
+        if any(a in configs and b in configs for a, b in SEQUENTIAL_PAIRS):
+            totals = totals_by_seed(results, "challenging", "CR")
+            decisions = sequential_decisions(totals)
+            lines += ["## The sequential rule (Total challenging CR)", ""]
+            lines += (
+                [sequential_markdown(decisions, totals)]
+                if decisions
+                else [
+                    "Not read yet: it reads each pair after 3 seeds of both.",
+                    "",
+                ]
+            )
         if (out / "analyze").is_dir():
             lines += ["## The adversary it trained against", "", threat_markdown(out / "analyze")]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]

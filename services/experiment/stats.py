@@ -6,10 +6,18 @@ import math
 from pathlib import Path
 from typing import Any
 
+from services.campaign_rules import (
+    SEQUENTIAL_FIRST_SEEDS,
+    SEQUENTIAL_MORE_SEEDS,
+    seeds_wanted,
+    sequential_decisions,
+)
 from services.experiment.artefacts import evaluated, load_artefacts
-from services.experiment.plan import PlannedRun, trained_as
+from services.experiment.plan import PlannedRun, collected, trained_as
 from services.metrics_table import (
+    EpisodeResult,
     TableRow,
+    run_totals,
     table,
 )
 
@@ -91,3 +99,35 @@ def differences(
                 }
             )
     return out
+
+
+def totals_by_seed(results: list[EpisodeResult], traffic: str, metric: str) -> dict[str, list[float]]:
+    """Per configuration, each run's Total ``metric`` in ``traffic``, seed 0 first (run names end in
+    ``-s<seed>``): what the sequential rule reads."""
+    maps = sorted({e.map for e in results})
+    out: dict[str, list[float]] = {}
+    for model in dict.fromkeys(e.model for e in results):
+        cell = [e for e in results if (e.model, e.traffic) == (model, traffic)]
+        if cell:
+            totals = run_totals(cell, maps)
+            seeds = sorted(totals, key=lambda run: int(run.rpartition("-s")[2]))
+            out[model] = [totals[run][metric] for run in seeds]
+    return out
+
+
+def sequential_runs(
+    name: str, planned: list[PlannedRun], report_dir: Path, settings: dict[str, Any]
+) -> list[PlannedRun]:
+    """The runs the sequential rule adds to ``planned``: seeds 3 and 4 (seed-major) of both
+    configurations of every pair it sends on, once their first 3 seeds are trained and evaluated
+    with ``settings``; none before that, or where no pair needs them."""
+    out = report_dir / name / "runs"
+    first = [r for r in planned if r.seed < SEQUENTIAL_FIRST_SEEDS]
+    done = [r for r in first if collected(out / r.name) and evaluated(out / r.name, settings)]
+    results = [e for r in done for e in load_artefacts(out / r.name, r)]
+    if not results:
+        return []
+    wanted = seeds_wanted(sequential_decisions(totals_by_seed(results, "challenging", "CR")))
+    have = {(r.config, r.seed) for r in planned}
+    more = range(SEQUENTIAL_FIRST_SEEDS, SEQUENTIAL_FIRST_SEEDS + SEQUENTIAL_MORE_SEEDS)
+    return [PlannedRun(c, s, f"exp-{name}-{c}-s{s}") for s in more for c in wanted if (c, s) not in have]

@@ -10,6 +10,9 @@ from services.campaign_rules import (
     Checkpoint,
     campaign_budget,
     more_seeds_needed,
+    seeds_wanted,
+    sequential_decisions,
+    sequential_markdown,
 )
 
 SPREAD = {"RC": 0.05, "arrived": 0.1, "AS": 1.0}
@@ -85,3 +88,26 @@ def test_the_budget_section_waits_for_the_whole_curve_then_names_b() -> None:
     assert "**B = 200,000 env steps**: flat from 200,000 env steps" in whole
     still_rising = budget_markdown([*rising, Checkpoint(300_000, {"RC": 0.95, "arrived": 0.72, "AS": 15.3})])
     assert f"**B = {BUDGET_CEILING:,} env steps**: nothing flattened" in still_rising
+
+
+def test_the_campaign_pairs_send_on_only_the_close_ones_and_read_their_first_three_seeds() -> None:
+    """VILTA against CAT close, the adaptive adversary clear of both: seeds 3 and 4 of the close pair
+    only; seeds added later do not change the decision, and the section reads them at 5."""
+    totals = {"sac": [1.6, 1.5, 1.7], "vilta-x2": [1.0, 1.2, 0.9], "cat-x2": [1.1, 1.0, 1.3]}
+    totals["vilta-auto"] = [0.3, 0.35, 0.4]
+    decisions = sequential_decisions(totals)
+    assert list(decisions) == [("vilta-x2", "cat-x2"), ("vilta-auto", "vilta-x2"), ("vilta-auto", "cat-x2")]
+    assert [d.more_seeds for d in decisions.values()] == [True, False, False]
+    assert seeds_wanted(decisions) == ["vilta-x2", "cat-x2"]
+    assert "| vilta-x2 against cat-x2 | -0.100 |" in sequential_markdown(decisions, totals)
+    assert "3 of 5 seeds so far" in sequential_markdown(decisions, totals)
+    totals["vilta-x2"] += [0.5, 0.5]  # seeds 3 and 4 added
+    totals["cat-x2"] += [1.2, 1.1]
+    assert sequential_decisions(totals) == decisions
+    final = more_seeds_needed(totals["vilta-x2"], totals["cat-x2"])
+    assert f"Δ {final.delta:+.3f}, spread {final.spread:.3f}" in sequential_markdown(decisions, totals)
+
+
+def test_the_sequential_rule_waits_for_three_seeds_of_both() -> None:
+    assert sequential_decisions({"vilta-x2": [1.0, 1.2, 0.9], "cat-x2": [1.1, 1.0]}) == {}
+    assert seeds_wanted({}) == []

@@ -326,3 +326,44 @@ def test_a_single_sac_run_with_checkpoints_gets_the_budget_rule_with_its_final_p
     report = build_report("campaign", campaign, tmp_path, settings).read_text()
     assert "](campaign/checkpoint_curves.png)" in report
     assert "## The budget B" not in report
+
+
+def test_the_runner_adds_seeds_3_and_4_where_the_sequential_rule_sends_a_pair_on(tmp_path: Path) -> None:
+    """`vilta-x2` and `cat-x2` with 3 evaluated seeds each (challenging crashes of 4 episodes: 1,2,1
+    and 2,1,2): under 2 spreads apart, so both get seeds 3 and 4; the report reads the rule and
+    compares VILTA with CAT at x2."""
+    from services.evaluate import eval_settings
+    from services.experiment.plan import plan
+    from services.experiment.report import build_report
+    from services.experiment.stats import sequential_runs
+
+    settings = eval_settings(["town-a"], 4, None)
+    planned = plan("camp", ["sac", "vilta-x2", "cat-x2"], 3)
+    assert sequential_runs("camp", planned, tmp_path, settings) == []  # nothing evaluated yet
+    crashes = {"sac": (3, 3, 3), "vilta-x2": (1, 2, 1), "cat-x2": (2, 1, 2)}
+    for run in planned:
+        _collected_run(
+            tmp_path / "camp" / "runs" / run.name, run.config, 1000, crashes[run.config][run.seed], settings
+        )
+    added = sequential_runs("camp", planned, tmp_path, settings)
+    assert [r.name for r in added] == [f"exp-camp-{c}-s{s}" for s in (3, 4) for c in ("vilta-x2", "cat-x2")]
+    assert sequential_runs("camp", planned + added, tmp_path, settings) == []  # planned: not added twice
+    report = build_report("camp", planned + added, tmp_path, settings).read_text()
+    assert "**Runs done: 9 of 13 planned**" in report
+    assert "## The sequential rule (Total challenging CR)" in report
+    assert "| vilta-x2 against cat-x2 | -0.083 |" in report and "3 of 5 seeds so far" in report
+    assert "**vilta-x2 against cat-x2**:" in report
+    # the runner plans them itself (`make experiment ... SEQUENTIAL=1`), here without training
+    from services.experiment.cli import main
+
+    argv = ["--name", "camp", "--configs", "sac,vilta-x2,cat-x2", "--seeds", "3", "--maps", "town-a"]
+    assert (
+        main([*argv, "--episodes", "4", "--reports-dir", str(tmp_path), "--report-only", "--sequential"]) == 0
+    )
+    assert "**Runs done: 9 of 13 planned**" in (tmp_path / "camp.md").read_text()
+    # clearly apart: no seeds added
+    for seed in range(3):
+        run = f"exp-camp-cat-x2-s{seed}"
+        (tmp_path / "camp" / "runs" / run).rename(tmp_path / f"old-{seed}")
+        _collected_run(tmp_path / "camp" / "runs" / run, "cat-x2", 1000, 4 - seed % 2, settings)
+    assert sequential_runs("camp", planned, tmp_path, settings) == []
