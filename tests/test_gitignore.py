@@ -14,8 +14,14 @@ KEPT = [
     "reports/experiments/comparison/runs/exp-comparison-sac-s0/eval/results.json",
     "reports/experiments/comparison.md",
     "reports/learning/sac-fp32-s0/policy.bin",
+    "reports/experiments/comparison-210k/analyze/summary.json",
 ]
-IGNORED = ["runs/some-run/checkpoints/latest.pt", "bench/results.json", "reports/trajectory_analysis/x.png"]
+IGNORED = [
+    "runs/some-run/checkpoints/latest.pt",
+    "bench/results.json",
+    "reports/trajectory_analysis/x.png",
+    "reports/experiments/comparison-210k/analyze/edits.jsonl",
+]
 
 
 def _ignored(path: str) -> bool:
