@@ -223,11 +223,11 @@ def statement_skeleton(
     # check's `sac-bf16` against `sac`.
     # Against `sac`: every trained variant but the x8 CAT (as the 100k comparison read it); against
     # a CAT (x8 `cat`, x2 `cat-x2`): the VILTA configurations.
-    for baseline in ("sac", "cat", "cat-x2"):
+    vilta = [c for c in configs if c.startswith("vilta")]
+    rivals = {"sac": [c for c in configs if c not in ("sac", "cat")], "cat": vilta, "cat-x2": vilta}
+    for baseline, candidates in rivals.items():
         if baseline not in configs:
             continue
-        against_sac = [c for c in configs if c not in ("sac", "cat")]
-        candidates = against_sac if baseline == "sac" else [c for c in configs if c.startswith("vilta")]
         for candidate in candidates:
             diffs = differences(rows, candidate, baseline, TOTAL, ("RC", "CR", "CPM", "CS"))
             if diffs:
