@@ -66,6 +66,41 @@ CURVES = (
 """The learning curves' metrics-row keys and axis labels: return, route completion, crash rate."""
 
 
+ARCHIVED = {"comparison": "comparison-210k", "ablations": "comparison-210k"}
+"""Experiments kept as an archive: the 100k campaign, superseded by the deciding campaign (its rules:
+docs/experiments.md, "The deciding campaign"). Their reports say so at the top, with the commit
+their runs trained at."""
+
+
+def trained_commits(done: list[PlannedRun], out: Path) -> dict[str, int]:
+    """The commits the runs trained at (each run's ``provenance.json``), with how many runs each."""
+    commits: dict[str, int] = {}
+    for r in done:
+        path = out / "runs" / r.name / "provenance.json"
+        commit = json.loads(path.read_text()).get("commit") if path.is_file() else None
+        commits[commit or "not recorded"] = commits.get(commit or "not recorded", 0) + 1
+    return commits
+
+
+def commit_lines(name: str, done: list[PlannedRun], out: Path) -> list[str]:
+    """Which commit the runs trained at and, for an archived experiment, what superseded it."""
+    commits = trained_commits(done, out)
+    if not commits:
+        return []
+    shown = ", ".join(f"`{c}` ({n} run{'s' if n > 1 else ''})" for c, n in commits.items())
+    lines = [f"Trained at commit {shown}.", ""]
+    if name in ARCHIVED:
+        successor = ARCHIVED[name]
+        lines = [
+            f"> **Archive.** The 100k campaign, kept as it ran: its runs trained at {shown}, an adversary "
+            "the code no longer ships. The comparison that decides is "
+            f'[{successor}]({successor}.md); why it replaced this one: docs/experiments.md, "The '
+            'deciding campaign".',
+            "",
+        ]
+    return lines
+
+
 def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
     """Each of :data:`CURVES` against env steps: one line per run, a colour per config."""
     import matplotlib
@@ -322,6 +357,7 @@ def build_report(
         f"by the `{settings['editor_backend']}` editor backend.",
         "",
     ]
+    lines += commit_lines(name, done, out)
     if steps and steps[-1] < PAPER_STEPS // 10:
         lines += [
             f"> **A small budget**: {steps[-1]:,} env steps is {steps[-1] / PAPER_STEPS:.2%} of the paper's "
@@ -404,6 +440,8 @@ def build_report(
         )
         facts = statement_skeleton(rows, configs, train_map, yardstick)
         lines += facts[:2] + written_statement(out, done) + facts[2:]
+    elif (out / "analyze").is_dir():  # made before the first run trains: the adversary is known first
+        lines += ["## The adversary it trains against", "", threat_markdown(out / "analyze")]
     lines += runs_section(done, out)
     report = report_dir / f"{name}.md"
     report.parent.mkdir(parents=True, exist_ok=True)

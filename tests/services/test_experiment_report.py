@@ -367,3 +367,40 @@ def test_the_runner_adds_seeds_3_and_4_where_the_sequential_rule_sends_a_pair_on
         (tmp_path / "camp" / "runs" / run).rename(tmp_path / f"old-{seed}")
         _collected_run(tmp_path / "camp" / "runs" / run, "cat-x2", 1000, 4 - seed % 2, settings)
     assert sequential_runs("camp", planned, tmp_path, settings) == []
+
+
+def test_the_report_names_the_commit_its_runs_trained_at_and_labels_an_archive(tmp_path: Path) -> None:
+    """Every report says which commit its runs trained at (their ``provenance.json``); an archived
+    experiment's says so at the top and points to the campaign that superseded it."""
+    from services.evaluate import eval_settings
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import ARCHIVED, build_report
+
+    settings = eval_settings(["town-a"], 4, None)
+    for name in ("study", "comparison"):
+        planned = [PlannedRun("sac", s, f"exp-{name}-sac-s{s}") for s in range(3)]
+        for seed, run in enumerate(planned):
+            art = tmp_path / name / "runs" / run.name
+            _collected_run(art, "sac", 100, seed + 1, settings)
+            commit = "abc1234" if seed < 2 else "def5678"
+            (art / "provenance.json").write_text(json.dumps({"config": "sac", "commit": commit}))
+        report = build_report(name, planned, tmp_path, settings).read_text()
+        assert "`abc1234` (2 runs), `def5678` (1 run)" in report
+        archived = f"[{ARCHIVED['comparison']}]({ARCHIVED['comparison']}.md)" in report
+        assert archived == (name == "comparison")
+
+
+def test_a_report_before_its_first_run_names_the_adversary_it_will_train_against(tmp_path: Path) -> None:
+    """The campaign's ``make analyze`` is made before its first run: the report shows it from the start."""
+    from services.evaluate import eval_settings
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import build_report
+    from services.threat_summary import analyze_once
+
+    settings = eval_settings(["town-a"], 4, None)
+    planned = [PlannedRun("sac", 0, "exp-fresh-sac-s0")]
+    assert "## The adversary" not in build_report("fresh", planned, tmp_path, settings).read_text()
+    assert analyze_once(tmp_path / "fresh" / "analyze", n=2)
+    report = build_report("fresh", planned, tmp_path, settings).read_text()
+    assert "**Runs done: 0 of 1 planned**" in report
+    assert "## The adversary it trains against" in report and "The reference driver" in report
