@@ -374,7 +374,7 @@ def test_the_report_names_the_commit_its_runs_trained_at_and_labels_an_archive(t
     experiment's says so at the top and points to the campaign that superseded it."""
     from services.evaluate import eval_settings
     from services.experiment.plan import PlannedRun
-    from services.experiment.report import ARCHIVED, build_report
+    from services.experiment.report import archived_by, build_report
 
     settings = eval_settings(["town-a"], 4, None)
     for name in ("study", "comparison"):
@@ -386,8 +386,9 @@ def test_the_report_names_the_commit_its_runs_trained_at_and_labels_an_archive(t
             (art / "provenance.json").write_text(json.dumps({"config": "sac", "commit": commit}))
         report = build_report(name, planned, tmp_path, settings).read_text()
         assert "`abc1234` (2 runs), `def5678` (1 run)" in report
-        archived = f"[{ARCHIVED['comparison']}]({ARCHIVED['comparison']}.md)" in report
-        assert archived == (name == "comparison")
+        successor = archived_by("comparison")
+        assert successor is not None and archived_by("study") is None
+        assert ("> **Archive.**" in report and f"]({successor}.md)" in report) == (name == "comparison")
 
 
 def test_a_report_before_its_first_run_names_the_adversary_it_will_train_against(tmp_path: Path) -> None:
@@ -404,3 +405,29 @@ def test_a_report_before_its_first_run_names_the_adversary_it_will_train_against
     report = build_report("fresh", planned, tmp_path, settings).read_text()
     assert "**Runs done: 0 of 1 planned**" in report
     assert "## The adversary it trains against" in report and "The reference driver" in report
+
+
+def test_the_campaign_sets_itself_beside_the_archive_it_superseded(tmp_path: Path) -> None:
+    """comparison-210k's report: the archive's settings beside its own, and the Total rows of the
+    configurations both trained, the archive's read from its committed results.json."""
+    from services.evaluate import eval_settings
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import build_report
+
+    old_settings, settings = eval_settings(["town-a"], 4, None), eval_settings(["town-a"], 4, None)
+    archive = [PlannedRun(c, s, f"exp-comparison-{c}-s{s}") for c in ("sac", "cat") for s in range(3)]
+    for run in archive:  # sac: 1, 2, 3 challenging crashes of 4: CR 0.50 ± 0.20 over the seeds
+        _collected_run(
+            tmp_path / "comparison" / "runs" / run.name, run.config, 100, run.seed + 1, old_settings
+        )
+    build_report("comparison", archive, tmp_path, old_settings)
+    planned = [PlannedRun(c, s, f"exp-comparison-210k-{c}-s{s}") for c in ("sac", "cat-x2") for s in range(3)]
+    report = build_report("comparison-210k", planned, tmp_path, settings).read_text()
+    assert "## Against the 100k archive ([comparison](comparison.md))" in report
+    assert "| configurations | sac, cat | sac, cat-x2 |" in report
+    assert "Total rows of the configurations in both" not in report  # no run of its own yet
+    for seed in range(2):  # two sac seeds, 2 crashes each: CR 0.50 ± 0.00
+        _collected_run(tmp_path / "comparison-210k" / "runs" / planned[seed].name, "sac", 210, 2, settings)
+    report = build_report("comparison-210k", planned, tmp_path, settings).read_text()
+    assert "| sac | challenging CR | 0.50 ± 0.20 (3) | 0.50 ± 0.00 (2) |" in report
+    assert "| cat |" not in report and "| cat-x2 |" not in report  # only in one of the two
