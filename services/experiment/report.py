@@ -115,7 +115,12 @@ def _steps_text(runs: list[str], out: Path) -> str:
         for r in runs
         if (out / "runs" / r / "summary.json").is_file()
     )
-    return "—" if not steps else f"{steps[0]:,}" if steps[0] == steps[-1] else f"{steps[0]:,}-{steps[-1]:,}"
+    return steps_range(steps) if steps else "—"
+
+
+def steps_range(steps: list[int]) -> str:
+    """``100,115-100,184`` for sorted env-step counts, or the one count where all are equal."""
+    return f"{steps[0]:,}" if steps[0] == steps[-1] else f"{steps[0]:,}-{steps[-1]:,}"
 
 
 def _adversary_text(analyze: Path) -> str:
@@ -432,9 +437,7 @@ def build_report(
             "",
             f"Not done yet: {', '.join(missing)}. `make experiment` with the same arguments carries on.",
         ]
-    budget = (
-        f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}-{steps[-1]:,}" if steps else "no"
-    ) + " env steps per run"
+    budget = (steps_range(steps) if steps else "no") + " env steps per run"
     fraction = f" = {steps[-1] / PAPER_STEPS:.1%} of the paper's {PAPER_STEPS:,}" if steps else ""
     lines += [
         "",
