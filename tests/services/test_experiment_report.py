@@ -414,13 +414,11 @@ def test_the_campaign_sets_itself_beside_the_archive_it_superseded(tmp_path: Pat
     from services.experiment.plan import PlannedRun
     from services.experiment.report import build_report
 
-    old_settings, settings = eval_settings(["town-a"], 4, None), eval_settings(["town-a"], 4, None)
+    settings = eval_settings(["town-a"], 4, None)
     archive = [PlannedRun(c, s, f"exp-comparison-{c}-s{s}") for c in ("sac", "cat") for s in range(3)]
     for run in archive:  # sac: 1, 2, 3 challenging crashes of 4: CR 0.50 ± 0.20 over the seeds
-        _collected_run(
-            tmp_path / "comparison" / "runs" / run.name, run.config, 100, run.seed + 1, old_settings
-        )
-    build_report("comparison", archive, tmp_path, old_settings)
+        _collected_run(tmp_path / "comparison" / "runs" / run.name, run.config, 100, run.seed + 1, settings)
+    build_report("comparison", archive, tmp_path, settings)
     planned = [PlannedRun(c, s, f"exp-comparison-210k-{c}-s{s}") for c in ("sac", "cat-x2") for s in range(3)]
     report = build_report("comparison-210k", planned, tmp_path, settings).read_text()
     assert "## Against the 100k archive ([comparison](comparison.md))" in report
