@@ -48,8 +48,8 @@ class LearnerSettings(BaseSettings):
     precision: Literal["auto", "fp32", "bf16"] = Field("fp32", validation_alias=_alias("PRECISION"))
     """Arithmetic of the gradient steps: ``bf16`` runs the forward passes under autocast (matmuls on
     AMX / tensor cores; weights, optimizer state and losses stay fp32), ``fp32`` runs everything in
-    fp32. ``auto`` = bf16 where the hardware has fast bf16 matmuls (a CPU with AMX, a CUDA device
-    with bf16 support), else fp32. ``make bench`` measures each one's speed
+    fp32. ``auto`` = bf16 where the hardware multiplies bf16 natively (a CPU with AMX or
+    avx512_bf16, a CUDA device with bf16 support), else fp32. ``make bench`` measures each one's speed
     (``learner_updates_per_s.*``); why the default is ``fp32``: reports/experiments/precision.md."""
     seed: int = Field(0, validation_alias=_alias("SEED"))
     """Seeds torch, numpy (replay sampling) and the network init."""
@@ -157,10 +157,12 @@ class LearnerSettings(BaseSettings):
 
 
 def fast_bf16(device: torch.device) -> bool:
-    """Whether ``device`` multiplies bf16 matrices natively (AMX on a CPU, bf16 on a CUDA GPU)."""
+    """Whether ``device`` multiplies bf16 matrices natively: a CPU with one of
+    :data:`BF16_CPU_FEATURES` (AMX's tiles or AVX-512's bf16 dot products, where the learner
+    measured 1.4x fp32's updates/s on a Zen 5 EPYC, docs/learning.md), a CUDA GPU with bf16."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    return bool(torch.cpu._is_amx_tile_supported())
+    return native_bf16_feature() is not None
 
 
 BF16_CPU_FEATURES = ("amx_bf16", "avx512_bf16")

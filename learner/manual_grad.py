@@ -182,10 +182,11 @@ class VectorSACGradients:
         rows) as one batched product: where no helper thread takes half. Two intra-op threads share
         one bigger product better than two smaller ones in a row (1.5x the update on the AVX2 EPYC;
         the same speed on one thread). Not where 2-D fp32 products go through oneDNN
-        (:data:`ONEDNN_FP32`), which has no batched form here."""
+        (:data:`ONEDNN_FP32`), which has no batched form here; bf16 products are batched either way."""
         if self.fuse_heads is not None:
             return self.fuse_heads
-        return isinstance(self.helper, InlineHelper) and not ONEDNN_FP32
+        onednn_fp32 = ONEDNN_FP32 and self.dtype == torch.float32
+        return isinstance(self.helper, InlineHelper) and not onednn_fp32
 
     def _in_parallel(self, part: Callable[[int | slice], None]) -> None:
         """``part(0)`` here and ``part(1)`` on the helper thread, at once; or ``part(BOTH)`` alone

@@ -150,6 +150,25 @@ def test_bf16_on_a_cpu_without_native_bf16_warns_at_start_with_the_measured_cost
     assert cost > 0
 
 
+@pytest.mark.parametrize(
+    ("flags", "dtype"),
+    [
+        ({"avx2", "fma"}, torch.float32),
+        ({"avx2", "avx512_bf16"}, torch.bfloat16),
+        ({"amx_bf16"}, torch.bfloat16),
+    ],
+)
+def test_auto_precision_picks_bf16_where_the_cpu_multiplies_it_natively(
+    monkeypatch: pytest.MonkeyPatch, flags: set[str], dtype: torch.dtype
+) -> None:
+    monkeypatch.setattr(learner.config, "cpu_flags", lambda: flags)  # the probe, simulated
+    cpu = torch.device("cpu")
+    assert small_settings(precision="auto").torch_precision(cpu) == dtype
+    # the explicit settings ignore the CPU
+    assert small_settings(precision="fp32").torch_precision(cpu) == torch.float32
+    assert small_settings(precision="bf16").torch_precision(cpu) == torch.bfloat16
+
+
 def _probe_run(probe: HelperProbe, seconds_per_step: dict[str, float], phases: int) -> list[str]:
     """``phases`` phases of 64 env steps on a simulated clock, each taking its mode's time; the
     modes the probe chose, phase by phase."""
