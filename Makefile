@@ -88,7 +88,7 @@ DEFAULT_MAPS := town-a$(comma)town-b$(comma)town-c
 eval: setup
 	$(PY) -m services.evaluate --run $(RUN) --maps $(or $(MAPS),$(DEFAULT_MAPS)) \
 		--episodes $(or $(EPISODES),10) $(if $(filter 1 yes true,$(VIDEO)),--video) \
-		$(if $(EVAL_DURATION),--duration $(EVAL_DURATION))
+		$(if $(EVAL_DURATION),--duration $(EVAL_DURATION)) $(if $(OUT),--out $(OUT))
 
 experiment: setup
 	$(PY) -m services.experiment --configs $(or $(CONFIGS),sac$(comma)vilta) --seeds $(or $(SEEDS),1) \

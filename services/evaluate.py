@@ -8,6 +8,9 @@ scripted by default; ``replay`` repeats a recorded log), and the env waits for e
 training, so a deterministic backend gives the same numbers twice. Episodes run in parallel
 processes. Output: the table printed and written as ``results.md``, ``results.csv`` (one row per
 episode) and ``results.json``; ``VIDEO=1`` records the first episode of each cell as mp4.
+
+``RUN=follower`` evaluates the env's scripted route follower on the same episodes instead of a
+trained policy (row ``route-follower``): the yardstick a trained policy should beat.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ from proto.logs import setup_logging
 from proto.observation import OBSERVATION_DEFAULTS
 from proto.policy import PolicySpec, decode_weights
 from proto.runconfig import load_run_config
+from proto.source import source_commit
 from services.metrics_table import DEFINITIONS, TOTAL_DEFINITION, EpisodeResult, markdown, table
 
 EVAL_SEED = 20260101
@@ -45,25 +49,39 @@ EVAL_ENV: dict[str, Any] = {"offroute_max_m": 0.0}
 road, arrives or times out; so do we (``offroute_max_m`` 0 = never)."""
 
 
+FOLLOWER = "follower"
+"""The ``RUN`` name of the scripted route follower (:class:`actors.driver.RouteFollower`, braking for
+its leader at 22 km/h): no weights, the same episodes, traffic and adversary as every model."""
+FOLLOWER_MODEL = "route-follower"
+"""Its row label in the tables."""
+
+
 @dataclass(frozen=True)
 class Model:
-    """A trained run, ready to evaluate."""
+    """A trained run, ready to evaluate (or the scripted route follower: ``spec`` None)."""
 
     name: str
     """The model's row label: the run's named configuration, else its folder name."""
     run: str
     """The run folder (one training seed)."""
     weights: bytes
-    spec: PolicySpec
+    spec: PolicySpec | None
+    """The policy's; None = the scripted route follower drives (:data:`FOLLOWER`)."""
     env: dict[str, Any] = field(default_factory=dict)
     """The run's env overrides that shape the observation (the rest of the env is the same for all)."""
 
 
 def load_model(run_dir: str | Path) -> Model:
-    """The final policy of a run; a clear error when the run has none or its files disagree."""
+    """The final policy of a run, or the route follower for ``follower``; a clear error when the run
+    has no policy or its files disagree."""
+    if str(run_dir) == FOLLOWER:
+        return Model(name=FOLLOWER_MODEL, run=FOLLOWER, weights=b"", spec=None)
     run = Path(run_dir)
     if not run.is_dir():
-        raise ValueError(f"run {run} does not exist (RUN= takes folders under runs/, comma-separated)")
+        raise ValueError(
+            f"run {run} does not exist (RUN= takes folders under runs/, comma-separated, or "
+            f"{FOLLOWER} for the scripted route follower)"
+        )
     weights_path = run / "policy.bin"
     if not weights_path.is_file():
         raise ValueError(
@@ -139,32 +157,44 @@ def _edit_source():
 
 
 def run_episode(task: EpisodeTask) -> EpisodeResult:
-    """Drive one episode with the model's deterministic policy (in a worker process)."""
+    """Drive one episode with the model's deterministic policy, or the route follower (in a worker
+    process)."""
     import gymnasium
     import torch
 
     import actors  # noqa: F401 - registers the env
+    from actors.driver import RouteFollower
     from proto.policy import PolicyRunner
 
     torch.set_num_threads(1)
     model, spec = task.model, task.spec
-    config = {**EVAL_ENV, **task.env, **model.env, "obs": model.spec.obs_type, "map": spec.map}
+    obs_type = model.spec.obs_type if model.spec is not None else "vector"  # the follower reads the world
+    config = {**EVAL_ENV, **task.env, **model.env, "obs": obs_type, "map": spec.map}
     env = gymnasium.make("vilta/Town-v0", config=config, disable_env_checker=True)
     source = _edit_source() if spec.kind == "challenging" else None
     env.unwrapped.edit_source = source
     env.unwrapped.actor_id = "eval"
-    policy = PolicyRunner(model.spec)
-    policy.load(model.weights)
+    if model.spec is None:
+        driver = RouteFollower(env.unwrapped)
+
+        def act(obs: Any) -> np.ndarray:
+            return driver.action()
+    else:
+        policy = PolicyRunner(model.spec)
+        policy.load(model.weights)
+
+        def act(obs: Any) -> np.ndarray:
+            batch = {
+                k: v[None] for k, v in (obs.items() if isinstance(obs, dict) else {"vector": obs}.items())
+            }
+            return policy.act(batch, deterministic=True)[0]
+
     writer = None
     try:
         obs, info = env.reset(seed=spec.traffic_seed, options={"episode": spec})
         done = False
         while not done:
-            batch = {
-                k: v[None] for k, v in (obs.items() if isinstance(obs, dict) else {"vector": obs}.items())
-            }
-            action = policy.act(batch, deterministic=True)[0]
-            obs, _, terminated, truncated, info = env.step(action)
+            obs, _, terminated, truncated, info = env.step(act(obs))
             done = terminated or truncated
             if task.video is not None:
                 writer = _video_frame(writer, task.video, env.unwrapped.render())
@@ -316,18 +346,21 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging()  # diagnostics (env, editor backends) as one-line log records, as the services log
     parser = argparse.ArgumentParser(prog="python -m services.evaluate", description=__doc__.split("\n")[0])
     parser.add_argument(
-        "--run", required=True, help="run folders, comma-separated (several = training seeds)"
+        "--run",
+        required=True,
+        help=f"run folders, comma-separated (several = training seeds); {FOLLOWER}: the route follower",
     )
     parser.add_argument("--maps", default="town-a,town-b,town-c")
     parser.add_argument("--episodes", type=int, default=10, help="per map and traffic kind")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--video", action="store_true", help="record the first episode of each cell (mp4)")
-    parser.add_argument("--out", default=None, help="default: <first run>/eval")
+    parser.add_argument("--out", default=None, help="default: <first run>/eval (runs/follower/eval)")
     parser.add_argument("--duration", type=float, default=None, help="episode time limit [s] (env: 120)")
     args = parser.parse_args(argv)
     runs = [r for r in args.run.split(",") if r]
     maps = [m for m in args.maps.split(",") if m]
-    out = Path(args.out or Path(runs[0]) / "eval")
+    first = Path("runs") / FOLLOWER if runs[0] == FOLLOWER else Path(runs[0])
+    out = Path(args.out or first / "eval")
     start = time.monotonic()
     try:
         results = evaluate(
@@ -344,6 +377,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.monotonic() - start
     meta = {
         "runs": runs,
+        "commit": source_commit(),
         "eval": eval_settings(maps, args.episodes, args.duration),
         "wall_s": round(wall, 1),
         "summary": f"{len(results)} episodes in {wall:.0f} s, deterministic policy, fixed routes (EVAL_SEED)",

@@ -259,3 +259,18 @@ def test_video_records_the_first_episode_of_each_cell(tmp_path: Path) -> None:
     files = sorted(p.name for p in videos.glob("*.mp4"))
     assert files == ["vilta-run-town-a-challenging.mp4", "vilta-run-town-a-normal.mp4"]
     assert all((videos / name).stat().st_size > 1000 for name in files)
+
+
+def test_the_route_follower_drives_the_same_episodes_as_a_trained_model(tmp_path: Path) -> None:
+    run = make_run(tmp_path / "run")
+    results = evaluate(
+        ["follower", str(run)], ["town-a"], 1, workers=1, progress=False, env={"duration": 8.0}
+    )
+    by_model = {(r.model, r.traffic): r for r in results}
+    assert set(by_model) == {(m, t) for m in ("route-follower", "vilta") for t in ("normal", "challenging")}
+    follower = by_model["route-follower", "normal"]
+    # pure pursuit at up to 22 km/h: in 8 s it is well on its way along the route, and on it
+    assert follower.distance_m > 15.0 and follower.route_completion > 0.0
+    assert follower.end_reason not in ("off_road", "collision")
+    rows = {(row.model, row.map) for row in table(results)}
+    assert ("route-follower", "Total") in rows  # one more row of the same table
