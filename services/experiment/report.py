@@ -21,6 +21,7 @@ from services.campaign_rules import (
 from services.checkpoints import checkpoint_curves, point_figures, read_metrics
 from services.evalnoise import noise_markdown, noise_rows
 from services.evaluate import read_results, write_results
+from services.experiment import goals
 from services.experiment.artefacts import (
     CHARS_PER_TOKEN,
     GEMINI_IMAGE_TOKENS,
@@ -529,6 +530,9 @@ def build_report(
             if len(reference_runs) == 1
             else []
         )
+        if goals.applies(configs, settings["maps"]):
+            follower = goals.follower_rows(report_dir, settings)
+            lines += goals.goals_markdown(rows, follower, configs, train_map)
         facts = statement_skeleton(rows, configs, train_map, yardstick)
         lines += facts[:2] + written_statement(out, done) + facts[2:]
     elif (out / "analyze").is_dir():  # made before the first run trains: the adversary is known first
