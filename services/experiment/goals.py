@@ -138,6 +138,8 @@ def goals_markdown(
                     f"| VILTA against CAT at one ratio: `{vilta}` against `{cat}`, Total challenging "
                     f"{metric} (whatever the outcome) | {_reading(d, vilta, cat)} | — |"
                 )
+    if len(lines) == 4:  # no pair of the goals has runs of both sides yet
+        lines[2:] = ["None read yet: each goal compares two configurations, and needs runs of both."]
     follower_table, source = follower
     bounds = "; ".join(f"{t} {m} {op} {v:.2f}" for (t, m), (op, v) in FOLLOWER_GOALS.items())
     lines += [

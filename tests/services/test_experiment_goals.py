@@ -115,5 +115,7 @@ def test_the_follower_bounds_and_its_rows_from_a_longer_evaluation(tmp_path: Pat
     policy += cells("sac", "sac-s0", {"normal": 0, "challenging": 2})
     lines = goals.goals_markdown(table(policy), (rows, source), ["sac", "vilta-x2"], "town-a")
     assert goal_row(lines, "| vilta-x2 |").endswith("| yes |")
+    alone = goals.goals_markdown(table(policy[-16:]), (rows, source), ["sac", "vilta-x2"], "town-a")
+    assert "None read yet" in "\n".join(alone) and goal_row(alone, "| sac |")  # sac's runs only
     assert goal_row(lines, "| sac |").endswith("| no |")
     assert goal_row(lines, f"| {FOLLOWER_MODEL} |").startswith(f"| {FOLLOWER_MODEL} | 1 | 1.00 | 0.00 |")
