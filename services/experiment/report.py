@@ -220,7 +220,10 @@ def learning_curves(runs: dict[str, list[Path]], out: Path) -> Path:
         ax.set_xlabel("env steps")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[0].legend()
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend()
+    else:  # runs without metrics rows (a run collected before it logged any): say so, not an empty key
+        axes[0].text(0.5, 0.5, "no metrics rows", ha="center", transform=axes[0].transAxes)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
