@@ -38,9 +38,9 @@ FOLLOWER_GOALS: dict[tuple[str, str], tuple[str, float]] = {
     ("normal", "CR"): ("<=", 0.10),
     ("challenging", "CR"): ("<=", 0.25),
 }
-"""On the training map, (traffic, metric): the bound a trained policy's mean over seeds meets (the
-follower drove 0.90 / 0.20 in normal traffic and 0.59 / 0.50 in challenging traffic on town-a's
-first 20 routes when the issue was written)."""
+"""On the training map, (traffic, metric): the bound a trained policy's mean over seeds meets. The
+issue set them from the follower's RC / CR on town-a's first 20 routes, 0.90 / 0.20 in normal and
+0.59 / 0.50 in challenging traffic; the reports show the follower as measured at their settings."""
 MIN_SEEDS = 2
 """Seeds of each configuration before a goal with a spread is read (the campaign reads at 3)."""
 FOLLOWER_DIR = "route-follower"
