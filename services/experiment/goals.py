@@ -145,7 +145,7 @@ def goals_markdown(
     lines += [
         "",
         f"**Against the scripted route follower on {train_map}** (goal: {bounds}; each "
-        "configuration's mean over seeds). The follower: " + (source if follower_table else f"{source}."),
+        "configuration's mean over seeds). The follower: " + f"{source}.",
         "",
         "| model | runs | normal RC | normal CR | challenging RC | challenging CR | meets every bound |",
         "|---|---|---|---|---|---|---|",
