@@ -5,8 +5,13 @@ The k = 1 fixture ``data/k1_encounters.json`` was recorded with the code of comm
 joint wire format, before the actors knew joint encounters) by :func:`record_k1_encounters`, the
 generator below: 3 challenging episodes of town-a, the scripted backend in process, the route
 follower driving, as ``tests/actors/test_engagement.py`` runs them. Per encounter it keeps the
-maneuver, the trigger time, a sha256 of the response's ``T_final`` arrays and one of the risky car's
-executed states over the edit horizon from the trigger.
+maneuver, the trigger time, the response's ``T_final`` arrays and the risky car's executed states
+over the edit horizon from the trigger. The arrays are compared to :data:`RTOL` / :data:`ATOL`, not
+bit for bit: numpy picks its SIMD kernels by CPU, and on an AVX-512 CPU the same code's T_finals
+differ from an AVX2 CPU's by up to 3e-14 (measured on a Zen 5 EPYC, numpy's AVX-512 kernels on and
+off). The fixture first held sha256s of the float64 bytes; its arrays were written on 2026-12-24
+with ``NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL"`` (numpy's AVX2 kernels), and their bytes hash to
+exactly the sha256s 83c1cc2 recorded.
 
 Regenerate it with ``VILTA_REGENERATE_K1=1 .venv/bin/python -m pytest tests/actors/test_joint_encounter.py``
 only where a change is meant to change the single-agent encounters: a change of the editor's
@@ -16,7 +21,6 @@ must regenerate this fixture in the same commit (saying so in its message).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from concurrent.futures import Future
@@ -52,20 +56,37 @@ class Recording:
         return future
 
 
-def trajectory_sha(t: Trajectory) -> str:
-    """sha256 of a trajectory's arrays (float64 bytes, field by field; an absent field hashes as
-    its name alone)."""
-    h = hashlib.sha256()
-    for name in TRAJECTORY_FIELDS:
-        h.update(name.encode())
-        values = getattr(t, name)
-        if values is not None:
-            h.update(np.asarray(values, dtype=np.float64).tobytes())
-    return h.hexdigest()
+RTOL, ATOL = 1e-9, 1e-6
+"""How close a recorded array must be to the fixture's (relative; absolute in metres, radians, m/s):
+far below any change of the encounters, far above the CPUs' last-bit differences (3e-14)."""
+ARRAY_KEYS = ("t_final", "risky_states")
 
 
-def states_sha(rows: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(rows, dtype=np.float64).tobytes()).hexdigest()
+def trajectory_arrays(t: Trajectory) -> dict[str, list[float] | None]:
+    """A trajectory's arrays, field by field (None where a field is absent)."""
+    return {
+        name: None if getattr(t, name) is None else np.asarray(getattr(t, name), dtype=np.float64).tolist()
+        for name in TRAJECTORY_FIELDS
+    }
+
+
+def assert_same_encounters(recorded: list[dict], expected: list[dict], message: str) -> None:
+    """Equal in every discrete field, the arrays to :data:`RTOL` / :data:`ATOL`."""
+    assert len(recorded) == len(expected), message
+    for got, want in zip(recorded, expected, strict=True):
+        assert {k: v for k, v in got.items() if k not in ARRAY_KEYS} == {
+            k: v for k, v in want.items() if k not in ARRAY_KEYS
+        }, message
+        assert got["t_final"].keys() == want["t_final"].keys(), message
+        for name, values in want["t_final"].items():
+            assert (got["t_final"][name] is None) == (values is None), message
+            if values is not None:
+                np.testing.assert_allclose(
+                    got["t_final"][name], values, rtol=RTOL, atol=ATOL, err_msg=message
+                )
+        np.testing.assert_allclose(
+            got["risky_states"], want["risky_states"], rtol=RTOL, atol=ATOL, err_msg=message
+        )
 
 
 def run_episode(source, seed: int, **config) -> tuple[object, dict, dict[int, list[tuple[float, ...]]]]:
@@ -122,10 +143,8 @@ def record_k1_encounters(local: LocalEditSource, **config) -> list[dict]:
                     "maneuver": event["maneuver"],
                     "time_s": event["time_s"],
                     "status": event["status"],
-                    "t_final_sha256": trajectory_sha(response.t_final) if response is not None else None,
-                    "risky_states_sha256": states_sha(
-                        executed_states(world, states, event, event["risky_id"])
-                    ),
+                    "t_final": trajectory_arrays(response.t_final) if response is not None else None,
+                    "risky_states": executed_states(world, states, event, event["risky_id"]).tolist(),
                 }
             )
     return out
@@ -144,10 +163,12 @@ def test_k1_reproduces_todays_encounters_bit_for_bit(local) -> None:
         FIXTURE.parent.mkdir(exist_ok=True)
         FIXTURE.write_text(json.dumps(recorded, indent=1) + "\n")
     expected = json.loads(FIXTURE.read_text())
-    assert len(expected) >= 3 and all(e["t_final_sha256"] for e in expected), "the fixture has no edits"
-    assert recorded == expected, (
+    assert len(expected) >= 3 and all(e["t_final"] for e in expected), "the fixture has no edits"
+    assert_same_encounters(
+        recorded,
+        expected,
         f"k = 1 encounters differ from {FIXTURE.name} (recorded at commit 83c1cc2); regenerate it only "
-        "where the single-agent encounters are meant to change (see the module docstring)"
+        "where the single-agent encounters are meant to change (see the module docstring)",
     )
 
 
@@ -155,7 +176,13 @@ def test_the_k1_comparison_can_fail(local) -> None:
     """The fixture tells encounters apart: a different edit horizon changes the recording."""
     expected = json.loads(FIXTURE.read_text())
     changed = record_k1_encounters(local, edit_horizon=45)
-    assert changed != expected
+    with pytest.raises(AssertionError):
+        assert_same_encounters(changed, expected, "")
+    # and a change in the last digits that matter: 10 um on one T_final point
+    nudged = json.loads(FIXTURE.read_text())
+    nudged[0]["t_final"]["x"][5] += 1e-5
+    with pytest.raises(AssertionError):
+        assert_same_encounters(nudged, expected, "")
 
 
 class JointAnswers:
