@@ -95,7 +95,7 @@ def _pair(rows: list[TableRow], a: str, b: str, traffic: str, metric: str) -> di
     return next((d for d in differences(rows, a, b, TOTAL, (metric,)) if d["traffic"] == traffic), None)
 
 
-def _reading(d: dict[str, Any], a: str, b: str) -> str:
+def _reading(d: dict[str, Any]) -> str:
     spread = f"{d['ratio']:.1f} spreads" if d["runs"] >= MIN_SEEDS and d["spread"] > 0 else "no spread yet"
     return (
         f"{d['candidate']:.2f} against {d['baseline']:.2f}: {d['relative']:+.0%}, {spread} "
@@ -119,7 +119,7 @@ def goals_markdown(
         met = cut["relative"] <= -CR_CUT and cut["ratio"] >= CR_CUT_SPREADS
         lines.append(
             f"| `vilta-x2` against `sac`: Total challenging CR at least {CR_CUT:.0%} lower, at "
-            f"{CR_CUT_SPREADS:g}+ spreads | {_reading(cut, 'vilta-x2', 'sac')} | "
+            f"{CR_CUT_SPREADS:g}+ spreads | {_reading(cut)} | "
             f"{('yes' if met else 'no') if read else 'not read'} |"
         )
     for config in [c for c in configs if c != "sac"]:
@@ -128,7 +128,7 @@ def goals_markdown(
             met = kept["relative"] >= -RC_KEPT
             lines.append(
                 f"| `{config}` keeps `sac`'s normal-traffic Total RC, within {RC_KEPT:.0%} | "
-                f"{_reading(kept, config, 'sac')} | {'yes' if met else 'no'} |"
+                f"{_reading(kept)} | {'yes' if met else 'no'} |"
             )
     for vilta, cat in (("vilta-x2", "cat-x2"), ("vilta", "cat")):
         for metric in ("CR", "RC"):
@@ -136,7 +136,7 @@ def goals_markdown(
             if d is not None:
                 lines.append(
                     f"| VILTA against CAT at one ratio: `{vilta}` against `{cat}`, Total challenging "
-                    f"{metric} (whatever the outcome) | {_reading(d, vilta, cat)} | — |"
+                    f"{metric} (whatever the outcome) | {_reading(d)} | — |"
                 )
     if len(lines) == 4:  # no pair of the goals has runs of both sides yet
         lines[2:] = ["None read yet: each goal compares two configurations, and needs runs of both."]
@@ -145,7 +145,7 @@ def goals_markdown(
     lines += [
         "",
         f"**Against the scripted route follower on {train_map}** (goal: {bounds}; each "
-        "configuration's mean over seeds). The follower: " + f"{source}.",
+        f"configuration's mean over seeds). The follower: {source}.",
         "",
         "| model | runs | normal RC | normal CR | challenging RC | challenging CR | meets every bound |",
         "|---|---|---|---|---|---|---|",
