@@ -373,8 +373,9 @@ def test_the_report_names_the_commit_its_runs_trained_at_and_labels_an_archive(t
     """Every report says which commit its runs trained at (their ``provenance.json``); an archived
     experiment's says so at the top and points to the campaign that superseded it."""
     from services.evaluate import eval_settings
+    from services.experiment.archive import archived_by
     from services.experiment.plan import PlannedRun
-    from services.experiment.report import archived_by, build_report
+    from services.experiment.report import build_report
 
     settings = eval_settings(["town-a"], 4, None)
     for name in ("study", "comparison"):
