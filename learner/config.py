@@ -180,6 +180,26 @@ def cpu_flags() -> set[str]:
     return set(line.partition(":")[2].split())
 
 
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name with its family and model numbers, e.g. ``AMD EPYC (family 26, model
+    2)``: a virtual machine's model name alone does not tell a Zen 3 from a Zen 5. ``unknown``
+    where ``cpuinfo`` cannot be read."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return "unknown"
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        if not line.strip():
+            break  # the first processor's block names the CPU
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    name = fields.get("model name") or fields.get("Model") or "unknown"
+    if "cpu family" in fields and "model" in fields:
+        return f"{name} (family {fields['cpu family']}, model {fields['model']})"
+    return name
+
+
 def native_bf16_feature() -> str | None:
     """The first of :data:`BF16_CPU_FEATURES` this CPU has; None: bf16 is emulated here."""
     flags = cpu_flags()

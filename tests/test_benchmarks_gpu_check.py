@@ -10,8 +10,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import benchmarks.__main__ as bench
-from benchmarks.machine import cpu_model
-from learner.config import cpu_flags
+from learner.config import cpu_flags, cpu_model
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -58,7 +57,10 @@ def test_bench_results_name_the_cpu_and_its_amx(monkeypatch, tmp_path: Path) -> 
     assert bench.main(["--out", str(out)]) == 0
     results = json.loads(out.read_text())
     lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-    model = next(ln.split(":", 1)[1].strip() for ln in lscpu.splitlines() if ln.startswith("Model name:"))
-    assert results["machine.cpu"] == model
+    named = dict(ln.split(":", 1) for ln in lscpu.splitlines() if ":" in ln)
+    named = {key.strip(): value.strip() for key, value in named.items()}
+    assert results["machine.cpu"].startswith(named["Model name"])  # lscpu's name, and its generation:
+    if "CPU family" in named:
+        assert f"(family {named['CPU family']}, model {named['Model']})" in results["machine.cpu"]
     assert results["machine.amx"] == ("yes" if "amx_bf16" in cpu_flags() else "no")
     assert results["machine.bf16"].startswith(("native (", "emulated ("))

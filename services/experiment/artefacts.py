@@ -13,6 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from learner.config import cpu_model
 from proto.source import source_commit
 from services.evaluate import evaluate, read_results, write_results
 from services.experiment.plan import ARTEFACTS, PlannedRun
@@ -45,7 +46,7 @@ def hardware() -> str:
 
     gpu = f"CUDA {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else "no GPU"
     return (
-        f"{os.cpu_count()} cores ({platform.processor() or platform.machine()}), {gpu}, "
+        f"{os.cpu_count()} cores ({cpu_model()}, {platform.machine()}), {gpu}, "
         f"torch {torch.__version__}, python {platform.python_version()}, {platform.system()}"
     )
 

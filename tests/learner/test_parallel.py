@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from pathlib import Path
 
 import pytest
 import torch
@@ -167,6 +168,25 @@ def test_auto_precision_picks_bf16_where_the_cpu_multiplies_it_natively(
     # the explicit settings ignore the CPU
     assert small_settings(precision="fp32").torch_precision(cpu) == torch.float32
     assert small_settings(precision="bf16").torch_precision(cpu) == torch.bfloat16
+
+
+@pytest.mark.parametrize(
+    ("cpuinfo", "model"),
+    [
+        (
+            "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
+            "model name\t: AMD EPYC\n\nprocessor\t: 1\ncpu family\t: 25\n",
+            "AMD EPYC (family 26, model 2)",  # the first processor's, where a VM names no generation
+        ),
+        ("processor\t: 0\nmodel name\t: Neoverse-N1\n", "Neoverse-N1"),  # no family numbers
+        (None, "unknown"),
+    ],
+)
+def test_the_cpu_model_names_its_family_and_model(tmp_path: Path, cpuinfo: str | None, model: str) -> None:
+    path = tmp_path / "cpuinfo"
+    if cpuinfo is not None:
+        path.write_text(cpuinfo)
+    assert learner.config.cpu_model(path) == model
 
 
 def _probe_run(probe: HelperProbe, seconds_per_step: dict[str, float], phases: int) -> list[str]:
