@@ -60,3 +60,58 @@ def adaptive_curves(metrics_rows: Iterable[dict[str, Any]], out_png: str | Path)
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
     return True
+
+
+def _ratio_name(ratio: float) -> str:
+    return f"x{ratio:g}"
+
+
+def adaptive_markdown(
+    metrics: dict[str, list[dict[str, Any]]], summaries: dict[str, dict[str, Any]], out_dir: Path, link: str
+) -> list[str]:
+    """A report's section on what the adaptive parts did in each run that has them (``metrics``: a
+    run's name -> its ``metrics.jsonl`` rows; ``summaries``: its ``summary.json``): a table of the
+    ratio's path, the challenging share of the training episodes and the bandit's heaviest threats at
+    the end, and one :func:`adaptive_curves` picture per run, ``<out_dir>/adaptive-<run>.png``, linked
+    as ``<link>/adaptive-<run>.png``. Empty where no run logged either part."""
+    adaptive = {name: [r for r in rows if RATIO_KEY in r] for name, rows in metrics.items()}
+    adaptive = {name: rows for name, rows in adaptive.items() if rows}
+    if not adaptive:
+        return []
+    lines = [
+        "## The adaptive adversary over training",
+        "",
+        "What the adaptive parts chose in each run that has them (the learner's `schedule.*` rows in "
+        "`metrics.jsonl`): the ratio R (normal episodes per challenging one; x1 = every other episode "
+        "challenging), and the bandit's probability of drawing each threat (uniform = 1 / the number of "
+        "threats).",
+        "",
+        "| run | R at start / end (range) | challenging share of training episodes "
+        "| heaviest threats at the end |",
+        "|---|---|---|---|",
+    ]
+    pictures = []
+    for name, rows in adaptive.items():
+        ratios = [float(r[RATIO_KEY]) for r in rows]
+        episodes = summaries.get(name, {}).get("episodes", {})
+        counts = {kind: int(episodes.get(kind, {}).get("episodes", 0)) for kind in ("challenging", "normal")}
+        total = sum(counts.values())
+        share = f"{counts['challenging'] / total:.0%} ({counts['challenging']} of {total})" if total else "—"
+        last = rows[-1]
+        weights = sorted(
+            (
+                (k.removeprefix(THREAT_PREFIX), float(v))
+                for k, v in last.items()
+                if k.startswith(THREAT_PREFIX)
+            ),
+            key=lambda kv: -kv[1],
+        )
+        heaviest = ", ".join(f"{threat} {p:.2f}" for threat, p in weights[:3]) if weights else "— (no bandit)"
+        lines.append(
+            f"| {name} | {_ratio_name(ratios[0])} / {_ratio_name(ratios[-1])} "
+            f"({_ratio_name(min(ratios))}-{_ratio_name(max(ratios))}) | {share} | {heaviest} |"
+        )
+        picture = Path(out_dir) / f"adaptive-{name}.png"
+        if adaptive_curves(rows, picture):
+            pictures += [f"![{name}: the adaptive parts]({link}/{picture.name})", ""]
+    return [*lines, "", *pictures]

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from services.adaptive_plots import adaptive_markdown
 from services.campaign_rules import (
     BUDGET_CEILING,
     FLAT_MEASURES,
@@ -395,6 +396,12 @@ def build_report(
                     budget_markdown(budget_points(by_config["sac"][0])),
                 ]
         lines += training_end({c: p for c, p in by_config.items() if p})
+        lines += adaptive_markdown(
+            {r.name: read_metrics(out / "runs" / r.name / "metrics.jsonl") for r in done},
+            summaries,
+            out,
+            name,
+        )
         reference_runs = [r for r in done if r.config == ABLATION_REFERENCE]
         yardstick = (
             seed_yardstick(

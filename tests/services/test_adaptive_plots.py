@@ -7,7 +7,7 @@ from pathlib import Path
 import matplotlib.image
 
 from proto.threats import adaptive_metrics
-from services.adaptive_plots import adaptive_curves
+from services.adaptive_plots import adaptive_curves, adaptive_markdown
 from services.threat_bandit import ThreatBandit
 
 
@@ -28,3 +28,22 @@ def test_a_run_without_the_adaptive_parts_has_nothing_to_plot(tmp_path: Path) ->
     assert adaptive_metrics({"ratio": 8, "issued": 3}) == {}
     assert not adaptive_curves([{"env_steps": 10, "sps": 1.0}], tmp_path / "none.png")
     assert not (tmp_path / "none.png").exists()
+
+
+def test_a_report_section_tells_what_the_adaptive_parts_chose(tmp_path: Path) -> None:
+    bandit = ThreatBandit()
+    adaptive_rows = []
+    for k in range(12):
+        bandit.update("opposite.u_turn", failure=True)
+        stats = {"ratio": [2, 4, 1][k // 4], "adaptive": bandit.stats()}
+        adaptive_rows.append({"env_steps": 1000 * k} | adaptive_metrics(stats))
+    metrics = {"auto-s0": adaptive_rows, "plain-s0": [{"env_steps": 10, "sps": 1.0}]}
+    summaries = {"auto-s0": {"episodes": {"challenging": {"episodes": 30}, "normal": {"episodes": 90}}}}
+    lines = adaptive_markdown(metrics, summaries, tmp_path, "exp")
+    (row,) = [ln for ln in lines if ln.startswith("| auto-s0 |")]
+    assert "x2 / x1 (x1-x4)" in row and "25% (30 of 120)" in row
+    assert row.split("|")[4].strip().startswith("opposite.u_turn")  # the failing threat weighs most
+    assert not any("plain-s0" in ln for ln in lines)  # a run without the adaptive parts has no row
+    assert "![auto-s0: the adaptive parts](exp/adaptive-auto-s0.png)" in lines
+    assert (tmp_path / "adaptive-auto-s0.png").is_file()
+    assert adaptive_markdown({"plain-s0": metrics["plain-s0"]}, {}, tmp_path, "exp") == []
