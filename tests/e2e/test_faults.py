@@ -118,8 +118,9 @@ def test_editor_killed_mid_run_falls_back_and_resumes(stacks, tmp_path) -> None:
     assert stack.replica("editor")["restarts"] == kills
 
     stack.interrupt()  # an unbounded run (STEPS=0) ends with Ctrl-C: the learner checkpoints
-    stack.wait_exit()
+    code = stack.wait_exit()
     summary = stack.summary()
+    assert summary, f"no summary.json after the Ctrl-C (make train exited {code})\n{stack.tail()}"
     assert summary["edits"].get("fallback", 0) >= 1 and summary["edits"].get("edited", 0) >= 1, summary[
         "edits"
     ]
