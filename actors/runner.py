@@ -200,6 +200,7 @@ class Actor:
         # Set by the learner's `drain` or by the process's first SIGTERM (`docker service scale`
         # down, `docker compose stop`): finish, flush, announce what was sent, exit.
         self.draining = draining or threading.Event()
+        self._report_received = threading.Event()  # the learner's `received` for our `drained`
         self.outbox = ChunkOutbox(bus, transitions_key(settings.actor_id), settings.max_buffered_chunks)
         self.rng = np.random.default_rng([settings.seed, zlib.crc32(settings.actor_id.encode())])
         self.env_overrides = env_overrides(settings)
@@ -222,11 +223,14 @@ class Actor:
             self._latest_weights = payload
 
     def _on_control(self, key: str, payload: bytes) -> None:
-        match ControlMessage.parse(payload):  # None (unreadable) matches neither
+        match ControlMessage.parse(payload):  # None (unreadable) matches none
             case ControlMessage(command="drain"):
                 self.draining.set()
             case ControlMessage(command="stop"):
                 self.stop.set()
+            case ControlMessage(command="received", actor_id=actor_id, sent=sent):
+                if actor_id == self.settings.actor_id and self.incarnation in sent:
+                    self._report_received.set()
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self) -> ActorCounters:
@@ -486,7 +490,8 @@ class Actor:
         self.counters.chunks_sent += self.outbox.send()
 
     DRAINED_REPEAT_S = 10.0
-    """How long a drained actor keeps repeating its report while the learner is still alive."""
+    """How long a drained actor keeps repeating its report while the learner is alive and has not
+    answered ``received``."""
 
     def _drain(self) -> None:
         """Finish the steps in flight, flush every chunk, tell the learner what was sent."""
@@ -511,12 +516,15 @@ class Actor:
             .model_dump_json()
             .encode()
         )
-        # Repeated until the learner has gone (it leaves once every actor has reported), at most
-        # DRAINED_REPEAT_S: a single put just before this process closes its session can be lost.
+        # Repeated until the learner answers `received` or has gone (it leaves once every actor has
+        # reported), at most DRAINED_REPEAT_S: a single put just before this process closes its
+        # session can be lost.
         until = time.monotonic() + self.DRAINED_REPEAT_S
         while True:
             self.bus.put(drained_key(self.settings.actor_id), report)
-            if time.monotonic() >= until or not self.bus.alive("learner") or self.stop.wait(0.5):
+            if time.monotonic() >= until or not self.bus.alive("learner"):
+                break
+            if self._report_received.wait(0.5) or self.stop.is_set():
                 break
 
     def _publish_stats(self) -> None:

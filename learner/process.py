@@ -277,6 +277,9 @@ class LearnerProcess:
                 continue
             if message.command == "drained" and message.actor_id is not None:
                 self.learner.accounting.announce(message.actor_id, message.sent, message.dropped)
+                # The receipt ends the actor's repeats: it may exit now, not at DRAINED_REPEAT_S.
+                receipt = ControlMessage(command="received", actor_id=message.actor_id, sent=message.sent)
+                self.bus.put(CONTROL, receipt.model_dump_json().encode())
             elif message.command == "stop":
                 self.stop_reason = f"stop message {message.reason}".strip()
                 self.stop.set()

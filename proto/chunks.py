@@ -192,15 +192,18 @@ class TransitionChunk:
 class ControlMessage(BaseModel):
     """On ``vilta/control``. How a finite run ends: the learner, at its step budget, sends ``drain``;
     each actor stops acting, flushes its chunks and answers ``drained`` with the chunks it sent per
-    incarnation; the learner waits until it holds them all (or a grace period ends), checkpoints and
-    exits. ``stop`` = everyone stops now; ``ratio`` = the scheduler's new challenging ratio."""
+    incarnation, and repeats it until the learner answers ``received`` (the same ``actor_id`` and
+    ``sent``); the learner waits until it holds them all (or a grace period ends), checkpoints and
+    exits. An actor stopped by a signal drains and reports the same way, so a learner that goes on
+    knows what it sent. ``stop`` = everyone stops now; ``ratio`` = the scheduler's new challenging
+    ratio."""
 
     model_config = ConfigDict(extra="forbid")
 
-    command: Literal["drain", "drained", "stop", "ratio"]
+    command: Literal["drain", "drained", "received", "stop", "ratio"]
     ratio: int | None = Field(None, ge=0)
     actor_id: str | None = None
-    """Who sends ``drained``."""
+    """Who sends ``drained`` (with ``received``: whose report it answers)."""
     sent: dict[str, int] = Field(default_factory=dict)
     """With ``drained``: chunks sent per incarnation (sequence numbers 0 .. n-1)."""
     dropped: int = 0

@@ -5,8 +5,9 @@ restart, prefix and store logs, stop everything (docs/architecture.md, "How a ru
 >>> supervisor.install_signal_handlers()
 >>> code = supervisor.run()          # until stopped, until the learner exits, or until nothing runs
 
-Every process gets its own process group, so a stop (SIGTERM, then SIGKILL after the grace period;
-a second Ctrl-C kills at once) reaches its children too and nothing outlives the launcher.
+Every process gets its own process group, so a stop reaches its children too and nothing outlives
+the launcher. A stop goes as compose's does: SIGTERM to dependents first, one level at a time, SIGKILL
+after the grace period; a second Ctrl-C kills at once.
 """
 
 from __future__ import annotations
@@ -426,7 +427,9 @@ class Supervisor:
                     yield replica
 
     def shutdown(self) -> None:
-        """Stop signal to every process group (dependents first), SIGKILL after the grace period."""
+        """Stop every process group as compose does: dependents first, one level at a time (SIGTERM,
+        SIGKILL after the grace period), so a service still reaches what it depends on while it
+        stops (the learner its router, for its last checkpoint's broadcast and its summary)."""
         for monitor in self.health.values():
             monitor.stop.set()
         for group in self.replicas.values():
@@ -435,23 +438,33 @@ class Supervisor:
         live = list(self.live())
         if live:
             self.out.say(f"stopping {len(live)} process{'es' * (len(live) != 1)}")
-        for replica in live:
+        remaining = {replica.service.name for replica in live}
+        while remaining:
+            depended_on = {dep for name in remaining for dep in self.project.services[name].depends_on}
+            level = remaining - depended_on or remaining  # never empty: the start order has no cycle
+            self._stop([replica for replica in live if replica.service.name in level])
+            remaining -= level
+
+    def _stop(self, replicas: list[Replica]) -> None:
+        for replica in replicas:
             _kill_group(replica.proc.pid, signal.SIGTERM)  # type: ignore[union-attr]
         deadline = time.monotonic() + self.stop_grace_s
         while (
-            any(r.proc is not None for r in live) and time.monotonic() < deadline and not self.force.is_set()
+            any(r.proc is not None for r in replicas)
+            and time.monotonic() < deadline
+            and not self.force.is_set()
         ):
-            self._reap_quietly(live)
+            self._reap_quietly(replicas)
             time.sleep(self.POLL_S)
-        for replica in live:
+        for replica in replicas:
             if replica.proc is not None:
                 self.out.line(replica.label, "did not stop in time: SIGKILL")
                 _kill_group(replica.proc.pid, signal.SIGKILL)
-        for replica in live:
+        for replica in replicas:
             if replica.proc is not None:
                 replica.proc.wait()
                 replica.proc = None
-        self._reap_quietly(live)
+        self._reap_quietly(replicas)
 
     def _reap_quietly(self, live: list[Replica]) -> None:
         for replica in live:

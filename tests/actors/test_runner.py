@@ -211,6 +211,44 @@ def test_an_env_that_raises_costs_its_episode_not_the_actor(short_config: str) -
     assert cut.steps == 4  # the four steps before the failure, cut as truncated
 
 
+class StayingLearner(FakeLearner):
+    """A learner that goes on after the report (an actor scaled down, a stop in compose's order):
+    it answers ``received`` where ``answer`` says, first with a receipt meant for someone else."""
+
+    def __init__(self, bus: MemoryBus, answer: bool) -> None:
+        super().__init__(bus)
+        self.answer = answer
+
+    def _drained(self, key: str, payload: bytes) -> None:
+        message = ControlMessage.model_validate_json(payload)
+        self.drained.append(message)
+        if self.answer:
+            for actor_id, sent in (("other", message.sent), (message.actor_id, {"old-incarnation": 1})):
+                wrong = ControlMessage(command="received", actor_id=actor_id, sent=sent)
+                self.bus.put(CONTROL, wrong.model_dump_json().encode())  # not ours: ignored
+            receipt = ControlMessage(command="received", actor_id=message.actor_id, sent=message.sent)
+            self.bus.put(CONTROL, receipt.model_dump_json().encode())
+
+
+@pytest.mark.parametrize("answer", [True, False])
+def test_a_drained_actor_repeats_its_report_until_the_learner_answers(
+    short_config: str, answer: bool
+) -> None:
+    bus = MemoryBus()
+    scheduler = SchedulerService(bus, Schedule(SchedulerSettings(RATIO=0, SEED=5))).start()
+    learner = StayingLearner(bus, answer)
+    actor, thread, _ = start_actor(bus, short_config)
+    actor.DRAINED_REPEAT_S = 2.0  # without an answer: repeats every 0.5 s for this long
+    assert wait_for(lambda: len(learner.chunks) >= 2)
+    actor.draining.set()
+    thread.join(120)
+    assert not thread.is_alive()
+    scheduler.close()
+    assert bus.alive("learner")  # it never left: only the receipt (or the bound) ended the repeats
+    assert all(d == learner.drained[0] for d in learner.drained)
+    assert len(learner.drained) == 1 if answer else len(learner.drained) >= 3, len(learner.drained)
+
+
 def test_a_signalled_actor_drains_first_and_stops_on_a_second_signal(short_config: str) -> None:
     """``docker service scale`` down sends SIGTERM: the actor announces every chunk it sent."""
     from actors.__main__ import drain_then_stop

@@ -95,13 +95,15 @@ def test_process_trains_broadcasts_drains_and_resumes(
 ) -> None:
     common = {"runs_dir": str(tmp_path), "log_every_s": 0.2, "checkpoint_every": 32, "drain_grace_s": 10.0}
     bus = MemoryBus()
-    commands: list[str] = []
-    bus.subscribe(
-        CONTROL, lambda _k, payload: commands.append(ControlMessage.model_validate_json(payload).command)
-    )
+    messages: list[ControlMessage] = []
+    bus.subscribe(CONTROL, lambda _k, payload: messages.append(ControlMessage.model_validate_json(payload)))
     rc, actor = _run(bus, vector_chunks, "inc-1", steps=300, run_id="t1", **common)
     assert rc == 0
+    commands = [m.command for m in messages]
     assert commands[0] == "drain" and commands[-1] == "stop"  # a finished run tells every service to exit
+    # the actor's report is answered, so it need not repeat it until the learner has gone
+    receipts = [(m.actor_id, m.sent) for m in messages if m.command == "received"]
+    assert receipts == [("0", {"inc-1": actor.sent})]
     run = tmp_path / "t1"
     summary = json.loads((run / "summary.json").read_text())
     assert summary["env_steps"] >= 300 and summary["updates"] > 0 and summary["versions"] > 0

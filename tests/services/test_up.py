@@ -16,6 +16,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -439,6 +440,27 @@ def up(compose: Path, *args: str, env: dict[str, str] | None = None) -> subproce
     )
 
 
+def interrupted(compose: Path, ready: Callable[[], object], *args: str) -> tuple[int, str]:
+    """Run the launcher until ``ready()`` holds, then Ctrl-C it: its exit code and its output."""
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "services.up", "-f", str(compose), *args],
+        cwd=REPO,
+        env={**os.environ, "NO_COLOR": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        wait_for(ready, "the services to be up")
+        launcher.send_signal(signal.SIGINT)
+        output, _ = launcher.communicate(timeout=LIMIT_S)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    return launcher.returncode, output
+
+
 def wait_for(predicate, what: str, limit_s: float = 30.0) -> None:
     deadline = time.monotonic() + limit_s
     while not predicate():
@@ -689,30 +711,67 @@ def test_sigint_stops_every_process_and_leaves_no_orphans(tmp_path: Path) -> Non
             },
         },
     )
-    launcher = subprocess.Popen(
-        [sys.executable, "-m", "services.up", "-f", str(compose), "--timeout", "1"],
-        cwd=REPO,
-        env={**os.environ, "NO_COLOR": "1"},
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        pid_dir = tmp_path / "pids"
-        wait_for(lambda: pid_dir.is_dir() and len(list(pid_dir.glob("*-[0-9]"))) == 3, "three processes")
-        pids = [int(p) for f in pid_dir.glob("*-[0-9]") for p in f.read_text().split()]
-        assert len(pids) == 6 and all(alive(pid) for pid in pids)
-        launcher.send_signal(signal.SIGINT)
-        output, _ = launcher.communicate(timeout=LIMIT_S)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
-    assert launcher.returncode == 128 + signal.SIGINT, output
+    pid_dir, pids = tmp_path / "pids", []
+
+    def three_running() -> bool:
+        if not (pid_dir.is_dir() and len(list(pid_dir.glob("*-[0-9]"))) == 3):
+            return False
+        pids[:] = [int(p) for f in pid_dir.glob("*-[0-9]") for p in f.read_text().split()]
+        return all(alive(pid) for pid in pids)  # every process and its child, before the Ctrl-C
+
+    code, output = interrupted(compose, three_running, "--timeout", "1")
+    assert len(pids) == 6, pids
+    assert code == 128 + signal.SIGINT, output
     assert "stopping on SIGINT" in output
     assert "stubborn | did not stop in time: SIGKILL" in output
     assert "restarting" not in output  # a stop is not a crash
     wait_for(lambda: not any(alive(pid) for pid in pids), "every child and grandchild to be gone", 10.0)
+
+
+def test_a_stop_goes_dependents_first_and_waits_for_them(tmp_path: Path) -> None:
+    """As compose stops: what depends on a service exits before that service gets its SIGTERM, so a
+    learner stopping slowly still has its router (here: `top` takes 1 s and checks `base` lives)."""
+    script(
+        tmp_path,
+        "stopper.py",
+        """\
+        import os, pathlib, signal, sys, time
+        name, base = os.environ["NAME"], pathlib.Path("base.pid")
+        def on_term(_signum, _frame):
+            if name == "top":
+                time.sleep(1.0)  # a slow stop: a checkpoint, a summary
+                pid = int(base.read_text())
+                os.kill(pid, 0)  # raises if base is already gone
+                pathlib.Path("top.stopped").write_text(str(time.time()))
+            else:
+                pathlib.Path("base.stopped").write_text(str(time.time()))
+            sys.exit(0)
+        signal.signal(signal.SIGTERM, on_term)
+        if name == "base":
+            base.write_text(str(os.getpid()))
+        pathlib.Path(f"{name}.ready").write_text("")
+        time.sleep(600)
+        """,
+    )
+    compose = write_compose(
+        tmp_path,
+        {
+            "base": {"command": ["python", "stopper.py"], "environment": {"NAME": "base"}},
+            "top": {
+                "command": ["python", "stopper.py"],
+                "environment": {"NAME": "top"},
+                "depends_on": started("base"),
+            },
+        },
+    )
+
+    def both_ready() -> bool:
+        return all((tmp_path / f"{n}.ready").exists() for n in ("base", "top"))
+
+    _, output = interrupted(compose, both_ready, "--timeout", "5")
+    assert "SIGKILL" not in output, output
+    top, base = (float((tmp_path / f"{n}.stopped").read_text()) for n in ("top", "base"))
+    assert top < base, output  # base got its SIGTERM only after top had exited
 
 
 def test_status_file_tracks_pids_restarts_and_the_end(tmp_path: Path) -> None:
@@ -724,7 +783,8 @@ def test_status_file_tracks_pids_restarts_and_the_end(tmp_path: Path) -> None:
         counter = pathlib.Path("count")
         n = int(counter.read_text()) + 1 if counter.exists() else 1
         counter.write_text(str(n))
-        pathlib.Path(f"pid-{n}").write_text(str(os.getpid()))
+        pathlib.Path(f"pid-{n}.tmp").write_text(str(os.getpid()))
+        os.replace(f"pid-{n}.tmp", f"pid-{n}")  # whole or absent: the test reads it as soon as it exists
         if n < 2:
             sys.exit(1)
         time.sleep(600)
