@@ -524,8 +524,19 @@ class Actor:
             self.bus.put(drained_key(self.settings.actor_id), report)
             if time.monotonic() >= until or not self.bus.alive("learner"):
                 break
-            if self._report_received.wait(0.5) or self.stop.is_set():
+            if self._wait_for_receipt(0.5):
                 break
+
+    def _wait_for_receipt(self, timeout_s: float) -> bool:
+        """Whether the learner's ``received`` came (or a stop) within ``timeout_s``; polled in short
+        waits, so that a second signal ends the repeats at once as well."""
+        deadline = time.monotonic() + timeout_s
+        while not self.stop.is_set():
+            if self._report_received.wait(min(0.05, max(0.0, deadline - time.monotonic()))):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+        return True
 
     def _publish_stats(self) -> None:
         c = self.counters

@@ -3,12 +3,13 @@
 Components (Sample Factory style)::
 
     Bus thread   vilta/transitions/*  --> inbox (raw bytes only: the callback must stay quick)
-    Bus thread   vilta/control        --> control inbox (stop)
+    Bus thread   vilta/control        --> control inbox (stop; the learner puts drain and received)
     Bus thread   vilta/drained/*      --> control inbox (each actor's end-of-run report)
     main loop    decode + ingest  ->  train phases (UTD held)  ->  put vilta/policy (version += 1)
                  re-broadcast every BROADCAST_EVERY_S, metrics rows, checkpoints, progress bar
     finite run   env steps >= STEPS: put ControlMessage(drain); wait for every alive actor's
-                 `drained` and every chunk it announced (DRAIN_GRACE_S at most); final checkpoint;
+                 `drained` (each answered `received`) and every chunk it announced (DRAIN_GRACE_S
+                 at most); final checkpoint;
                  runs/<id>/summary.json; exit 0.  SIGTERM / SIGINT / `stop`: checkpoint, exit 0.
 
 Decoding happens in the main loop, between training phases, never on the transport thread; while a

@@ -205,7 +205,8 @@ class ControlMessage(BaseModel):
     actor_id: str | None = None
     """Who sends ``drained`` (with ``received``: whose report it answers)."""
     sent: dict[str, int] = Field(default_factory=dict)
-    """With ``drained``: chunks sent per incarnation (sequence numbers 0 .. n-1)."""
+    """With ``drained``: chunks sent per incarnation (sequence numbers 0 .. n-1); with ``received``:
+    the report's, as it was received."""
     dropped: int = 0
     """With ``drained``: chunks the actor dropped itself (its buffer was full while no learner)."""
     reason: str = ""

@@ -8,7 +8,7 @@ docs/architecture.md, "The Zenoh keys"::
     actor   --get-->     vilta/schedule                 next EpisodeSpec JSON
     any     --declare--> vilta/alive/{role}/{id}        liveliness token
     any     --put-->     vilta/stats/{role}/{id}        small JSON, best effort
-    services --put-->    vilta/control                  ControlMessage JSON (stop / drain / ratio)
+    services --put-->    vilta/control                  ControlMessage JSON (stop / drain / received / ratio)
     actor   --put-->     vilta/drained/{actor_id}       the actor's end-of-run ControlMessage ``drained``
     actor   --put-->     vilta/outcomes/{actor_id}      an ended episode's EpisodeOutcome (proto.threats)
 

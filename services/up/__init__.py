@@ -17,8 +17,9 @@ compose semantics that the project's compose files use and a process runner can 
   (``tcp/router:7447``, ``http://editor:8080``, ``router:7447``), since all processes share one host;
 * ``restart`` (``no``, ``on-failure``, ``unless-stopped``) with a capped exponential backoff;
 * logs prefixed by process name (coloured on a terminal) and stored per service with ``--log-dir``;
-  SIGINT/SIGTERM forwarded to every child's process group (SIGKILL after ``-t`` seconds, default 10;
-  a second Ctrl-C kills at once), so no process outlives the launcher;
+  SIGINT/SIGTERM forwarded to every child's process group, dependents first and one level at a time
+  as compose stops (SIGKILL after ``-t`` seconds a level, default 10; a second Ctrl-C kills at
+  once), so no process outlives the launcher;
 * ``--exit-code-from X``: when X exits, everything stops and the launcher exits with X's code;
 * ``--status-file FILE`` (default ``<log-dir>/status.json`` with ``--log-dir``): a JSON view of the
   launcher and every replica (label, pid, state, restarts, exit code, health), rewritten atomically

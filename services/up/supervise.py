@@ -440,34 +440,54 @@ class Supervisor:
             self.out.say(f"stopping {len(live)} process{'es' * (len(live) != 1)}")
         remaining = {replica.service.name for replica in live}
         while remaining:
-            depended_on = {dep for name in remaining for dep in self.project.services[name].depends_on}
-            level = remaining - depended_on or remaining  # never empty: the start order has no cycle
-            self._stop([replica for replica in live if replica.service.name in level])
+            # A service waits for everything that depends on it, through services not running too.
+            level = {name for name in remaining if not remaining & self._dependents(name)}
+            level = level or remaining  # cycles are refused at parse time: this only bounds the loop
+            self._stop([replica for replica in live if replica.service.name in level], live)
             remaining -= level
+            self.write_status("stopping")
 
-    def _stop(self, replicas: list[Replica]) -> None:
+    def _dependents(self, name: str) -> set[str]:
+        """Every service that depends on ``name``, directly or through others."""
+        found: set[str] = set()
+        frontier = {name}
+        while frontier:
+            frontier = {
+                other
+                for other, service in self.project.services.items()
+                if frontier & set(service.depends_on) and other not in found
+            }
+            found |= frontier
+        return found
+
+    def _stop(self, replicas: list[Replica], live: list[Replica]) -> None:
+        """SIGTERM to ``replicas``, wait up to the grace period (reaping any of ``live`` that exits
+        meanwhile), then SIGKILL what still runs; after a second Ctrl-C, SIGKILL at once."""
+        forced = self.force.is_set()
         for replica in replicas:
-            _kill_group(replica.proc.pid, signal.SIGTERM)  # type: ignore[union-attr]
+            if replica.proc is not None and not forced:
+                _kill_group(replica.proc.pid, signal.SIGTERM)
         deadline = time.monotonic() + self.stop_grace_s
         while (
             any(r.proc is not None for r in replicas)
             and time.monotonic() < deadline
             and not self.force.is_set()
         ):
-            self._reap_quietly(replicas)
+            self._reap_quietly(live)
             time.sleep(self.POLL_S)
         for replica in replicas:
             if replica.proc is not None:
-                self.out.line(replica.label, "did not stop in time: SIGKILL")
+                why = "killed (a second Ctrl-C)" if self.force.is_set() else "did not stop in time"
+                self.out.line(replica.label, f"{why}: SIGKILL")
                 _kill_group(replica.proc.pid, signal.SIGKILL)
         for replica in replicas:
             if replica.proc is not None:
-                replica.proc.wait()
+                replica.exit_code = exit_status(replica.proc.wait())
                 replica.proc = None
-        self._reap_quietly(replicas)
+        self._reap_quietly(live)
 
-    def _reap_quietly(self, live: list[Replica]) -> None:
-        for replica in live:
+    def _reap_quietly(self, replicas: list[Replica]) -> None:
+        for replica in replicas:
             proc = replica.proc
             if proc is not None and _exited(proc):
                 _kill_group(proc.pid, signal.SIGKILL)

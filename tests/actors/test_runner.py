@@ -212,8 +212,9 @@ def test_an_env_that_raises_costs_its_episode_not_the_actor(short_config: str) -
 
 
 class StayingLearner(FakeLearner):
-    """A learner that goes on after the report (an actor scaled down, a stop in compose's order):
-    it answers ``received`` where ``answer`` says, first with a receipt meant for someone else."""
+    """A learner that goes on after the report (an actor scaled down, a stop in compose's order).
+    To the first report it answers only with receipts meant for others (another actor, an older
+    incarnation); to the second, with the right one where ``answer`` says."""
 
     def __init__(self, bus: MemoryBus, answer: bool) -> None:
         super().__init__(bus)
@@ -222,10 +223,11 @@ class StayingLearner(FakeLearner):
     def _drained(self, key: str, payload: bytes) -> None:
         message = ControlMessage.model_validate_json(payload)
         self.drained.append(message)
-        if self.answer:
+        if len(self.drained) == 1:
             for actor_id, sent in (("other", message.sent), (message.actor_id, {"old-incarnation": 1})):
                 wrong = ControlMessage(command="received", actor_id=actor_id, sent=sent)
                 self.bus.put(CONTROL, wrong.model_dump_json().encode())  # not ours: ignored
+        elif self.answer:
             receipt = ControlMessage(command="received", actor_id=message.actor_id, sent=message.sent)
             self.bus.put(CONTROL, receipt.model_dump_json().encode())
 
@@ -246,7 +248,10 @@ def test_a_drained_actor_repeats_its_report_until_the_learner_answers(
     scheduler.close()
     assert bus.alive("learner")  # it never left: only the receipt (or the bound) ended the repeats
     assert all(d == learner.drained[0] for d in learner.drained)
-    assert len(learner.drained) == 1 if answer else len(learner.drained) >= 3, len(learner.drained)
+    if answer:
+        assert len(learner.drained) == 2  # the wrong receipts changed nothing; the right one ended it
+    else:
+        assert len(learner.drained) >= 3  # repeated every 0.5 s until DRAINED_REPEAT_S
 
 
 def test_a_signalled_actor_drains_first_and_stops_on_a_second_signal(short_config: str) -> None:

@@ -728,9 +728,13 @@ def test_sigint_stops_every_process_and_leaves_no_orphans(tmp_path: Path) -> Non
     wait_for(lambda: not any(alive(pid) for pid in pids), "every child and grandchild to be gone", 10.0)
 
 
-def test_a_stop_goes_dependents_first_and_waits_for_them(tmp_path: Path) -> None:
+@pytest.mark.parametrize("through_an_exited_service", [False, True])
+def test_a_stop_goes_dependents_first_and_waits_for_them(
+    tmp_path: Path, through_an_exited_service: bool
+) -> None:
     """As compose stops: what depends on a service exits before that service gets its SIGTERM, so a
-    learner stopping slowly still has its router (here: `top` takes 1 s and checks `base` lives)."""
+    learner stopping slowly still has its router (here: `top` takes 1 s and checks `base` lives),
+    also where the dependency goes through a service that has already exited."""
     script(
         tmp_path,
         "stopper.py",
@@ -757,10 +761,11 @@ def test_a_stop_goes_dependents_first_and_waits_for_them(tmp_path: Path) -> None
         tmp_path,
         {
             "base": {"command": ["python", "stopper.py"], "environment": {"NAME": "base"}},
+            "middle": {"command": ["true"], "depends_on": started("base")},
             "top": {
                 "command": ["python", "stopper.py"],
                 "environment": {"NAME": "top"},
-                "depends_on": started("base"),
+                "depends_on": started("middle" if through_an_exited_service else "base"),
             },
         },
     )
@@ -768,10 +773,45 @@ def test_a_stop_goes_dependents_first_and_waits_for_them(tmp_path: Path) -> None
     def both_ready() -> bool:
         return all((tmp_path / f"{n}.ready").exists() for n in ("base", "top"))
 
-    _, output = interrupted(compose, both_ready, "--timeout", "5")
-    assert "SIGKILL" not in output, output
+    code, output = interrupted(compose, both_ready, "--timeout", "5")
+    assert code == 128 + signal.SIGINT and "SIGKILL" not in output, output
     top, base = (float((tmp_path / f"{n}.stopped").read_text()) for n in ("top", "base"))
     assert top < base, output  # base got its SIGTERM only after top had exited
+
+
+def test_a_second_ctrl_c_kills_what_the_first_is_waiting_for(tmp_path: Path) -> None:
+    script(
+        tmp_path,
+        "deaf.py",
+        """\
+        import pathlib, signal, time
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # waits out any grace period
+        pathlib.Path("deaf.ready").write_text("")
+        time.sleep(600)
+        """,
+    )
+    compose = write_compose(tmp_path, {"deaf": {"command": ["python", "deaf.py"]}})
+    status_path = tmp_path / "logs" / "status.json"
+
+    def stopping() -> bool:
+        return status_path.is_file() and json.loads(status_path.read_text())["state"] == "stopping"
+
+    def stop_twice() -> bool:
+        if (tmp_path / "deaf.ready").exists() and status_path.is_file():
+            os.kill(launcher_pid(), signal.SIGINT)
+            wait_for(stopping, "the first Ctrl-C to start the stop")
+            return True
+        return False
+
+    def launcher_pid() -> int:
+        return json.loads(status_path.read_text())["launcher_pid"]
+
+    # A grace period longer than the test's bound: only the second Ctrl-C can end it in time.
+    code, output = interrupted(
+        compose, stop_twice, "--timeout", str(LIMIT_S * 2), "--log-dir", str(tmp_path / "logs")
+    )
+    assert code == 128 + signal.SIGINT, output
+    assert "deaf | killed (a second Ctrl-C): SIGKILL" in output, output
 
 
 def test_status_file_tracks_pids_restarts_and_the_end(tmp_path: Path) -> None:
