@@ -133,7 +133,8 @@ def episodes_for_campaign(rows: Sequence[NoiseRow]) -> tuple[int, str]:
         seed_var = float(np.mean([r.seed_sd**2 for r in group]))
         sampling_var = float(np.mean([r.sampling_sd**2 * r.episodes_per_cell for r in group]))
         need = 4.0 * sampling_var / seed_var if seed_var > 0 else math.inf
-        needs.append((need, f"{traffic} Total {metric} over {len(group)} configurations"))
+        n = len(group)
+        needs.append((need, f"{traffic} Total {metric} over {n} configuration{'s' * (n != 1)}"))
     if not needs:
         return MIN_EPISODES, f"no decisive Total with 2+ runs: the floor, {MIN_EPISODES}"
     need, label = max(needs)
