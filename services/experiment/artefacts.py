@@ -16,7 +16,7 @@ from typing import Any
 from learner.config import cpu_model
 from proto.source import source_commit
 from services.evaluate import evaluate, read_results, write_results
-from services.experiment.plan import ARTEFACTS, PlannedRun
+from services.experiment.plan import ARTEFACTS, KEPT_IF_WRITTEN, PlannedRun
 from services.metrics_table import (
     EpisodeResult,
 )
@@ -128,6 +128,9 @@ def collect(work: Path, art: Path, run: PlannedRun, train_maps: str) -> None:
     art.mkdir(parents=True, exist_ok=True)
     for name in ARTEFACTS:
         shutil.copy2(work / name, art / name)
+    for name in KEPT_IF_WRITTEN:
+        if (work / name).is_file():
+            shutil.copy2(work / name, art / name)
     (art / "usage.json").write_text(json.dumps(edit_log_digest(work / "edits.jsonl"), indent=2) + "\n")
     config = json.loads((work / "config.json").read_text())
     run_config = config.get("run_config") or {}

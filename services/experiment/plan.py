@@ -20,6 +20,10 @@ TRAIN_MAP = "town-a"
 ARTEFACTS = ("config.json", "summary.json", "metrics.jsonl", "policy.bin")
 """The files of a finished run that are kept (and committed); checkpoints and replay never are."""
 
+KEPT_IF_WRITTEN = ("scheduler.json",)
+"""Kept too where the run wrote them: the adaptive parts' state at the end (``vilta-auto``'s bandit
+and ratio controller, its decisions counted). A run without them is complete all the same."""
+
 
 @dataclass(frozen=True)
 class PlannedRun:

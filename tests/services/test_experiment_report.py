@@ -16,10 +16,12 @@ from services.experiment.artefacts import (
     EXAMPLE_PRICES,
     GEMINI_IMAGE_TOKENS,
     RESTART_GAP_S,
+    collect,
     edit_log_digest,
     estimated_cost_usd,
     training_wall,
 )
+from services.experiment.plan import ARTEFACTS, PlannedRun, collected
 from services.experiment.report import differences_markdown, statement_skeleton, training_end
 from services.experiment.stats import differences, seed_yardstick
 from services.metrics_table import table
@@ -430,3 +432,24 @@ def test_the_campaign_sets_itself_beside_the_archive_it_superseded(tmp_path: Pat
     report = build_report("comparison-210k", planned, tmp_path, settings).read_text()
     assert "| sac | challenging CR | 0.50 ± 0.20 (3) | 0.50 ± 0.00 (2) |" in report
     assert "| cat |" not in report and "| cat-x2 |" not in report  # only in one of the two
+
+
+@pytest.mark.parametrize("adaptive", [True, False])
+def test_collect_keeps_the_adaptive_state_where_the_run_wrote_it(tmp_path: Path, adaptive: bool) -> None:
+    work, art = tmp_path / "runs" / "exp-x-vilta-auto-s0", tmp_path / "art"
+    work.mkdir(parents=True)
+    (work / "config.json").write_text(json.dumps({"commit": "abc1234"}))
+    (work / "summary.json").write_text(json.dumps({"device": "cpu", "schedule": {"ratio": 2}}))
+    (work / "metrics.jsonl").write_text("{}\n")
+    (work / "policy.bin").write_bytes(b"weights")
+    state = {"ratio": 1, "controller": {"decisions": {"raise_share": 47, "lower_share": 0, "hold": 0}}}
+    if adaptive:
+        (work / "scheduler.json").write_text(json.dumps(state))
+    collect(work, art, PlannedRun("vilta-auto", 0, work.name), "town-a")
+    assert all((art / name).read_bytes() == (work / name).read_bytes() for name in ARTEFACTS)
+    assert collected(art)  # with or without the adaptive state, the run is complete
+    assert json.loads((art / "provenance.json").read_text())["commit"] == "abc1234"
+    if adaptive:
+        assert json.loads((art / "scheduler.json").read_text()) == state
+    else:
+        assert not (art / "scheduler.json").exists()
