@@ -490,7 +490,7 @@ def test_r1_against_traffic_is_named_but_not_changed() -> None:
     )
 
 
-# --- merging an answer and its repair ---------------------------------------------------------------
+# --- merging an answer and its repair --------------------------------------------------------------
 
 
 def test_merging_an_answer_and_its_repair_keeps_each_agents_usable_trajectory() -> None:
