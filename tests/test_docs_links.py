@@ -1,5 +1,6 @@
-"""Every relative link in README.md and docs/*.md resolves: the file exists and, for ``#anchor``,
-a heading of that file has that anchor by GitHub's rules."""
+"""Every relative link in README.md, docs/*.md and the committed reports (reports/experiments/,
+reports/learning/) resolves: the file exists and, for ``#anchor``, a heading of that file has that
+anchor by GitHub's rules."""
 
 from __future__ import annotations
 
@@ -9,7 +10,12 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PAGES = [
+    ROOT / "README.md",
+    *sorted((ROOT / "docs").glob("*.md")),
+    *sorted((ROOT / "reports" / "experiments").rglob("*.md")),
+    *sorted((ROOT / "reports" / "learning").rglob("*.md")),
+]
 
 FENCE = re.compile(r"^(```|~~~).*?^\1", re.MULTILINE | re.DOTALL)
 CODE_SPAN = re.compile(r"(`+)(?:(?!\1).)+?\1", re.DOTALL)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -254,6 +256,15 @@ STATEMENT = "statement.md"
 its first line names the runs it was written for: ``<!-- runs: exp-a-sac-s0, exp-a-vilta-s0 -->``."""
 
 
+_RELATIVE_LINK = re.compile(r"\]\((?![a-z][a-z0-9+.-]*:|#|/)([^)\s#]+)")
+
+
+def _links_from(text: str, out: Path) -> str:
+    """``text``'s relative links, written from ``out`` (the statement's folder), rewritten for the
+    report one folder up, so a link works in both files."""
+    return _RELATIVE_LINK.sub(lambda m: "](" + os.path.relpath(out / m.group(1), out.parent), text)
+
+
 def written_statement(out: Path, done: list[PlannedRun]) -> list[str]:
     """The hand-written statement, if there is one, flagged when runs were added after it was written
     (the report is rebuilt after every run; the statement is not, and must not pass for current)."""
@@ -269,7 +280,7 @@ def written_statement(out: Path, done: list[PlannedRun]) -> list[str]:
     else:
         body = text
     now = {r.name for r in done}
-    lines = [body.strip(), ""]
+    lines = [_links_from(body.strip(), out), ""]
     if written_for != now:
         added = sorted(now - written_for)
         gone = sorted(written_for - now)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +109,31 @@ def test_the_written_statement_is_flagged_when_runs_came_after_it(tmp_path: Path
     stale = written_statement(tmp_path, [a, b])
     assert "⚠" in stale[0] and "added since: exp-x-vilta-x2-s0" in stale[0]
     assert "One seed: sac drives." in stale
+
+
+def test_the_statements_links_work_in_the_report_too(tmp_path: Path) -> None:
+    """A statement links from its own folder (``<name>/statement.md``); inlined into ``<name>.md``
+    one folder up, its relative links are rewritten to reach the same files."""
+    from services.experiment.plan import PlannedRun
+    from services.experiment.report import STATEMENT, written_statement
+
+    out = tmp_path / "reports" / "experiments" / "x"
+    out.mkdir(parents=True)
+    run = PlannedRun("sac", 0, "exp-x-sac-s0")
+    links = (
+        "[archive](../comparison.md), [rule](../../../docs/experiments.md#the-rule), "
+        "[a run](runs/exp-x-sac-s0/summary.json), [web](https://example.org/a.md), [here](#goals)"
+    )
+    (out / STATEMENT).write_text(f"<!-- runs: exp-x-sac-s0 -->\n{links}\n")
+    text = written_statement(out, [run])[0]
+    assert text == (
+        "[archive](comparison.md), [rule](../../docs/experiments.md#the-rule), "
+        "[a run](x/runs/exp-x-sac-s0/summary.json), [web](https://example.org/a.md), [here](#goals)"
+    )
+    before = ["../comparison.md", "../../../docs/experiments.md", "runs/exp-x-sac-s0/summary.json"]
+    after = ["comparison.md", "../../docs/experiments.md", "x/runs/exp-x-sac-s0/summary.json"]
+    for old, new in zip(before, after, strict=True):  # the same file, from either place
+        assert os.path.normpath(out / old) == os.path.normpath(out.parent / new)
 
 
 def test_a_resumed_run_trained_for_the_sum_of_its_segments() -> None:
