@@ -42,6 +42,11 @@ services:
       SEED: ${SEED:-0}
       TORCH_THREADS: ${ACTOR_TORCH_THREADS:-1}
       EDIT_DEADLINE_S:
+      ACTOR_NICE:
+      CHUNK_STEPS:
+      MAX_BUFFERED_CHUNKS:
+      SCHEDULE_TIMEOUT_S:
+      STATS_EVERY_S:
       # The main host's router: its address as this machine reaches it (its published port).
       ZENOH_CONNECT: ${ZENOH_CONNECT:?set ZENOH_CONNECT to the main host's router, e.g. tcp/10.0.0.5:7447}
       ZENOH_USER: vilta-actor

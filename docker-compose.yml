@@ -90,6 +90,14 @@ services:
       GEMINI_API_KEY:
       OPENAI_API_KEY:
       VILTA_OPENAI_URL:
+      VILTA_GEMINI_URL:
+      VILTA_VLM_TIMEOUT_S:
+      VILTA_VLM_CONCURRENCY:
+      VILTA_VLM_RETRIES:
+      VILTA_REPLAY_LOG:
+      VILTA_KEEP_EDITS:
+      VILTA_MAX_BODY_BYTES:
+      VILTA_ZENOH_DRAIN_S:
       VILTA_API_TOKEN:
       # Empty = the run's own log, <RUNS_DIR>/<RUN_ID>/edits.jsonl; without RUN_ID the editor follows
       # the run the learner names (its liveliness token, proto/runs.py).
@@ -178,6 +186,25 @@ services:
       RUNS_DIR:
       TORCH_THREADS:
       PARALLEL_UPDATE:
+      # SAC's and the learner loop's settings (docs/learning.md), unset unless given.
+      LR:
+      LR_END:
+      LR_DECAY_STEPS:
+      GAMMA:
+      TAU:
+      BUFFER_SIZE:
+      BATCH_SIZE:
+      TRAIN_EVERY:
+      GRADIENT_STEPS:
+      ALPHA_INIT:
+      FEATURES:
+      HIDDEN:
+      MAX_POLICY_LAG:
+      CHECKPOINT_EVERY:
+      BROADCAST_EVERY_S:
+      LOG_EVERY_S:
+      DRAIN_GRACE_S:
+      PROGRESS:
       ZENOH_CONNECT: tcp/router:${ZENOH_PORT:-7447}
     volumes:
       - ./runs:/app/runs
@@ -201,6 +228,11 @@ services:
       SEED: ${SEED:-0}
       TORCH_THREADS: ${ACTOR_TORCH_THREADS:-1}
       EDIT_DEADLINE_S:
+      ACTOR_NICE:
+      CHUNK_STEPS:
+      MAX_BUFFERED_CHUNKS:
+      SCHEDULE_TIMEOUT_S:
+      STATS_EVERY_S:
       ZENOH_CONNECT: tcp/router:${ZENOH_PORT:-7447}
     depends_on:
       router:

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 from proto.cpus import cpu_split, learner_threads, usable_cpus
-from services.up.compose import parse_env_file
+from services.up.compose import ComposeError, parse_env_file
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -89,17 +89,23 @@ PORTS = {"ZENOH_PORT": 7447, "EDITOR_PORT": 8080}
 """The ports the run's router and editor listen on (the compose file's defaults)."""
 
 
+def with_dotenv(environ: dict[str, str], compose: Path) -> dict[str, str]:
+    """``environ`` over the ``.env`` beside ``compose``: what the launcher will see, so that this
+    front's own choices (the run's name, the CPU split, the ports, ``RUNS_DIR``) read the file too."""
+    dotenv = compose.parent / ".env"
+    return {**(parse_env_file(dotenv, environ) if dotenv.is_file() else {}), **environ}
+
+
 def busy_ports(environ: dict[str, str], compose: Path) -> list[str]:
     """``VAR=port`` for each of :data:`PORTS` that something on this machine already listens on.
 
     A second run on the same ports does not fail: its router and editor cannot bind, and its
     learner, scheduler and actors join the *first* run's router and train into it. So a busy port
     stops the launch instead."""
-    dotenv = compose.parent / ".env"
-    file_env = parse_env_file(dotenv, environ) if dotenv.is_file() else {}
+    environ = with_dotenv(environ, compose)
     busy = []
     for var, default in PORTS.items():
-        raw = environ.get(var) or file_env.get(var) or str(default)
+        raw = environ.get(var) or str(default)
         try:
             port = int(raw)
         except ValueError:
@@ -140,24 +146,21 @@ def summary_lines(summary: dict) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     environ = dict(os.environ)
-    name = "make up" if environ.get("STEPS", "").strip() == "0" else "make train"
+    compose = environ.get("COMPOSE_FILE", str(ROOT / "docker-compose.yml"))
     try:
-        run_id = run_id_from_env(environ)
-    except ValueError as err:
-        print(f"{name}: {err}", file=sys.stderr)
+        seen = with_dotenv(environ, Path(compose))
+    except ComposeError as err:
+        print(f"make train: {err}", file=sys.stderr)
         return 2
+    name = "make up" if seen.get("STEPS", "").strip() == "0" else "make train"
     try:
-        pinning = pinning_env(environ)
+        run_id = run_id_from_env(seen)
+        pinning = pinning_env(seen)
+        busy = busy_ports(seen, Path(compose))
     except ValueError as err:
         print(f"{name}: {err}", file=sys.stderr)
         return 2
     environ.update(pinning)
-    compose = environ.get("COMPOSE_FILE", str(ROOT / "docker-compose.yml"))
-    try:
-        busy = busy_ports(environ, Path(compose))
-    except ValueError as err:
-        print(f"{name}: {err}", file=sys.stderr)
-        return 2
     if busy:
         print(
             f"{name}: {', '.join(busy)} already in use on this machine (another run's router or editor?): "
@@ -166,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    runs_dir = Path(environ.get("RUNS_DIR", "runs"))
+    runs_dir = Path(seen.get("RUNS_DIR") or "runs")
     run_dir = runs_dir / run_id
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     environ.update({"RUN_ID": run_id, "RUNS_DIR": str(runs_dir)})

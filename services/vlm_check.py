@@ -98,16 +98,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.vlm_check", description=__doc__.split("\n")[0])
     parser.add_argument("--scene", type=Path, default=SCENE, help="an EditRequest JSON or an edits.jsonl")
     parser.add_argument("--out", type=Path, default=Path("vlm-check.png"), help="the overlay picture")
-    parser.add_argument("--backend", help="overrides VILTA_EDITOR_BACKEND")
+    parser.add_argument("--backend", help="overrides BACKEND (make train's) and VILTA_EDITOR_BACKEND")
     parser.add_argument("--env-file", type=Path, default=ENV_FILE, help="settings the environment lacks")
     args = parser.parse_args(argv)
     try:
-        if ENV_FILE.is_file():  # as `make train` does: the environment wins over the file
+        if args.env_file.is_file():  # as `make train` does: the environment wins over the file
             os.environ.update(
-                {k: v for k, v in parse_env_file(ENV_FILE, os.environ).items() if k not in os.environ}
+                {k: v for k, v in parse_env_file(args.env_file, os.environ).items() if k not in os.environ}
             )
-        if args.backend:
-            os.environ["VILTA_EDITOR_BACKEND"] = args.backend
+        # The backend `make train` would use: BACKEND (the compose file hands it to the editor as
+        # VILTA_EDITOR_BACKEND), else VILTA_EDITOR_BACKEND, as for an editor started by hand.
+        backend = args.backend or os.environ.get("BACKEND", "").strip()
+        if backend:
+            os.environ["VILTA_EDITOR_BACKEND"] = backend
         settings = EditorSettings.load()
         request = load_scene(args.scene)
         outcome = asyncio.run(check(settings, request))

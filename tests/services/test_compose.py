@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -21,9 +22,13 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from pydantic import SecretStr
+from pydantic import AliasChoices, SecretStr
+from pydantic_settings import BaseSettings
 
+from actors.config import ActorSettings
 from deploy.entrypoint import PROJECT_OWNER
+from editor_service.settings import EditorSettings
+from learner.config import LearnerSettings
 from proto.zenoh_session import open_session
 from services.router import config_from_file
 from services.scheduler import SchedulerSettings
@@ -122,11 +127,25 @@ def test_launcher_reads_the_compose_file(tmp_path: Path) -> None:
     }
 
 
-def scheduler_variables() -> set[str]:
-    """The environment variables the scheduler reads: its settings' aliases."""
-    aliases = {field.validation_alias for field in SchedulerSettings.model_fields.values()}
-    assert all(isinstance(alias, str) for alias in aliases), aliases
-    return aliases  # type: ignore[return-value]
+NOT_PASSED = {
+    "editor": {
+        "VILTA_ZENOH": "the stack's editor always serves Zenoh",
+        "VILTA_EDITOR_ID": "each editor names itself (host and pid)",
+    },
+    "actor": {"VILTA_ACTOR_ID": "each replica names itself: one value would make the replicas one actor"},
+}
+"""Settings a service reads that the compose file deliberately does not pass, and why."""
+
+
+def service_variables(settings: type[BaseSettings]) -> set[str]:
+    """The environment variables a settings class reads: each field's alias, or the first of its
+    choices (the short name the docs use: ``GAMMA`` of ``GAMMA`` / ``VILTA_LEARNER_GAMMA``)."""
+    names = set()
+    for field in settings.model_fields.values():
+        alias = field.validation_alias
+        names.add(alias.choices[0] if isinstance(alias, AliasChoices) else alias)
+    assert all(isinstance(name, str) for name in names), names
+    return names  # type: ignore[return-value]
 
 
 def test_the_scheduler_is_passed_every_setting_it_reads(
@@ -134,22 +153,62 @@ def test_the_scheduler_is_passed_every_setting_it_reads(
 ) -> None:
     """`docker compose up` can set whatever the scheduler reads (RATIO=2 LEARNED_THREATS=true
     ADAPTIVE_RATIO=true runs vilta-auto's scheduler), and a value given reaches it unchanged."""
-    missing = scheduler_variables() - set(raw_services(COMPOSE)["scheduler"]["environment"])
+    missing = service_variables(SchedulerSettings) - set(raw_services(COMPOSE)["scheduler"]["environment"])
     assert not missing, f"docker-compose.yml's scheduler is not passed {sorted(missing)}"
     empty = tmp_path / "empty.env"
     empty.write_text("")
-    given = {name: f"given-{name}" for name in scheduler_variables()}
+    given = {name: f"given-{name}" for name in service_variables(SchedulerSettings)}
     passed = load_project(COMPOSE, env_file=empty, environ=given).services["scheduler"].environment
     assert {name: passed.get(name) for name in given} == given
     switches = {"LEARNED_THREATS": "true", "ADAPTIVE_RATIO": "true"}
     environment = load_project(COMPOSE, env_file=empty, environ=switches).services["scheduler"].environment
-    for name in scheduler_variables():
+    for name in service_variables(SchedulerSettings):
         monkeypatch.delenv(name, raising=False)
     for name, value in environment.items():
         monkeypatch.setenv(name, value)
     settings = SchedulerSettings.load()
     assert settings.learned_threats and settings.adaptive_ratio
     assert settings.ratio == SchedulerSettings.model_fields["ratio"].default  # the empty ones stay unset
+
+
+@pytest.mark.parametrize(
+    ("service", "settings"),
+    [("editor", EditorSettings), ("learner", LearnerSettings), ("actor", ActorSettings)],
+    ids=["editor", "learner", "actor"],
+)
+def test_every_service_is_passed_every_setting_it_reads(
+    service: str, settings: type[BaseSettings], tmp_path: Path
+) -> None:
+    """A setting in .env or given to `docker compose` reaches the service: a compose file passes only
+    the variables its service's environment names (the launcher, like compose, reads .env for those)."""
+    not_passed = set(NOT_PASSED.get(service, {}))
+    for path in (COMPOSE, ACTORS) if service == "actor" else (COMPOSE,):
+        passed = set(raw_services(path)[service]["environment"])
+        missing = service_variables(settings) - passed - not_passed
+        assert not missing, f"{path.name}'s {service} is not passed {sorted(missing)}"
+        assert not passed & not_passed
+    bare = {
+        name
+        for name, value in raw_services(COMPOSE)[service]["environment"].items()
+        if value is None and name in service_variables(settings)
+    }
+    dotenv = tmp_path / ".env"
+    dotenv.write_text("".join(f"{name}=from-dotenv-{name}\n" for name in sorted(bare)))
+    environment = load_project(COMPOSE, env_file=dotenv, environ={}).services[service].environment
+    assert {name: environment.get(name) for name in bare} == {name: f"from-dotenv-{name}" for name in bare}
+
+
+def test_env_example_names_every_setting_a_service_is_passed() -> None:
+    """.env.example, the list a newcomer copies to .env, names every variable the compose file hands
+    its services (a key without a value, or a ``${VAR}`` in a value), commented out where the default
+    stands."""
+    named = set(re.findall(r"^#? ?([A-Z][A-Z0-9_]*)=", (REPO / ".env.example").read_text(), re.MULTILINE))
+    handed: set[str] = set()
+    for service in raw_services(COMPOSE).values():
+        for key, value in service["environment"].items():
+            handed |= {key} if value is None else set(re.findall(r"\$\{([A-Z][A-Z0-9_]*)", str(value)))
+    missing = sorted(handed - named)
+    assert not missing, f".env.example does not name {missing}"
 
 
 # Keys Docker Engine 20.10 (Debian stable) refuses: healthcheck start_interval needs Engine >= 25.

@@ -50,3 +50,25 @@ def test_make_train_stops_before_launching_anything(tmp_path: Path, monkeypatch,
 def test_a_port_that_is_not_a_number_is_named() -> None:
     with pytest.raises(ValueError, match="ZENOH_PORT='seven': a port number"):
         busy_ports({"ZENOH_PORT": "seven"}, COMPOSE)
+
+
+def test_make_train_reads_the_dotenv_for_its_own_choices(tmp_path: Path, monkeypatch) -> None:
+    """The run's name (CONFIG), the CPU split (PIN_CPUS) and RUNS_DIR come from the .env beside the
+    compose file as the launcher's settings do; the shell still wins (TORCH_THREADS)."""
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text(COMPOSE.read_text())
+    (tmp_path / ".env").write_text(
+        f"CONFIG=cat\nPIN_CPUS=off\nRUNS_DIR={tmp_path / 'from-dotenv'}\nTORCH_THREADS=7\n"
+        f"ZENOH_PORT={_free_port()}\nEDITOR_PORT={_free_port()}\n"
+    )
+    for var in ("CONFIG", "PIN_CPUS", "RUNS_DIR", "RUN_ID", "RESUME", "ZENOH_PORT", "EDITOR_PORT"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("COMPOSE_FILE", str(compose))
+    monkeypatch.setenv("TORCH_THREADS", "1")
+    launched: list[dict[str, str]] = []
+    monkeypatch.setattr(train.subprocess, "call", lambda *a, env, **k: launched.append(env) or 0)
+    assert train.main() == 0
+    (run_dir,) = (tmp_path / "from-dotenv").iterdir()
+    assert run_dir.name.startswith("cat-") and (run_dir / "logs").is_dir()
+    (env,) = launched
+    assert "LEARNER_CPUS" not in env and env["RUN_ID"] == run_dir.name and env["TORCH_THREADS"] == "1"

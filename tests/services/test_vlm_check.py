@@ -43,7 +43,7 @@ def smoke_line(section: str) -> dict[str, str]:
 def pointed_at(settings: dict[str, str], url: str) -> dict[str, str]:
     """The settings with the server's scheme and host replaced by the stand-in's (the path kept)."""
     out = dict(settings)
-    key = "VILTA_OPENAI_URL" if settings["VILTA_EDITOR_BACKEND"] == "openai" else "VILTA_GEMINI_URL"
+    key = "VILTA_OPENAI_URL" if settings["BACKEND"] == "openai" else "VILTA_GEMINI_URL"
     path = urlsplit(settings.get(key, "")).path
     out[key] = url + path
     return out
@@ -59,6 +59,9 @@ def check(monkeypatch, capsys, tmp_path) -> Callable[[dict[str, str]], tuple[int
     for name in list(os.environ):
         if name.startswith("VILTA_") or name in {"GEMINI_API_KEY", "OPENAI_API_KEY", "CONFIG", "BACKEND"}:
             monkeypatch.delenv(name)
+    for name in ("BACKEND", "VILTA_EDITOR_BACKEND"):  # main sets them: restored after the test
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     monkeypatch.setenv("VILTA_VLM_RETRIES", "0")
 
     def run(settings: dict[str, str]) -> tuple[int, str, str]:
@@ -158,6 +161,19 @@ def test_wrong_settings_exit_2_naming_them(check, tmp_path) -> None:
     assert code == 2 and "GEMINI_API_KEY" in err
     code, _, err = check({"VILTA_EDITOR_BACKEND": "gpt"})
     assert code == 2 and "VILTA_EDITOR_BACKEND" in err and "openai" in err
+
+
+def test_the_env_file_names_the_backend_as_for_make_train(check, tmp_path, capsys) -> None:
+    """``BACKEND`` (make train's name) in the given ``--env-file`` picks the backend checked; the
+    environment wins over the file, and ``--backend`` over both."""
+    env_file = tmp_path / "settings.env"
+    env_file.write_text("BACKEND=gemini\n")
+    out = ["--out", str(tmp_path / OUT_NAME), "--env-file", str(env_file)]
+    assert vlm_check.main(out) == 2 and "GEMINI_API_KEY" in capsys.readouterr().err
+    assert vlm_check.main([*out, "--backend", "scripted"]) == 0
+    assert "backend   scripted" in capsys.readouterr().out
+    code, stdout, _ = check({"BACKEND": "scripted"})  # the environment over a .env of the project's
+    assert code == 0 and "backend   scripted" in stdout
 
 
 def test_a_recorded_edit_log_is_a_scene(tmp_path) -> None:
