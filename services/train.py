@@ -96,13 +96,13 @@ def with_dotenv(environ: dict[str, str], compose: Path) -> dict[str, str]:
     return {**(parse_env_file(dotenv, environ) if dotenv.is_file() else {}), **environ}
 
 
-def busy_ports(environ: dict[str, str], compose: Path) -> list[str]:
-    """``VAR=port`` for each of :data:`PORTS` that something on this machine already listens on.
+def busy_ports(environ: dict[str, str]) -> list[str]:
+    """``VAR=port`` for each of :data:`PORTS` that something on this machine already listens on;
+    ``environ`` is what the launcher will see (:func:`with_dotenv`).
 
     A second run on the same ports does not fail: its router and editor cannot bind, and its
     learner, scheduler and actors join the *first* run's router and train into it. So a busy port
     stops the launch instead."""
-    environ = with_dotenv(environ, compose)
     busy = []
     for var, default in PORTS.items():
         raw = environ.get(var) or str(default)
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         run_id = run_id_from_env(seen)
         pinning = pinning_env(seen)
-        busy = busy_ports(seen, Path(compose))
+        busy = busy_ports(seen)
     except ValueError as err:
         print(f"{name}: {err}", file=sys.stderr)
         return 2

@@ -26,8 +26,8 @@ def test_a_port_someone_listens_on_is_named() -> None:
         listener.listen()
         taken = listener.getsockname()[1]
         environ = {"ZENOH_PORT": str(taken), "EDITOR_PORT": str(free)}
-        assert busy_ports(environ, COMPOSE) == [f"ZENOH_PORT={taken}"]
-    assert busy_ports({"ZENOH_PORT": str(free), "EDITOR_PORT": str(_free_port())}, COMPOSE) == []
+        assert busy_ports(environ) == [f"ZENOH_PORT={taken}"]
+    assert busy_ports({"ZENOH_PORT": str(free), "EDITOR_PORT": str(_free_port())}) == []
 
 
 def test_make_train_stops_before_launching_anything(tmp_path: Path, monkeypatch, capsys) -> None:
@@ -49,7 +49,7 @@ def test_make_train_stops_before_launching_anything(tmp_path: Path, monkeypatch,
 
 def test_a_port_that_is_not_a_number_is_named() -> None:
     with pytest.raises(ValueError, match="ZENOH_PORT='seven': a port number"):
-        busy_ports({"ZENOH_PORT": "seven"}, COMPOSE)
+        busy_ports({"ZENOH_PORT": "seven"})
 
 
 def test_make_train_reads_the_dotenv_for_its_own_choices(tmp_path: Path, monkeypatch) -> None:
@@ -72,3 +72,22 @@ def test_make_train_reads_the_dotenv_for_its_own_choices(tmp_path: Path, monkeyp
     assert run_dir.name.startswith("cat-") and (run_dir / "logs").is_dir()
     (env,) = launched
     assert "LEARNER_CPUS" not in env and env["RUN_ID"] == run_dir.name and env["TORCH_THREADS"] == "1"
+
+
+def test_a_busy_port_named_in_the_dotenv_is_refused(tmp_path: Path, monkeypatch, capsys) -> None:
+    """The port check reads the environment the launcher will see, the ``.env`` included."""
+    compose = tmp_path / "docker-compose.yml"
+    compose.write_text(COMPOSE.read_text())
+    with socket.socket() as listener:
+        listener.bind(("0.0.0.0", 0))
+        listener.listen()
+        taken = listener.getsockname()[1]
+        dotenv = f"ZENOH_PORT={taken}\nEDITOR_PORT={_free_port()}\nRUNS_DIR={tmp_path}\n"
+        (tmp_path / ".env").write_text(dotenv)
+        for var in ("ZENOH_PORT", "EDITOR_PORT", "RUNS_DIR", "RUN_ID"):
+            monkeypatch.delenv(var, raising=False)
+        monkeypatch.setenv("COMPOSE_FILE", str(compose))
+        launched = []
+        monkeypatch.setattr(train.subprocess, "call", lambda *a, **k: launched.append(a) or 0)
+        assert train.main() == 2
+    assert f"ZENOH_PORT={taken} already in use" in capsys.readouterr().err and launched == []
