@@ -29,6 +29,7 @@ import logging
 import math
 import os
 import random
+import threading
 import time
 import weakref
 from pathlib import Path
@@ -190,17 +191,26 @@ class Learner:
         # Pinned host memory on the way to a GPU: the copy runs while the current update computes.
         return self.replay.sample(self.settings.batch_size, self.device, pin=self.device.type == "cuda")
 
-    def updates(self, n: int) -> list[torch.Tensor]:
+    def updates(self, n: int, stop: threading.Event | None = None) -> list[torch.Tensor]:
         """``n`` updates in a row on the replay as it is (nothing ingested between them), each one's
         statistics as :meth:`_update` gives them. The helper samples and lays out the next batch
         while an update runs; the replay's generator draws the same batches in the same order as
-        ``n`` calls of :meth:`update` would, so the updates are those calls' updates."""
+        ``n`` calls of :meth:`update` would, so the updates are those calls' updates.
+
+        ``stop`` set: no further batch is drawn, and the updates end with the one already drawn, so
+        a run told to stop (Ctrl-C) checkpoints within two updates, not one phase (a bev phase on a
+        CPU takes minutes)."""
         stats: list[torch.Tensor] = []
-        upcoming = self.helper.submit(self._sample) if n > 0 else None
+
+        def more(i: int) -> bool:
+            return i < n and not (stop is not None and stop.is_set())
+
+        upcoming = self.helper.submit(self._sample) if more(0) else None
         for i in range(n):
-            assert upcoming is not None
+            if upcoming is None:
+                break
             batch = upcoming.result()
-            upcoming = self.helper.submit(self._sample) if i + 1 < n else None
+            upcoming = self.helper.submit(self._sample) if more(i + 1) else None
             stats.append(self._update(batch))
         return stats
 
@@ -235,14 +245,16 @@ class Learner:
         if self.manual is not None:
             self.manual.helper = helper
 
-    def train_phase(self) -> dict[str, float]:
-        """``gradient_steps`` updates (fewer if the budget ends), then a new policy version."""
+    def train_phase(self, stop: threading.Event | None = None) -> dict[str, float]:
+        """``gradient_steps`` updates (fewer if the budget ends, or ``stop`` is set: see
+        :meth:`updates`), then a new policy version."""
         if self.probe is not None:
             self.use_helper(self.probe.helper_for_phase(time.monotonic(), self.counters.env_steps))
         start = time.perf_counter()
         n = min(self.settings.gradient_steps, self.update_budget() - self.counters.updates)
-        stats = self.updates(n)
-        self.counters.version += 1
+        stats = self.updates(n, stop)
+        if stats or n == 0:
+            self.counters.version += 1
         means: dict[str, float] = {}
         if stats:  # the phase's means in one conversion (one device sync on a GPU, not one per update)
             means = dict(zip(STAT_KEYS, torch.stack(stats).double().mean(0).tolist(), strict=True))

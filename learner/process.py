@@ -10,7 +10,8 @@ Components (Sample Factory style)::
     finite run   env steps >= STEPS: put ControlMessage(drain); wait for every alive actor's
                  `drained` (each answered `received`) and every chunk it announced (DRAIN_GRACE_S
                  at most); final checkpoint;
-                 runs/<id>/summary.json; exit 0.  SIGTERM / SIGINT / `stop`: checkpoint, exit 0.
+                 runs/<id>/summary.json; exit 0.  SIGTERM / SIGINT / `stop`: checkpoint, exit 0
+                 (on a signal, a phase in progress ends after its current update).
 
 Decoding happens in the main loop, between training phases, never on the transport thread; while a
 phase runs, chunks simply queue (actors pace themselves by the policy lag).
@@ -206,7 +207,7 @@ class LearnerProcess:
                         # Learning starts: say so before the first phase, so that the actors pace
                         # themselves by this header (they run free while it says `learning` false).
                         self._broadcast()
-                    learner.train_phase()
+                    learner.train_phase(self.stop)
                     self._broadcast()
                     if learner.counters.updates >= next_checkpoint:
                         self._checkpoint()
@@ -221,7 +222,7 @@ class LearnerProcess:
                     self.stop_reason = "finished" if drained else "finished (drain incomplete)"
                     # The updates the last data still owes (at most ~MAX_POLICY_LAG phases).
                     while learner.ready_to_train() and not self.stop.is_set():
-                        learner.train_phase()
+                        learner.train_phase(self.stop)
                     break
             self._log()
             self._checkpoint()

@@ -254,3 +254,36 @@ def test_auto_on_a_cpu_probes_and_its_updates_are_the_single_threaded_ones(
         serial.train_phase()
     for key, value in serial.loss.state_dict().items():
         assert torch.equal(value, probed.loss.state_dict()[key]), key
+
+
+class _StopAfter(threading.Event):
+    """A stop that is set once ``learner`` has made ``updates`` updates (as a Ctrl-C mid-phase)."""
+
+    def __init__(self, learner: Learner, updates: int) -> None:
+        super().__init__()
+        self.learner, self.updates = learner, updates
+
+    def is_set(self) -> bool:
+        return self.learner.counters.updates >= self.updates
+
+
+@pytest.mark.parametrize("parallel_update", ["off", "on"])
+def test_a_phase_told_to_stop_ends_with_the_batch_drawn_and_draws_no_more(
+    vector_chunks: list[TransitionChunk], parallel_update: str
+) -> None:
+    settings = {"parallel_update": parallel_update, "gradient_steps": 16, "train_every": 1}
+    stopped = _learner(vector_chunks, **settings)
+    torch.manual_seed(7)  # the updates' noise, from torch's global generator
+    stopped.train_phase(stop=_StopAfter(stopped, 3))  # set during the 3rd: the 4th's batch was drawn
+    assert stopped.counters.updates == 4 and stopped.counters.version == 1
+    after_stop = torch.stack(stopped.updates(1))
+    # The 4 updates are 4 plain updates', and no batch was drawn beyond them: the next update, and
+    # every weight after it, are those of a learner that never stopped.
+    plain = _learner(vector_chunks, **settings)
+    torch.manual_seed(7)
+    plain.updates(4)
+    assert torch.equal(after_stop, torch.stack(plain.updates(1)))
+    for key, value in plain.loss.state_dict().items():
+        assert torch.equal(value, stopped.loss.state_dict()[key]), key
+    stopped.train_phase(stop=_StopAfter(stopped, 0))  # set before the phase: no update, no version
+    assert stopped.counters.updates == 5 and stopped.counters.version == 1

@@ -133,3 +133,32 @@ def test_a_chunk_lost_in_transit_is_counted_not_waited_for(
     summary = json.loads((tmp_path / "lossy" / "summary.json").read_text())
     assert rc == 0 and summary["stop_reason"] == "finished"  # not "drain incomplete" after the grace
     assert summary["lost_chunks"] == 1 and summary["chunks"] == actor.sent - 1
+
+
+def test_a_stop_in_the_middle_of_a_long_phase_checkpoints_without_finishing_it(
+    vector_chunks: list[TransitionChunk], tmp_path: Path
+) -> None:
+    """Ctrl-C during a phase (a bev phase on a CPU takes minutes, past the launcher's 10 s grace):
+    the phase ends with the update in hand, and the run still writes its checkpoint and summary."""
+    phase = 50_000  # one phase of 50,000 updates: minutes on any CPU
+    settings = small_settings(
+        runs_dir=str(tmp_path), run_id="long-phase", gradient_steps=phase, train_every=16, log_every_s=0.2
+    )
+    bus = MemoryBus()
+    actor = FakeActor(bus, vector_chunks, "inc-1")
+    threading.Thread(target=actor.run, daemon=True).start()
+    process = LearnerProcess(settings, RunConfig(), bus)
+
+    def stop_once_training() -> None:
+        while getattr(process, "learner", None) is None or process.learner.counters.updates < 10:
+            threading.Event().wait(0.01)
+        process.stop_reason = "SIGINT"
+        process.stop.set()  # what the signal handler does
+
+    threading.Thread(target=stop_once_training, daemon=True).start()
+    assert process.run() == 0
+    actor.drain.set()
+    summary = json.loads((tmp_path / "long-phase" / "summary.json").read_text())
+    assert summary["stop_reason"] == "SIGINT" and 10 <= summary["updates"] < phase
+    assert (tmp_path / "long-phase" / "checkpoints" / "latest.pt").is_file()
+    bus.close()
