@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -83,6 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         counters.chunks_dropped,
         dict(counters.edits),
     )
+    # Out of the collector's passes at exit: the interpreter's last full collection over what the
+    # envs left took over 4 s (bev, a loaded 2-core CPU), past the 10 s a stopping service gets.
+    gc.freeze()
     return 0
 
 

@@ -489,9 +489,11 @@ class Actor:
     def _send(self) -> None:
         self.counters.chunks_sent += self.outbox.send()
 
-    DRAINED_REPEAT_S = 10.0
+    DRAINED_REPEAT_S = 5.0
     """How long a drained actor keeps repeating its report while the learner is alive and has not
-    answered ``received``."""
+    answered ``received``: well under the 10 s that ``services.up`` and compose grant a stopping
+    service (closing the session and the interpreter take 1-2 s more), so that an actor whose learner
+    is in a long phase (``bev`` on a CPU) still exits by itself."""
 
     def _drain(self) -> None:
         """Finish the steps in flight, flush every chunk, tell the learner what was sent."""
