@@ -11,7 +11,7 @@ Components (Sample Factory style)::
                  `drained` (each answered `received`) and every chunk it announced (DRAIN_GRACE_S
                  at most); final checkpoint;
                  runs/<id>/summary.json; exit 0.  SIGTERM / SIGINT / `stop`: checkpoint, exit 0
-                 (on a signal, a phase in progress ends after its current update).
+                 (on a signal, a phase in progress ends within two updates: Learner.updates).
 
 Decoding happens in the main loop, between training phases, never on the transport thread; while a
 phase runs, chunks simply queue (actors pace themselves by the policy lag).
