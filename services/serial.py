@@ -36,6 +36,8 @@ class LocalEditSource:
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="edit-source", daemon=True)
         self._thread.start()
+        # actors sharing one source each close it as they end, from their own threads at once
+        self._close_lock = threading.Lock()
 
     async def _run(self, request: EditRequest) -> EditResponse:
         outcome = await run_edit(request, self.backend)
@@ -47,10 +49,14 @@ class LocalEditSource:
         return asyncio.run_coroutine_threadsafe(self._run(request), self._loop)
 
     def close(self) -> None:
-        if self._loop.is_running():
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(timeout=5)
-        self._loop.close()
+        """Stop the loop and close it; idempotent, and safe from several threads at once."""
+        with self._close_lock:
+            if self._loop.is_closed():
+                return
+            if self._loop.is_running():
+                self._loop.call_soon_threadsafe(self._loop.stop)
+                self._thread.join(timeout=5)
+            self._loop.close()
 
     def __enter__(self) -> LocalEditSource:
         return self

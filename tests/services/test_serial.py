@@ -57,3 +57,34 @@ def test_actors_take_the_architecture_from_the_weights_header(tmp_path: Path) ->
     header, _ = decode_weights((tmp_path / "hidden" / "policy.bin").read_bytes())
     assert header.spec.hidden == (32, 16)
     assert summary["updates"] >= 64 and summary["acted_version_max"] >= 1
+
+
+def test_an_edit_source_closed_by_several_threads_at_once_closes_once() -> None:
+    """Actors that share one source each close it as they end, each from its own thread (the
+    two-actor scheduler test did; asyncio's ``close`` is not safe against itself)."""
+    import threading
+
+    from editor_service.backends import make_backend
+    from services.serial import LocalEditSource
+
+    backend = make_backend("scripted")
+    for _ in range(50):
+        source = LocalEditSource(backend)
+        start, errors = threading.Barrier(4), []
+
+        def close_it(
+            source: LocalEditSource = source, start: threading.Barrier = start, errors: list[str] = errors
+        ) -> None:
+            start.wait()
+            try:
+                source.close()
+            except Exception as err:  # the test reports whatever a close raised
+                errors.append(repr(err))
+
+        closers = [threading.Thread(target=close_it) for _ in range(4)]
+        for closer in closers:
+            closer.start()
+        for closer in closers:
+            closer.join(timeout=10)
+        assert errors == [] and source._loop.is_closed()
+        source.close()  # and once more, from this thread
