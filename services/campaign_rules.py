@@ -6,6 +6,7 @@
 >>> sequential_decisions(totals)                   # that rule over the campaign's pairs
 >>> seeds_wanted(decisions)                        # which configurations get seeds 3 and 4
 >>> sequential_markdown(decisions, totals)         # the campaign report's section
+>>> provisional_markdown(totals)                   # the pairs not read yet, at the seeds there are
 
 Neither reads a result to pick its own thresholds: the thresholds are constants here, committed
 before the runs they decide.
@@ -128,7 +129,18 @@ class SequentialDecision:
 
     @property
     def ratio(self) -> float:
-        return abs(self.delta) / self.spread if self.spread > 0 else math.inf if self.delta else 0.0
+        return spreads_apart(self.delta, self.spread)
+
+
+def difference(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+    """The mean of ``a`` minus the mean of ``b``, and their spread: sqrt(std_a^2 + std_b^2) over
+    seeds, ddof 0 (the reports' spread)."""
+    return float(np.mean(a) - np.mean(b)), math.hypot(float(np.std(a)), float(np.std(b)))
+
+
+def spreads_apart(delta: float, spread: float) -> float:
+    """abs(delta) / spread; infinite for a difference without spread, 0 for none."""
+    return abs(delta) / spread if spread > 0 else math.inf if delta else 0.0
 
 
 def more_seeds_needed(a: Sequence[float], b: Sequence[float]) -> SequentialDecision:
@@ -141,9 +153,8 @@ def more_seeds_needed(a: Sequence[float], b: Sequence[float]) -> SequentialDecis
             f"the sequential rule reads {SEQUENTIAL_FIRST_SEEDS} seeds of each configuration; "
             f"got {len(a)} and {len(b)}"
         )
-    delta = float(np.mean(a) - np.mean(b))
-    spread = math.hypot(float(np.std(a)), float(np.std(b)))
-    ratio = abs(delta) / spread if spread > 0 else math.inf if delta else 0.0
+    delta, spread = difference(a, b)
+    ratio = spreads_apart(delta, spread)
     if len(a) > SEQUENTIAL_FIRST_SEEDS or len(b) > SEQUENTIAL_FIRST_SEEDS:
         return SequentialDecision(delta, spread, False, f"{ratio:.2f} spreads after the added seeds: final")
     if ratio < SEQUENTIAL_SPREADS:
@@ -201,6 +212,37 @@ def sequential_markdown(
         f"The rule, written before the runs: a pair under {SEQUENTIAL_SPREADS:g} spreads apart after "
         f"{SEQUENTIAL_FIRST_SEEDS} seeds (spread = sqrt(std_a² + std_b²) over seeds, ddof 0) gets seeds "
         f"{SEQUENTIAL_FIRST_SEEDS} and {wanted - 1} of both, and is read once more at {wanted} seeds.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def provisional_markdown(
+    totals: Mapping[str, Sequence[float]], pairs: Sequence[tuple[str, str]] = SEQUENTIAL_PAIRS
+) -> str:
+    """The pairs of ``pairs`` the rule has not read yet (fewer than :data:`SEQUENTIAL_FIRST_SEEDS`
+    seeds of one side) but that have two or more seeds of both: their difference at the seeds there
+    are, for orientation only. It decides nothing; empty where no pair qualifies."""
+    rows = []
+    for a, b in pairs:
+        sa, sb = list(totals.get(a, [])), list(totals.get(b, []))
+        if min(len(sa), len(sb)) < 2 or min(len(sa), len(sb)) >= SEQUENTIAL_FIRST_SEEDS:
+            continue
+        delta, spread = difference(sa, sb)
+        ratio = spreads_apart(delta, spread)
+        relative = f"{delta / float(np.mean(sb)):+.0%}" if np.mean(sb) else "—"
+        seeds = f"{len(sa)}, {len(sb)}"
+        rows.append(f"| {a} against {b} | {seeds} | {delta:+.3f} ({relative}) | {spread:.3f} | {ratio:.2f} |")
+    if not rows:
+        return ""
+    lines = [
+        f"Not read yet, so provisional: these pairs lack {SEQUENTIAL_FIRST_SEEDS} seeds of one side. Their "
+        "difference at the seeds there are, which the rule does not use (a spread over two seeds rests "
+        "on one difference each):",
+        "",
+        "| pair | seeds | Δ Total challenging CR | spread | abs(Δ) / spread |",
+        "|---|---|---|---|---|",
+        *rows,
         "",
     ]
     return "\n".join(lines)

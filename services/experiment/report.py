@@ -18,6 +18,7 @@ from services.campaign_rules import (
     SEQUENTIAL_PAIRS,
     Checkpoint,
     budget_markdown,
+    provisional_markdown,
     sequential_decisions,
     sequential_markdown,
 )
@@ -371,14 +372,12 @@ def build_report(
             totals = totals_by_seed(results, "challenging", "CR")
             decisions = sequential_decisions(totals)
             lines += ["## The sequential rule (Total challenging CR)", ""]
-            lines += (
-                [sequential_markdown(decisions, totals)]
-                if decisions
-                else [
-                    "Not read yet: it reads each pair after 3 seeds of both.",
-                    "",
-                ]
-            )
+            if decisions:
+                lines += [sequential_markdown(decisions, totals)]
+            lines += [
+                provisional_markdown(totals)
+                or ("" if decisions else "Not read yet: it reads each pair after 3 seeds of both.\n")
+            ]
         if (out / "analyze").is_dir():
             lines += ["## The adversary it trained against", "", threat_markdown(out / "analyze")]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]

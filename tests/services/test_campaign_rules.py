@@ -9,7 +9,9 @@ from services.campaign_rules import (
     BUDGET_CEILING,
     Checkpoint,
     campaign_budget,
+    difference,
     more_seeds_needed,
+    provisional_markdown,
     seeds_wanted,
     sequential_decisions,
     sequential_markdown,
@@ -111,3 +113,22 @@ def test_the_campaign_pairs_send_on_only_the_close_ones_and_read_their_first_thr
 def test_the_sequential_rule_waits_for_three_seeds_of_both() -> None:
     assert sequential_decisions({"vilta-x2": [1.0, 1.2, 0.9], "cat-x2": [1.1, 1.0]}) == {}
     assert seeds_wanted({}) == []
+
+
+def test_pairs_short_of_three_seeds_are_shown_provisionally_and_leave_when_read() -> None:
+    """Two seeds of both: the difference at those seeds, marked not read; a pair with one seed of a
+    side is left out; once both have 3 seeds the pair is the rule's and leaves the provisional table."""
+    totals = {"vilta-x2": [1.31, 1.38], "cat-x2": [1.43, 1.37], "vilta-auto": [1.31]}
+    section = provisional_markdown(totals)
+    delta, spread = difference(totals["vilta-x2"], totals["cat-x2"])
+    assert section.startswith("Not read yet, so provisional")
+    ratio = abs(delta) / spread
+    row = f"| vilta-x2 against cat-x2 | 2, 2 | {delta:+.3f} (-4%) | {spread:.3f} | {ratio:.2f} |"
+    assert row in section
+    assert "vilta-auto" not in section
+    assert sequential_decisions(totals) == {}
+    totals = {"vilta-x2": [1.31, 1.38, 1.2], "cat-x2": [1.43, 1.37, 1.5], "vilta-auto": [1.31, 1.19]}
+    section = provisional_markdown(totals)
+    assert "vilta-x2 against cat-x2" not in section
+    assert "| vilta-auto against vilta-x2 | 2, 3 |" in section
+    assert provisional_markdown({"vilta-x2": [1.0, 1.1, 1.2], "cat-x2": [1.1, 1.0, 1.3]}) == ""
