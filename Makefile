@@ -52,7 +52,7 @@ export: setup
 		$(if $(MAP),--map $(MAP))
 
 bench: setup
-	$(PY) -m benchmarks
+	$(PY) -m benchmarks $(foreach suite,$(subst $(comma), ,$(ONLY)),--only $(suite)) $(if $(QUICK),--quick)
 
 render: setup
 	$(PY) -m actors.render --map $(or $(MAP),town-a) --seed $(or $(SEED),0) --out $(or $(OUT),town-a.png)

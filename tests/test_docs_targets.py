@@ -7,6 +7,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from tests.test_docs_links import PAGES
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -49,3 +51,36 @@ def test_the_readme_table_names_every_variable_make_train_passes() -> None:
 def test_a_variable_without_a_row_is_found() -> None:
     readme = "| variable | meaning |\n|---|---|\n| `RATIO` / `STEPS` | two |\n\n`SEED` in prose only\n"
     assert unlisted_train_vars("TRAIN_VARS := RATIO STEPS SEED\n", readme) == ["SEED"]
+
+
+MAKE_COMMAND = re.compile(r"\bmake ([a-z][\w-]*)((?: +(?:--[\w-]+|[A-Z][A-Z0-9_]*=[^\s`|]*))*)")
+"""``make <target>`` and the flags and ``VAR=value`` words that follow it."""
+
+
+def flags_after_a_target(makefile: str, pages: dict[str, str]) -> list[str]:
+    """``make <target> --flag`` in the pages: make takes the flag as its own option and stops (the
+    targets take their options as variables, ``make bench ONLY=learner QUICK=1``). Variables are not
+    checked: make hands every ``VAR=`` of its command line to the program's environment, which its
+    settings read."""
+    phony = set(phony_targets(makefile))
+    return [
+        f"{page}: make {target} {token}"
+        for page, text in pages.items()
+        for target, rest in MAKE_COMMAND.findall(text)
+        if target in phony
+        for token in rest.split()
+        if token.startswith("--")
+    ]
+
+
+def test_no_documented_make_command_passes_a_flag() -> None:
+    makefile = (ROOT / "Makefile").read_text(encoding="utf-8")
+    pages = {p.relative_to(ROOT).as_posix(): p.read_text(encoding="utf-8") for p in PAGES}
+    assert flags_after_a_target(makefile, pages) == []
+
+
+def test_a_flag_after_a_target_is_found() -> None:
+    makefile = ".PHONY: bench\nbench:\n\tpython -m benchmarks $(if $(QUICK),--quick)\n"
+    page = "`make bench --only learner`, `make bench QUICK=1 --quick`, `make bench`, `make nope --x`"
+    expected = ["p.md: make bench --only", "p.md: make bench --quick"]
+    assert flags_after_a_target(makefile, {"p.md": page}) == expected
