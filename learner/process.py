@@ -43,6 +43,7 @@ from learner.config import LearnerSettings, policy_spec
 from learner.core import Learner
 from proto.bus import Bus
 from proto.chunks import ControlMessage, TransitionChunk
+from proto.files import write_atomic
 from proto.keys import CONTROL, DRAINED_ALL, POLICY, TRANSITIONS_ALL, stats_key
 from proto.runconfig import RunConfig
 from proto.source import source_commit
@@ -352,7 +353,7 @@ class LearnerProcess:
         self.learner.checkpoint(self.run_dir / CHECKPOINT)
         weights = self.learner.weights()
         (self.run_dir / "checkpoints" / f"policy-{self.learner.counters.updates}.bin").write_bytes(weights)
-        _write_bytes(self.run_dir / POLICY_FILE, weights)  # the latest policy: what `make eval` reads
+        write_atomic(self.run_dir / POLICY_FILE, weights)  # the latest policy: what `make eval` reads
 
     def _summary(self, wall_s: float) -> dict[str, Any]:
         streams = [
@@ -398,13 +399,5 @@ class LearnerProcess:
         )
 
 
-def _write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    write_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")

@@ -18,6 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from proto.files import write_atomic
 from services.evaluate import eval_settings, evaluate_models, load_model
 from services.metrics_table import EpisodeResult, cell_metrics
 
@@ -97,11 +98,12 @@ def evaluate_checkpoints(
             f"RC {figures['RC']:.2f} CR {figures['CR']:.2f}",
             flush=True,
         )
-        cache_path.write_text(
+        write_atomic(
+            cache_path,
             json.dumps(
                 {"eval": settings, "points": sorted(points.values(), key=lambda p: p["updates"])}, indent=2
             )
-            + "\n"
+            + "\n",
         )
     return sorted(points.values(), key=lambda p: p["updates"])
 

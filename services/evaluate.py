@@ -33,6 +33,7 @@ from actors.env import episode_metrics
 from actors.episodes import random_episode
 from actors.town.layout import MAPS
 from proto.episode import EpisodeSpec
+from proto.files import write_atomic
 from proto.logs import setup_logging
 from proto.observation import OBSERVATION_DEFAULTS
 from proto.policy import PolicySpec, decode_weights
@@ -306,7 +307,8 @@ def write_results(results: list[EpisodeResult], out: Path, meta: dict[str, Any])
         writer = csv.DictWriter(f, fieldnames=list(asdict(results[0])))
         writer.writeheader()
         writer.writerows(asdict(r) for r in results)
-    (out / "results.json").write_text(
+    write_atomic(  # whole or absent: a restarted runner reads it to decide what is evaluated
+        out / "results.json",
         json.dumps(
             {
                 "meta": meta,
@@ -316,7 +318,7 @@ def write_results(results: list[EpisodeResult], out: Path, meta: dict[str, Any])
             },
             indent=2,
         )
-        + "\n"
+        + "\n",
     )
     return text
 

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import signal
 import threading
 from pathlib import Path
@@ -43,6 +42,7 @@ from actors.town.layout import MAPS
 from proto.bus import Bus, open_bus
 from proto.chunks import ControlMessage
 from proto.episode import EpisodeSpec
+from proto.files import write_atomic
 from proto.keys import CONTROL, OUTCOMES_ALL, SCHEDULE, stats_key
 from proto.logs import setup_logging
 from proto.runconfig import load_run_config, load_with_config
@@ -259,10 +259,7 @@ class Schedule:
         """Write the state atomically (called with the lock held)."""
         if self.state_path is None or not self.adaptive:
             return
-        self.state_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.state_path.with_name(self.state_path.name + ".tmp")
-        tmp.write_text(json.dumps(self.state_dict()))
-        os.replace(tmp, self.state_path)
+        write_atomic(self.state_path, json.dumps(self.state_dict()))
 
     def stats(self) -> dict:
         with self._lock:

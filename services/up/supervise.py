@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from proto.cpus import format_cpu_list
+from proto.files import write_atomic
 from services.up.compose import Project, Service, resolve_argv
 
 _COLOURS = ("36", "33", "32", "35", "34", "91", "92", "93", "94", "95", "96")
@@ -275,11 +276,8 @@ class Supervisor:
         status = self.status(state)
         if status == self._status_written:
             return
-        tmp = self.status_file.with_name(f".{self.status_file.name}.tmp")
         try:
-            self.status_file.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_text(json.dumps(status | {"updated": time.time()}, indent=2) + "\n")
-            tmp.replace(self.status_file)
+            write_atomic(self.status_file, json.dumps(status | {"updated": time.time()}, indent=2) + "\n")
         except OSError as error:
             self.out.say(f"cannot write the status file {self.status_file}: {error}")
             self.status_file = None
