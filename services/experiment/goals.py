@@ -97,10 +97,10 @@ def _pair(rows: list[TableRow], a: str, b: str, traffic: str, metric: str) -> di
 
 def _reading(d: dict[str, Any]) -> str:
     spread = f"{d['ratio']:.1f} spreads" if d["runs"] >= MIN_SEEDS and d["spread"] > 0 else "no spread yet"
-    return (
-        f"{d['candidate']:.2f} against {d['baseline']:.2f}: {d['relative']:+.0%}, {spread} "
-        f"({d['runs']} seed{'s' if d['runs'] > 1 else ''} of each)"
-    )
+    ours, theirs = d["seeds"]
+    plural = "s" if ours > 1 else ""
+    seeds = f"{ours} and {theirs} seeds" if ours != theirs else f"{ours} seed{plural} of each"
+    return f"{d['candidate']:.2f} against {d['baseline']:.2f}: {d['relative']:+.0%}, {spread} ({seeds})"
 
 
 def goals_markdown(

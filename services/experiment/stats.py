@@ -11,6 +11,7 @@ from services.campaign_rules import (
     SEQUENTIAL_MORE_SEEDS,
     seeds_wanted,
     sequential_decisions,
+    spreads_apart,
 )
 from services.experiment.artefacts import evaluated, load_artefacts
 from services.experiment.plan import PlannedRun, collected, trained_as
@@ -91,8 +92,9 @@ def differences(
                     "delta": delta,
                     "relative": delta / b.mean[m] if b.mean[m] else math.nan,
                     "spread": spread,
-                    "ratio": abs(delta) / spread if spread > 0 else math.inf if delta else 0.0,
+                    "ratio": spreads_apart(delta, spread),
                     "runs": runs,
+                    "seeds": (a.runs, b.runs),
                     # the seeds the spread was measured over (the yardstick's where it stood in
                     # for one-seed rows); under 2 there is no spread
                     "spread_seeds": spread_seeds,

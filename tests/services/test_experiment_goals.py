@@ -71,6 +71,19 @@ def test_the_crash_cut_needs_both_the_share_and_the_spreads() -> None:
     ).endswith("| yes |")
 
 
+def test_the_reading_names_each_sides_seeds_where_they_differ() -> None:
+    """`sac` with a third seed, `vilta-x2` with two: the row says 2 and 3, not the fewer of the two."""
+    configs = ["sac", "vilta-x2"]
+    episodes = cells("sac", "sac-s2", {"normal": 0, "challenging": 4})
+    for seed in range(2):
+        episodes += cells("sac", f"sac-s{seed}", {"normal": 0, "challenging": 2 + seed})
+        episodes += cells("vilta-x2", f"vx-s{seed}", {"normal": 0, "challenging": 0})
+    third = goals.goals_markdown(table(episodes), ([], ""), configs, "town-a")
+    assert "(2 and 3 seeds)" in goal_row(third, "| `vilta-x2` against")
+    two = goals.goals_markdown(rows_of((0, 0)), ([], ""), configs, "town-a")
+    assert "(2 seeds of each)" in goal_row(two, "| `vilta-x2` against")
+
+
 def test_one_seed_is_not_read_against_a_spread() -> None:
     episodes = cells("sac", "sac-s0", {"normal": 0, "challenging": 3}) + cells(
         "vilta-x2", "vx-s0", {"normal": 0, "challenging": 0}
