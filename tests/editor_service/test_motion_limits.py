@@ -23,6 +23,7 @@ from editor_service.postprocess import (
     to_trajectory,
 )
 from proto.edit import PostprocessStages, Trajectory, VehicleSpec, VehicleState
+from tests.editor_service.test_postprocess import coordinate, specs
 
 FPS = 15.0
 N = 60
@@ -126,17 +127,6 @@ def test_a_sharp_zigzag_does_touch_the_limits_it_cannot_follow():
     report = motion_limit_report(to_trajectory(out, FPS), spec=SPEC)
     assert report.touched["steer_rate"] or report.touched["lat_acc"]
     assert not report.exceeds_any
-
-
-coordinate = st.floats(-150.0, 150.0, allow_nan=False, allow_infinity=False)
-specs = st.builds(
-    VehicleSpec,
-    max_steering_rad=st.floats(0.05, math.pi / 2),
-    max_acceleration=st.floats(0.5, 10.0),
-    max_deceleration=st.floats(0.5, 10.0),
-    max_speed=st.floats(1.0, 40.0),
-    wheelbase=st.floats(2.0, 6.0),
-)
 
 
 @settings(deadline=None, max_examples=100)
