@@ -226,7 +226,7 @@ def provisional_markdown(
     rows = []
     for a, b in pairs:
         sa, sb = list(totals.get(a, [])), list(totals.get(b, []))
-        if min(len(sa), len(sb)) < 2 or min(len(sa), len(sb)) >= SEQUENTIAL_FIRST_SEEDS:
+        if not 2 <= min(len(sa), len(sb)) < SEQUENTIAL_FIRST_SEEDS:
             continue
         delta, spread = difference(sa, sb)
         ratio = spreads_apart(delta, spread)

@@ -5,11 +5,8 @@ each ``TRAIN_VARS`` variable."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
-from tests.test_docs_links import PAGES
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.test_docs_links import PAGES, ROOT
 
 
 def phony_targets(makefile: str) -> list[str]:

@@ -374,10 +374,9 @@ def build_report(
             lines += ["## The sequential rule (Total challenging CR)", ""]
             if decisions:
                 lines += [sequential_markdown(decisions, totals)]
-            lines += [
-                provisional_markdown(totals)
-                or ("" if decisions else "Not read yet: it reads each pair after 3 seeds of both.\n")
-            ]
+            provisional = provisional_markdown(totals)
+            if provisional or not decisions:
+                lines += [provisional or "Not read yet: it reads each pair after 3 seeds of both.\n"]
         if (out / "analyze").is_dir():
             lines += ["## The adversary it trained against", "", threat_markdown(out / "analyze")]
         lines += ["## Learning curves", "", f"![learning curves]({name}/{curves.name})", ""]
