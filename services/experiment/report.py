@@ -31,6 +31,7 @@ from services.experiment.artefacts import (
     CHARS_PER_TOKEN,
     GEMINI_IMAGE_TOKENS,
     NO_VLM_BACKENDS,
+    RESTART_GAP_S,
     estimated_cost_usd,
     evaluated,
     load_artefacts,
@@ -514,9 +515,10 @@ def runs_section(done: list[PlannedRun], out: Path) -> list[str]:
     lines += [
         "",
         f"Training wall time, summed over the {len(done)} runs: {total_train:.0f} s "
-        f"({total_train / 3600:.1f} h). A run stopped and resumed from its checkpoint trained in segments: "
-        "its wall is the sum of the spans between its metrics rows within each segment (start-ups not "
-        "counted), and the env steps after its last checkpoint were trained again.",
+        f"({total_train / 3600:.1f} h). A run stopped and resumed from its checkpoint trained in segments "
+        f"(a pause of its metrics rows over {RESTART_GAP_S / 60:.0f} min, such as a stopped process tree, "
+        "also starts one): its wall is the sum of the spans between its metrics rows within each segment "
+        "(start-ups and pauses not counted), and the env steps after its last checkpoint were trained again.",
         "",
         "Hardware (recorded when each run's artefacts were collected):",
         "",
