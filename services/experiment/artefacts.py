@@ -186,13 +186,12 @@ every few seconds)."""
 
 
 def training_wall(summary: dict[str, Any], metrics: list[dict[str, Any]]) -> tuple[float, int]:
-    """The wall time a run trained for, and in how many segments. A run resumed from its checkpoint
-    (``summary["resumed"]``) reports only its last segment's ``wall_s``; its whole time is the sum of
-    the spans between consecutive metrics rows within each segment. A segment ends where the env
-    steps go back (the resume restarts from the checkpoint) or where the rows pause for more than
-    :data:`RESTART_GAP_S`. What a segment spent before its first row (start-up) is not counted."""
-    if not summary.get("resumed") or len(metrics) < 2:
-        return float(summary.get("wall_s", summary.get("wall_time_s", 0.0))), 1  # the older summaries' key
+    """The wall time a run trained for, and in how many segments. A segment ends where the env steps
+    go back (a resume restarts from the checkpoint) or where the metrics rows pause for more than
+    :data:`RESTART_GAP_S` (a stopped process tree). A run in one segment reports its summary's
+    ``wall_s``, start-up included; a run in several reports the sum of the spans between consecutive
+    metrics rows within each segment, so what it spent stopped, and before each segment's first row,
+    is not counted. Either way a pause is never training time, resumed or not."""
     total, segments = 0.0, 1
     for before, after in itertools.pairwise(metrics):
         span = after["time"] - before["time"]
@@ -200,4 +199,6 @@ def training_wall(summary: dict[str, Any], metrics: list[dict[str, Any]]) -> tup
             segments += 1
         else:
             total += span
+    if segments == 1:
+        return float(summary.get("wall_s", summary.get("wall_time_s", 0.0))), 1  # the older summaries' key
     return total, segments

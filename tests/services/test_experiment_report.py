@@ -147,6 +147,8 @@ def test_a_resumed_run_trained_for_the_sum_of_its_segments() -> None:
     assert training_wall(resumed, paused) == (150.0, 2)
     # a run that was never stopped reports its own wall, start-up included
     assert training_wall({"wall_s": 160.0}, first) == (160.0, 1)
+    # a run paused but never resumed (its process tree stopped and continued) leaves the pause out too
+    assert training_wall({"wall_s": 160.0 + RESTART_GAP_S + 1}, paused) == (150.0, 2)
 
 
 def test_the_precision_checks_bf16_is_compared_with_sac() -> None:
