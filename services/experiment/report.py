@@ -39,7 +39,13 @@ from services.experiment.artefacts import (
     training_wall,
 )
 from services.experiment.plan import TRAIN_MAP, PlannedRun, collected, trained_steps_of
-from services.experiment.stats import ABLATION_REFERENCE, differences, seed_yardstick, totals_by_seed
+from services.experiment.stats import (
+    ABLATION_REFERENCE,
+    differences,
+    seed_totals_markdown,
+    seed_yardstick,
+    totals_by_seed,
+)
 from services.metrics_table import (
     ABLATION_METRICS,
     TOTAL,
@@ -365,6 +371,12 @@ def build_report(
         except ValueError as err:
             lines += [f"({err})", ""]
         lines += [
+            "## Total rows by seed",
+            "",
+            "Each run's Totals (the sums over the maps, as the Total rows above; 3 decimals, since a "
+            "statement reads the seeds one by one):",
+            "",
+            seed_totals_markdown(results),
             "## Evaluation noise against the seeds' spread (Total rows)",
             "",
             noise_markdown(noise_rows(results)),

@@ -103,18 +103,52 @@ def differences(
     return out
 
 
-def totals_by_seed(results: list[EpisodeResult], traffic: str, metric: str) -> dict[str, list[float]]:
-    """Per configuration, each run's Total ``metric`` in ``traffic``, seed 0 first (run names end in
-    ``-s<seed>``): what the sequential rule reads."""
+def _seed(run: str) -> int:
+    return int(run.rpartition("-s")[2])  # run names end in -s<seed>
+
+
+def totals_by_run(results: list[EpisodeResult], traffic: str) -> dict[str, dict[str, dict[str, float]]]:
+    """Per configuration, each run's Total metrics in ``traffic`` by run name, seed 0 first."""
     maps = sorted({e.map for e in results})
-    out: dict[str, list[float]] = {}
+    out: dict[str, dict[str, dict[str, float]]] = {}
     for model in dict.fromkeys(e.model for e in results):
         cell = [e for e in results if (e.model, e.traffic) == (model, traffic)]
         if cell:
             totals = run_totals(cell, maps)
-            seeds = sorted(totals, key=lambda run: int(run.rpartition("-s")[2]))
-            out[model] = [totals[run][metric] for run in seeds]
+            out[model] = {run: totals[run] for run in sorted(totals, key=_seed)}
     return out
+
+
+def totals_by_seed(results: list[EpisodeResult], traffic: str, metric: str) -> dict[str, list[float]]:
+    """Per configuration, each run's Total ``metric`` in ``traffic``, seed 0 first: what the
+    sequential rule reads."""
+    return {
+        model: [t[metric] for t in runs.values()] for model, runs in totals_by_run(results, traffic).items()
+    }
+
+
+SEED_TOTALS = (("challenging", "CR"), ("challenging", "RC"), ("normal", "CR"), ("normal", "RC"))
+"""The Totals a statement reads seed by seed: the sequential rule's and the goals'."""
+
+
+def seed_totals_markdown(results: list[EpisodeResult]) -> str:
+    """One row per run: its Total challenging and normal CR and RC (the sums over the maps), so that
+    a statement's per-seed figures can be read off the report itself."""
+    by_kind = {
+        traffic: totals_by_run(results, traffic) for traffic in dict.fromkeys(t for t, _ in SEED_TOTALS)
+    }
+    columns = [(t, m) for t, m in SEED_TOTALS if by_kind[t]]
+    lines = [
+        "| model | seed | " + " | ".join(f"{t} {m}" for t, m in columns) + " |",
+        "|---|---|" + "---|" * len(columns),
+    ]
+    for model in dict.fromkeys(e.model for e in results):
+        runs = dict.fromkeys(run for t, _ in columns for run in by_kind[t].get(model, {}))
+        for run in sorted(runs, key=_seed):
+            cells = [by_kind[t].get(model, {}).get(run, {}).get(m) for t, m in columns]
+            shown = " | ".join("—" if v is None else f"{v:.3f}" for v in cells)
+            lines.append(f"| {model} | {_seed(run)} | {shown} |")
+    return "\n".join(lines) + "\n"
 
 
 def sequential_runs(
