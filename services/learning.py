@@ -118,13 +118,15 @@ def report(
     config = json.loads((art / "config.json").read_text())
     settings = config.get("settings") or {}
     first = next((p for p in points if drives(p)), None)
+    resumed = json.loads((art / "summary.json").read_text()).get("resumed")
+    why = "stopped and resumed from its checkpoint" if resumed else "paused, the pauses not counted"
     lines = [
         f"# Learning check: {art.name}",
         "",
         f"`make train CONFIG={settings.get('config') or 'default'} STEPS={settings.get('steps')} "
         f"SEED={settings.get('seed')} PRECISION={settings.get('precision')}`, {hardware()}; "
         + (f"trained in {wall[0] / 60:.0f} min" if wall[0] else "wall time unknown")
-        + (f" ({wall[1]} segments: stopped and resumed from its checkpoint)." if wall[1] > 1 else "."),
+        + (f" ({wall[1]} segments: {why})." if wall[1] > 1 else "."),
         "",
         f"Goal: RC >= {RC_GOAL} and CR <= {CR_GOAL} over the {episodes} fixed evaluation routes of "
         "town-a in normal traffic, deterministic policy (`services/learning.py`).",

@@ -191,7 +191,11 @@ def training_wall(summary: dict[str, Any], metrics: list[dict[str, Any]]) -> tup
     :data:`RESTART_GAP_S` (a stopped process tree). A run in one segment reports its summary's
     ``wall_s``, start-up included; a run in several reports the sum of the spans between consecutive
     metrics rows within each segment, so what it spent stopped, and before each segment's first row,
-    is not counted. Either way a pause is never training time, resumed or not."""
+    is not counted. Either way a pause is never training time, resumed or not. Rows without a
+    ``time`` (none to measure a pause by) leave the summary's ``wall_s``."""
+    summary_wall = float(summary.get("wall_s", summary.get("wall_time_s", 0.0)))  # the older summaries' key
+    if any("time" not in row for row in metrics):
+        return summary_wall, 1
     total, segments = 0.0, 1
     for before, after in itertools.pairwise(metrics):
         span = after["time"] - before["time"]
@@ -199,6 +203,4 @@ def training_wall(summary: dict[str, Any], metrics: list[dict[str, Any]]) -> tup
             segments += 1
         else:
             total += span
-    if segments == 1:
-        return float(summary.get("wall_s", summary.get("wall_time_s", 0.0))), 1  # the older summaries' key
-    return total, segments
+    return (summary_wall, 1) if segments == 1 else (total, segments)

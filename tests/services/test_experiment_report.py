@@ -149,6 +149,8 @@ def test_a_resumed_run_trained_for_the_sum_of_its_segments() -> None:
     assert training_wall({"wall_s": 160.0}, first) == (160.0, 1)
     # a run paused but never resumed (its process tree stopped and continued) leaves the pause out too
     assert training_wall({"wall_s": 160.0 + RESTART_GAP_S + 1}, paused) == (150.0, 2)
+    # rows without a time have no pause to find: the summary's wall stands
+    assert training_wall({"wall_s": 70.0}, [{"env_steps": 1}, {"env_steps": 2}]) == (70.0, 1)
 
 
 def test_the_precision_checks_bf16_is_compared_with_sac() -> None:

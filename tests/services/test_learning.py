@@ -110,6 +110,22 @@ def test_checkpoints_in_both_traffic_kinds_for_the_budget_study(tmp_path: Path) 
     assert "| final (policy.bin) | 300 | 250 |" in readme.split("Challenging traffic")[1]
 
 
+def test_a_paused_run_says_its_pauses_were_left_out(tmp_path: Path) -> None:
+    run, out = tmp_path / "runs" / "sac-s0", tmp_path / "reports"
+    _fake_run(run)
+    # rows 5 s apart, then a pause of 20 min (a stopped process tree), never resumed from a checkpoint
+    times = [0.0, 5.0, 5.0 + 1200.0]
+    rows = [
+        {"env_steps": 150 * k, "updates": 100 * k, "episode.route_completion": 0.1, "time": t}
+        for k, t in zip(range(1, 4), times, strict=True)
+    ]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    argv = ["--run", str(run), "--every", "200", "--episodes", "1", "--workers", "1", "--out", str(out)]
+    assert learning.main(argv) == 0
+    readme = (out / "sac-s0" / "README.md").read_text()
+    assert "trained in 0 min (2 segments: paused, the pauses not counted)." in readme
+
+
 def test_checkpoint_traffic_must_include_normal(tmp_path: Path, capsys) -> None:
     run = tmp_path / "runs" / "sac-s0"
     _fake_run(run)
